@@ -1,0 +1,1 @@
+"""Readers (C3D, TRC), the recording format, recorder, replayer and synthetic subjects."""

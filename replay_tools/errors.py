@@ -1,0 +1,14 @@
+"""Errors of the file readers, writers and recordings."""
+
+from __future__ import annotations
+
+
+class ReaderError(ValueError):
+    """A file cannot be read as marker data: missing, empty, truncated or nonsensical.
+
+    The message names the file and the problem so the user can act on it.
+    """
+
+
+class RecordingError(ReaderError):
+    """A recording file is malformed or not a bonestream recording."""
