@@ -1,0 +1,817 @@
+"""C3D files in and out, converted to the array convention at the edge.
+
+ezc3d gives ``(4, n_points, n_frames)`` in the file's units with model outputs, angles and
+forces all mixed in among the markers, and gaps stored three different ways. Everything past
+:func:`read_c3d` sees only the convention of :mod:`replay_tools.take`: markers
+``float64 (T, M, 3)``, metres, right-handed Z up, NaN where not seen, and a list of notes saying
+what was changed on the way in.
+
+What real files do, and what the reader does about it (each is recorded in ``Take.notes``):
+
+* Gaps are NaN, or exact ``(0, 0, 0)`` (Qualisys, many older writers), or flagged by a negative
+  residual (the C3D standard). All three become NaN. Camera masks are not used: writers fill
+  them inconsistently (the jointloc files have all-false masks on valid samples).
+* ``POINT:UNITS`` may be "mm", "cm", "m", missing, or wrong. Unknown or absurd units are
+  inferred from the spread of the markers (a human capture spans about 0.5-10 m); spreads no
+  length unit can make human-sized are refused.
+* Vicon Plug-in Gait stores its model among the points: segment points and joint centres
+  (``LFEO``, ``PELP`` ..., which go to ``Take.extra_points``) and angles, forces, moments and
+  powers (stored as points, angles scaled 1/1000, which are excluded). They are recognised by
+  the ``POINT:ANGLES``/``FORCES``/``MOMENTS``/``POWERS``/``SCALARS``/``REACTIONS``/``MODELED``
+  parameters when the writer kept them, and by their names when it did not (files re-written
+  by ezc3d or other tools drop those parameters, as the uqam files did).
+* Points never seen are dropped; a trajectory identical to an earlier one wherever both are
+  seen is merged into the earlier one; repeated labels get a ``#2`` suffix.
+* ``POINT:Y_SCREEN`` of ``+Y``/``-Y`` (a Y-up file) is rotated to Z up. Other values are kept
+  as stored and noted: Qualisys writes ``-Z`` on files whose data are plainly Z up.
+
+ezc3d silently reads a truncated file as a shorter take and may crash on garbage, so the
+header is checked by hand before ezc3d sees the file.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import ezc3d
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from replay_tools.errors import ReaderError
+from replay_tools.take import Take
+
+__all__ = ["length_unit_factor", "read_c3d", "resolve_length_scale", "write_c3d"]
+
+# --------------------------------------------------------------------------------------------
+# Length units (shared with the TRC reader)
+# --------------------------------------------------------------------------------------------
+
+_UNIT_FACTORS: dict[str, float] = {
+    "mm": 1e-3,
+    "millimeter": 1e-3,
+    "millimeters": 1e-3,
+    "millimetre": 1e-3,
+    "millimetres": 1e-3,
+    "cm": 1e-2,
+    "centimeter": 1e-2,
+    "centimeters": 1e-2,
+    "centimetre": 1e-2,
+    "centimetres": 1e-2,
+    "m": 1.0,
+    "meter": 1.0,
+    "meters": 1.0,
+    "metre": 1.0,
+    "metres": 1.0,
+}
+# Inference order: the most common unit of optical capture files first, so that an ambiguous
+# spread (500 file units: 0.5 m in mm or 5 m in cm) resolves the way most files are written.
+_INFER_ORDER: tuple[tuple[str, float], ...] = (("mm", 1e-3), ("m", 1.0), ("cm", 1e-2))
+# Robust spread (0.5-99.5 percentile box diagonal) of a human capture, metres.
+_HUMAN_SPREAD_M = (0.2, 20.0)
+# Spreads beyond these are impossible for a capture volume whatever the units.
+_MIN_SPREAD_M, _MAX_SPREAD_M = 0.01, 100.0
+_SPREAD_SAMPLES = 200_000
+
+
+def length_unit_factor(unit: str | None) -> float | None:
+    """Metres per file unit for a unit name ("mm", "Millimeters", "m" ...), None if unknown."""
+    if unit is None:
+        return None
+    return _UNIT_FACTORS.get(unit.strip().lower())
+
+
+def _robust_spread(xyz: NDArray[np.float64]) -> float:
+    """Diagonal of the 0.5-99.5 percentile box of all seen positions, in file units.
+
+    Percentiles rather than min/max so that one wild sample (a ghost marker at 10 km) cannot
+    decide the units of a whole file.
+    """
+    pts = xyz.reshape(-1, 3)
+    pts = pts[~np.isnan(pts).any(axis=1)]
+    if pts.shape[0] == 0:
+        return 0.0
+    if pts.shape[0] > _SPREAD_SAMPLES:  # a strided subsample is plenty for a percentile
+        pts = pts[:: pts.shape[0] // _SPREAD_SAMPLES + 1]
+    lo, hi = np.percentile(pts, [0.5, 99.5], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def resolve_length_scale(
+    declared: str | None, xyz: NDArray[np.float64], source: str
+) -> tuple[float, list[str]]:
+    """Decide metres per file unit from the declared unit and the spread of the data.
+
+    Parameters
+    ----------
+    declared : the unit the file states (``POINT:UNITS``, TRC ``Units``), or None.
+    xyz : (..., 3) positions in file units, NaN where not seen (markers only: angles and
+        forces would distort the spread).
+    source : file name for messages.
+
+    Returns
+    -------
+    factor : metres per file unit.
+    notes : what was decided, when it was not simply the declared unit.
+
+    Raises
+    ------
+    ReaderError
+        When no length unit makes the spread of the markers plausible for a capture volume.
+    """
+    spread = _robust_spread(xyz)
+    factor = length_unit_factor(declared)
+    if factor is not None:
+        spread_m = spread * factor
+        # Trust the declared unit unless it makes the capture absurdly large (the usual lie:
+        # "m" or no unit on millimetres). A tiny spread is trusted: one still marker is real.
+        if spread_m <= _MAX_SPREAD_M:
+            return factor, []
+        why = f"declared units {declared!r} give a marker spread of {spread_m:.3g} m"
+    elif declared is None or not declared.strip():
+        why = "no length unit declared"
+    else:
+        why = f"declared units {declared!r} are not a length unit"
+    inferred = _infer_unit(spread)
+    if inferred is None:
+        raise ReaderError(
+            f"{source}: {why}, and the markers' spread of {spread:.3g} file units is not a "
+            "plausible capture volume (about 0.2-20 m) in mm, cm or m; check the file's units"
+        )
+    name, factor = inferred
+    return factor, [
+        f"units: {why}; inferred {name} from the marker spread "
+        f"({spread:.4g} file units = {spread * factor:.3g} m)"
+    ]
+
+
+def _infer_unit(spread: float) -> tuple[str, float] | None:
+    """The first unit (mm, m, cm) that makes ``spread`` a human-sized capture, else None."""
+    if not np.isfinite(spread) or spread <= 0:
+        return None
+    for name, factor in _INFER_ORDER:
+        if _HUMAN_SPREAD_M[0] <= spread * factor <= _HUMAN_SPREAD_M[1]:
+            return name, factor
+    # A small or large but still possible volume: the unit closest (in ratio) to a 2 m spread.
+    ok = [(abs(np.log(spread * f / 2.0)), n, f) for n, f in _INFER_ORDER]
+    ok = [c for c in ok if _MIN_SPREAD_M <= spread * c[2] <= _MAX_SPREAD_M]
+    if not ok:
+        return None
+    _, name, factor = min(ok)
+    return name, factor
+
+
+# --------------------------------------------------------------------------------------------
+# Header check (before ezc3d sees the file)
+# --------------------------------------------------------------------------------------------
+
+_BLOCK = 512
+_C3D_KEY = 0x50
+# Parameter-section processor byte: 84 Intel, 85 DEC (both little-endian words), 86 MIPS.
+_PROCESSOR_ENDIAN = {84: "<", 85: "<", 86: ">"}
+_MAX_HEADER_FRAME = 65535  # header frame numbers are uint16: longer takes saturate
+
+
+@dataclass(frozen=True)
+class _RawHeader:
+    """The few header words needed to validate a file before parsing it."""
+
+    n_points: int
+    n_analog_words: int  # analog samples per 3D frame (channels x subframes)
+    first_frame: int  # 1-based, as stored
+    last_frame: int
+    is_float: bool
+    data_start_block: int
+
+    @property
+    def n_frames(self) -> int:
+        return self.last_frame - self.first_frame + 1
+
+    @property
+    def frame_bytes(self) -> int:
+        word = 4 if self.is_float else 2
+        return (4 * self.n_points + self.n_analog_words) * word
+
+
+def _float_is_negative(raw: bytes, processor: int) -> bool:
+    """Sign of a stored 4-byte float, whatever the processor's float format.
+
+    The C3D header's scale factor is only needed for its sign (negative = float data), and
+    the sign bit sits in a different byte for Intel, DEC (VAX F: word-swapped) and MIPS.
+    """
+    if processor == 86:
+        return bool(raw[0] & 0x80)
+    if processor == 85:
+        return bool(raw[1] & 0x80)
+    return bool(raw[3] & 0x80)
+
+
+def _check_header(path: Path) -> _RawHeader:
+    """Validate the header against the file, raising :class:`ReaderError` with the reason."""
+    size = path.stat().st_size
+    if size == 0:
+        raise ReaderError(f"{path}: empty file (0 bytes); expected a C3D file")
+    with path.open("rb") as f:
+        head = f.read(_BLOCK)
+        if len(head) < 2 or head[1] != _C3D_KEY:
+            text = head[:64].decode("ascii", errors="replace")
+            looks_text = bool(head) and all(b in b"\t\r\n" or 32 <= b < 127 for b in head[:64])
+            hint = f" (it looks like text: {text.splitlines()[0][:40]!r})" if looks_text else ""
+            raise ReaderError(
+                f"{path}: not a C3D file: byte 2 is "
+                f"{f'0x{head[1]:02x}' if len(head) > 1 else 'missing'}, a C3D has 0x50{hint}"
+            )
+        if len(head) < _BLOCK:
+            raise ReaderError(
+                f"{path}: truncated C3D: {size} bytes, shorter than the 512-byte header"
+            )
+        param_block = head[0]
+        if param_block < 2 or size < param_block * _BLOCK:
+            raise ReaderError(
+                f"{path}: truncated or corrupt C3D: the parameter section should start at "
+                f"block {param_block} but the file has {size} bytes"
+            )
+        f.seek((param_block - 1) * _BLOCK)
+        # The section's block count is one byte, so it never exceeds 255 blocks.
+        section = f.read(255 * _BLOCK)
+    processor = section[3] if len(section) >= 4 else -1
+    endian = _PROCESSOR_ENDIAN.get(processor)
+    if endian is None:
+        raise ReaderError(
+            f"{path}: corrupt C3D: unknown processor type {processor} in the parameter section "
+            "(expected 84 Intel, 85 DEC or 86 MIPS)"
+        )
+    n_points, n_analog, first, last = struct.unpack(endian + "4H", head[2:10])
+    data_start = struct.unpack(endian + "H", head[16:18])[0]
+    hdr = _RawHeader(
+        n_points=n_points,
+        n_analog_words=n_analog,
+        first_frame=first,
+        last_frame=last,
+        is_float=_float_is_negative(head[12:16], processor),
+        data_start_block=data_start,
+    )
+    if n_points == 0:
+        raise ReaderError(f"{path}: the C3D holds no 3D points (header says 0 points)")
+    if hdr.n_frames <= 0:
+        raise ReaderError(
+            f"{path}: the C3D holds no frames (header frames {first}..{last}); "
+            "expected at least one"
+        )
+    if data_start <= param_block:
+        raise ReaderError(
+            f"{path}: corrupt C3D: data section at block {data_start} does not follow the "
+            f"parameter section at block {param_block}"
+        )
+    section = section[: (data_start - param_block) * _BLOCK]
+    used = _check_parameter_records(path, section, endian)
+    if used is not None and used != n_points:
+        raise ReaderError(
+            f"{path}: corrupt C3D: the header says {n_points} points, POINT:USED says {used}"
+        )
+    need = (data_start - 1) * _BLOCK + hdr.n_frames * hdr.frame_bytes
+    if size < need:
+        held = max(0, size - (data_start - 1) * _BLOCK) // hdr.frame_bytes
+        raise ReaderError(
+            f"{path}: truncated C3D: the header declares {hdr.n_frames} frames of "
+            f"{n_points} points ({need} bytes) but the file has {size} bytes "
+            f"(about {held} whole frames)"
+        )
+    return hdr
+
+
+_PARAM_SIZES = {-1: 1, 1: 1, 2: 2, 4: 4}  # C3D parameter types: char, byte, int16, float
+_MAX_RECORDS = 50_000
+_MAX_DIMS = 7
+
+
+def _check_parameter_records(path: Path, section: bytes, endian: str) -> int | None:
+    """Walk the parameter records and return POINT:USED (None if absent).
+
+    Why: on random bytes behind a plausible header, ezc3d follows whatever lengths and
+    dimensions it finds and tries to allocate gigabytes (``std::bad_alloc`` at best, a
+    swapping machine at worst). Every record is checked to lie inside the parameter section
+    before ezc3d is allowed to read it.
+    """
+    end = len(section)
+
+    def corrupt(pos: int, what: str) -> ReaderError:
+        return ReaderError(
+            f"{path}: corrupt C3D parameter section: {what} (record at byte {pos} of "
+            f"{end}); the file is damaged or not a C3D"
+        )
+
+    pos = 4  # after the section's own 4-byte header
+    point_group: int | None = None
+    used: dict[int, int] = {}
+    for _ in range(_MAX_RECORDS):
+        if pos + 2 > end:
+            break
+        n_name = abs(struct.unpack("b", section[pos : pos + 1])[0])
+        if n_name == 0:
+            break
+        group_id = struct.unpack("b", section[pos + 1 : pos + 2])[0]
+        name_end = pos + 2 + n_name
+        if name_end + 3 > end:
+            raise corrupt(pos, "a record runs past the end of the section")
+        name = section[pos + 2 : name_end].decode("ascii", errors="replace").upper()
+        (offset,) = struct.unpack(endian + "h", section[name_end : name_end + 2])
+        body = name_end + 2
+        if group_id < 0:
+            desc_end = body + 1 + section[body]
+            if name == "POINT":
+                point_group = -group_id
+        else:
+            if body + 2 > end:
+                raise corrupt(pos, f"parameter {name[:20]!r} runs past the section's end")
+            kind = struct.unpack("b", section[body : body + 1])[0]
+            if kind not in _PARAM_SIZES:
+                raise corrupt(pos, f"parameter {name[:20]!r} has unknown data type {kind}")
+            n_dims = section[body + 1]
+            if n_dims > _MAX_DIMS:
+                raise corrupt(pos, f"parameter {name[:20]!r} has {n_dims} dimensions (at most 7)")
+            dims = section[body + 2 : body + 2 + n_dims]
+            data_at = body + 2 + n_dims
+            count = int(np.prod(list(dims))) if n_dims else 1
+            data_end = data_at + count * _PARAM_SIZES[kind]
+            if data_end + 1 > end or len(dims) != n_dims:
+                raise corrupt(
+                    pos, f"parameter {name[:20]!r} claims {count} values, past the section's end"
+                )
+            desc_end = data_end + 1 + section[data_end]
+            if name == "USED" and kind == 2 and count >= 1:
+                used[group_id] = struct.unpack(endian + "H", section[data_at : data_at + 2])[0]
+        if desc_end > end:
+            raise corrupt(pos, f"the description of {name[:20]!r} runs past the section's end")
+        if offset == 0:
+            break
+        nxt = name_end + offset
+        if offset < 0 or nxt < desc_end or nxt > end:
+            raise corrupt(pos, f"the offset after {name[:20]!r} does not point to the next record")
+        pos = nxt
+    return used.get(point_group) if point_group is not None else None
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+# Vicon Plug-in Gait segment codes: each segment exports points <code>O/A/L/P (origin,
+# anterior, lateral, proximal); the joint centres are among them (hip = FEP, knee = FEO ...).
+_PIG_SEGMENTS = (
+    "HED TRX PEL LCL RCL LHU RHU LRA RRA LHN RHN LFE RFE LTI RTI LFO RFO LTO RTO".split()
+)
+_PIG_SEGMENT_POINT = re.compile(rf"^(?:{'|'.join(_PIG_SEGMENTS)})[OALP]$")
+_POSITIONAL_OUTPUT = re.compile(r"^Cent(?:re|er)OfMass(?:Floor)?$")
+# Nexus names of non-positional outputs (camel case, so marker names in capitals never match).
+_KINETIC_OUTPUT = re.compile(r"(?:Angles?|Powers?|Forces?|Moments?|GRF|Reactions?|Scalars?)$")
+_KINETIC_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
+_POSITIONAL_GROUPS = ("MODELED",)
+
+_UP_ROTATIONS: dict[str, NDArray[np.float64]] = {
+    # world_from_file for files whose screen-up axis is Y: +90 deg / -90 deg about X.
+    "+Y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
+    "-Y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+}
+
+_MAX_LISTED = 8
+
+
+def _listing(names: Sequence[str]) -> str:
+    """A short, readable list of names for a note."""
+    shown = ", ".join(names[:_MAX_LISTED])
+    return shown + (f", ... ({len(names)} in all)" if len(names) > _MAX_LISTED else "")
+
+
+def _param(params: Mapping[str, Any], group: str, name: str) -> list[Any] | None:
+    """A parameter's value with its continuation parameters (``LABELS2``, ``LABELS3`` ...)."""
+    grp = params.get(group)
+    if grp is None or name not in grp:
+        return None
+    values = list(np.ravel(grp[name]["value"])) if grp[name]["value"] is not None else []
+    i = 2
+    while f"{name}{i}" in grp:
+        values.extend(np.ravel(grp[f"{name}{i}"]["value"]))
+        i += 1
+    return values
+
+
+def _string_param(params: Mapping[str, Any], group: str, name: str) -> str | None:
+    values = _param(params, group, name)
+    if not values:
+        return None
+    return str(values[0]).strip()
+
+
+def _unique_labels(raw: Sequence[str], n_points: int) -> tuple[list[str], list[str]]:
+    """Stripped labels made unique, one per point; notes for what had to change.
+
+    Labels are otherwise kept exactly as written (numediart's ``LR-SK1`` typo stays): renaming
+    is for the user to do, and other tools will show the file's names.
+    """
+    notes: list[str] = []
+    labels = [str(s).strip() for s in raw[:n_points]]
+    empty = [i for i, s in enumerate(labels) if not s]
+    if empty:
+        notes.append(f"labels: {len(empty)} empty labels named *<index>")
+    if len(labels) < n_points:
+        notes.append(
+            f"labels: POINT:LABELS has {len(labels)} names for {n_points} points; "
+            "the rest are named *<index>"
+        )
+        empty += list(range(len(labels), n_points))
+        labels += [""] * (n_points - len(labels))
+    for i in empty:
+        labels[i] = f"*{i}"  # Vicon's own name for unlabelled trajectories
+    seen: dict[str, int] = {}
+    renamed: list[str] = []
+    taken = set(labels)
+    for i, s in enumerate(labels):
+        if s in seen:
+            k = seen[s] + 1
+            while f"{s}#{k}" in taken:
+                k += 1
+            seen[s] = k
+            labels[i] = f"{s}#{k}"
+            taken.add(labels[i])
+            renamed.append(f"{s!r} -> {labels[i]!r}")
+        else:
+            seen[s] = 1
+    if renamed:
+        notes.append(f"labels: repeated labels made unique: {_listing(renamed)}")
+    return labels, notes
+
+
+def _duplicate_of(xyz: NDArray[np.float64]) -> NDArray[np.intp]:
+    """For each trajectory, the earlier one it duplicates, or -1.
+
+    Two trajectories are duplicates when they are exactly equal on every frame where both are
+    seen (and both are seen on at least one). Exact equality is the test because writers copy
+    a trajectory bit for bit (e.g. a label assigned twice); measured markers never coincide.
+
+    Rather than comparing all pairs over all frames (T x M^2), every seen sample is sorted by
+    (frame, x, y, z): equal samples become neighbours, so counting equal pairs costs
+    O(TM log TM). Runs of three or more identical samples pair each member with the run's
+    first (lowest-index) trajectory only, which is what "keep the first" needs.
+    """
+    n_markers = xyz.shape[1]
+    out = np.full(n_markers, -1, dtype=np.intp)
+    seen: NDArray[np.bool_] = ~np.asarray(np.isnan(xyz).any(axis=2))
+    t_idx, m_idx = np.nonzero(seen)  # sorted by frame, then marker
+    if t_idx.size < 2:
+        return out
+    v = xyz[t_idx, m_idx]
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0], t_idx))  # stable: ties keep marker order
+    ts, ms, vs = t_idx[order], m_idx[order], v[order]
+    same = (ts[1:] == ts[:-1]) & (vs[1:] == vs[:-1]).all(axis=1)
+    if not same.any():
+        return out
+    run_start = np.r_[True, ~same]
+    run_head = ms[np.flatnonzero(run_start)][np.cumsum(run_start) - 1]
+    member = ~run_start
+    equal = np.zeros((n_markers, n_markers), dtype=np.int64)
+    np.add.at(equal, (run_head[member], ms[member]), 1)
+    s: NDArray[np.float64] = seen.astype(np.float64)
+    both = np.rint(s.T @ s).astype(np.int64)  # frames where both are seen
+    dup = (equal > 0) & (equal == both)
+    for j in np.flatnonzero(dup.any(axis=0)):  # a loop over the few duplicated markers
+        firsts = np.flatnonzero(dup[:j, j] & (out[:j] < 0))
+        if firsts.size:
+            out[j] = firsts[0]
+    return out
+
+
+def _load_ezc3d(path: Path) -> Any:
+    """ezc3d's reading of the file, its exceptions converted to :class:`ReaderError`."""
+    try:
+        return ezc3d.c3d(str(path), extract_forceplat_data=False)
+    except (RuntimeError, OSError, ValueError, IndexError) as exc:
+        raise ReaderError(f"{path}: ezc3d cannot parse this C3D: {exc}") from exc
+
+
+def read_c3d(path: str | os.PathLike[str]) -> Take:
+    """Read a C3D file into a :class:`Take` in the array convention.
+
+    Parameters
+    ----------
+    path : a ``.c3d`` file.
+
+    Returns
+    -------
+    Take
+        ``markers`` ``(T, M, 3)`` float64 metres, Z up, NaN where not seen; ``labels`` as in
+        the file (stripped, made unique); ``frames`` from the header's first frame (as ezc3d
+        numbers it); ``times = (frames - frames[0]) / rate``; Plug-in Gait segment points and
+        joint centres (and other positional model outputs) in ``extra_points``; every
+        correction in ``notes`` (see the module docstring).
+
+    Raises
+    ------
+    ReaderError
+        Empty, truncated, corrupt or non-C3D files; files without frames, points or markers;
+        files whose scale no length unit makes plausible.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ReaderError(f"{p}: no such file")
+    header = _check_header(p)
+    c3d = _load_ezc3d(p)
+    params = c3d["parameters"]
+    points = np.asarray(c3d["data"]["points"], dtype=np.float64)
+    if points.ndim != 3 or points.shape[0] < 3:
+        raise ReaderError(f"{p}: ezc3d returned points of shape {points.shape}")
+    n_points, n_frames = points.shape[1], points.shape[2]
+    if n_points == 0 or n_frames == 0:
+        raise ReaderError(f"{p}: the C3D holds no data ({n_points} points, {n_frames} frames)")
+    declared_frames = header.n_frames
+    if header.last_frame >= _MAX_HEADER_FRAME:  # saturated header: the parameters know better
+        declared_frames = max(
+            int(v) for v in (_param(params, "POINT", "FRAMES") or [0]) + [declared_frames]
+        )
+    if n_frames < declared_frames:
+        raise ReaderError(
+            f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
+        )
+    notes: list[str] = []
+
+    labels, label_notes = _unique_labels(_param(params, "POINT", "LABELS") or [], n_points)
+    notes += label_notes
+
+    # Convention layout at once: (T, N, 3) float64, NaN where not seen.
+    xyz = np.ascontiguousarray(points[:3].transpose(2, 1, 0))
+    nan: NDArray[np.bool_] = np.asarray(np.isnan(xyz).any(axis=2))
+    inf: NDArray[np.bool_] = np.asarray(np.isinf(xyz).any(axis=2))
+    zero: NDArray[np.bool_] = np.asarray((xyz == 0.0).all(axis=2))
+    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    negative = np.zeros_like(nan)
+    if residuals is not None and np.shape(residuals) == (1, n_points, n_frames):
+        negative = np.asarray(residuals)[0].T < 0
+    missing = nan | inf | zero | negative
+    xyz[missing] = np.nan
+
+    kinds = _classify(labels, params)
+    kinetic = kinds == "kinetic"
+    if kinetic.any():
+        names = [labels[i] for i in np.flatnonzero(kinetic)]
+        notes.append(
+            f"model outputs: excluded {len(names)} non-positional points (angles, forces, "
+            f"moments, powers): {_listing(names)}"
+        )
+    never = ~kinetic & missing.all(axis=0)
+    if never.any():
+        names = [labels[i] for i in np.flatnonzero(never)]
+        notes.append(
+            f"never seen: dropped {len(names)} points with no valid sample: {_listing(names)}"
+        )
+    is_marker = (kinds == "marker") & ~never
+    is_extra = (kinds == "positional") & ~never
+    if not is_marker.any():
+        raise ReaderError(
+            f"{p}: no marker trajectories: of {n_points} points, {int(kinetic.sum())} are "
+            f"angles/forces, {int((kinds == 'positional').sum())} model points and "
+            f"{int(never.sum())} never seen"
+        )
+
+    m_missing = missing[:, is_marker]
+    counts = {
+        "stored as NaN": int((nan[:, is_marker]).sum()),
+        "stored as exact (0,0,0)": int((zero[:, is_marker] & ~nan[:, is_marker]).sum()),
+        "with residual < 0": int(negative[:, is_marker].sum()),
+        "non-finite": int(inf[:, is_marker].sum()),
+    }
+    if m_missing.any():
+        how = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
+        notes.append(
+            f"gaps: {int(m_missing.sum())} of {m_missing.size} marker samples "
+            f"({100.0 * m_missing.mean():.2f} %) not seen ({how}); set to NaN"
+        )
+
+    markers = xyz[:, is_marker]
+    marker_labels = [labels[i] for i in np.flatnonzero(is_marker)]
+    extra_idx = np.flatnonzero(is_extra)
+
+    units = _string_param(params, "POINT", "UNITS")
+    factor, unit_notes = resolve_length_scale(units, markers, str(p))
+    notes += unit_notes
+    if not unit_notes and factor != 1.0:
+        notes.append(f"units: POINT:UNITS {units!r}, scaled by {factor:g} to metres")
+
+    rotation, axis_notes = _up_rotation(params)
+    notes += axis_notes
+    world_from_file = factor * (rotation if rotation is not None else np.eye(3))
+    markers = markers @ world_from_file.T
+    extras = {labels[i]: xyz[:, i] @ world_from_file.T for i in extra_idx}
+    if extras:
+        notes.append(
+            f"model outputs: {len(extras)} positional points (segment points, joint centres) "
+            f"moved to extra_points: {_listing(list(extras))}"
+        )
+
+    markers, marker_labels, dup_notes = _merge_duplicates(markers, marker_labels)
+    notes += dup_notes
+
+    rate = float(c3d["header"]["points"]["frame_rate"])
+    if not (np.isfinite(rate) and rate > 0):
+        rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
+    if not (np.isfinite(rate) and rate > 0):
+        raise ReaderError(f"{p}: the C3D has no valid point rate (header and POINT:RATE)")
+    first = int(c3d["header"]["points"]["first_frame"])
+    steps = np.arange(n_frames, dtype=np.int64)
+    return Take(
+        markers=np.ascontiguousarray(markers, dtype=np.float64),
+        labels=tuple(marker_labels),
+        rate=rate,
+        frames=first + steps,
+        times=steps / rate,
+        extra_points=extras,
+        notes=tuple(notes),
+        source=str(p),
+    )
+
+
+def _classify(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.str_]:
+    """Label each point "marker", "positional" (model point) or "kinetic" (angle, force ...).
+
+    The parameter lists are authoritative when present; the name rules catch files whose
+    writer dropped them.
+    """
+    listed_kinetic = {
+        str(s).strip() for g in _KINETIC_GROUPS for s in (_param(params, "POINT", g) or [])
+    }
+    listed_positional = {
+        str(s).strip() for g in _POSITIONAL_GROUPS for s in (_param(params, "POINT", g) or [])
+    }
+    listed_kinetic.discard("")
+    listed_positional.discard("")
+    kinds = np.full(len(labels), "marker", dtype="<U10")
+    for i, s in enumerate(labels):  # a loop over labels, once per file
+        base = s.split("#", 1)[0]
+        if base in listed_kinetic or _KINETIC_OUTPUT.search(base):
+            kinds[i] = "kinetic"
+        elif (
+            base in listed_positional
+            or _PIG_SEGMENT_POINT.match(base)
+            or _POSITIONAL_OUTPUT.match(base)
+        ):
+            kinds[i] = "positional"
+    return kinds
+
+
+def _up_rotation(params: Mapping[str, Any]) -> tuple[NDArray[np.float64] | None, list[str]]:
+    """world_from_file rotation for a Y-up file (from ``POINT:Y_SCREEN``), and notes."""
+    y_screen = _string_param(params, "POINT", "Y_SCREEN")
+    if not y_screen:
+        return None, []
+    key = y_screen.upper().replace(" ", "")
+    key = key if key[:1] in "+-" else "+" + key
+    if key == "+Z":
+        return None, []
+    if key in _UP_ROTATIONS:
+        return _UP_ROTATIONS[key], [
+            f"axes: POINT:Y_SCREEN is {y_screen!r} (Y up); rotated {'+' if key == '+Y' else '-'}"
+            "90 deg about X to right-handed Z up"
+        ]
+    return None, [
+        f"axes: POINT:Y_SCREEN is {y_screen!r}; it describes a viewer's screen, not gravity, "
+        "so the axes are kept as stored (Z taken as up)"
+    ]
+
+
+def _merge_duplicates(
+    markers: NDArray[np.float64], labels: list[str]
+) -> tuple[NDArray[np.float64], list[str], list[str]]:
+    """Drop trajectories identical to an earlier one, filling the earlier one's gaps first."""
+    dup = _duplicate_of(markers)
+    if not (dup >= 0).any():
+        return markers, labels, []
+    notes = []
+    for j in np.flatnonzero(dup >= 0):
+        i = int(dup[j])
+        fill = np.isnan(markers[:, i, 0]) & ~np.isnan(markers[:, j, 0])
+        markers[fill, i] = markers[fill, j]
+        extra = (
+            f", {int(fill.sum())} of its samples filled gaps of {labels[i]!r}" if fill.any() else ""
+        )
+        notes.append(
+            f"duplicates: {labels[j]!r} is identical to {labels[i]!r} wherever both are seen; "
+            f"dropped{extra}"
+        )
+    keep = dup < 0
+    return markers[:, keep], [s for s, k in zip(labels, keep, strict=True) if k], notes
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+
+def _check_labels(labels: Sequence[str], what: str) -> list[str]:
+    out = [str(s) for s in labels]
+    for s in out:
+        if not s.strip() or s != s.strip():
+            raise ValueError(f"{what} label {s!r} is empty or has surrounding whitespace")
+    if len(set(out)) != len(out):
+        repeated = sorted({s for s in out if out.count(s) > 1})
+        raise ValueError(f"{what} labels repeat: {repeated}")
+    return out
+
+
+def write_c3d(
+    path: str | os.PathLike[str],
+    markers: ArrayLike,
+    labels: Sequence[str],
+    rate: float,
+    first_frame: int = 0,
+    extra_points: Mapping[str, ArrayLike] | None = None,
+) -> None:
+    """Write marker trajectories (and model points) to a float C3D in millimetres.
+
+    Parameters
+    ----------
+    path : destination; written to a temporary file beside it and renamed, so a reader never
+        sees half a file and a failed write leaves any old file intact.
+    markers : (T, M, 3) metres, NaN where not seen. Missing samples are written as (0, 0, 0)
+        with residual -1, the C3D way every reader understands.
+    labels : M unique marker labels.
+    rate : frame rate, Hz.
+    first_frame : first frame number as ezc3d and :func:`read_c3d` number it (0-65534; the
+        header stores it as a 16-bit word, plus one).
+    extra_points : label -> (T, 3) metres, positional model outputs. They are written after
+        the markers and listed in ``POINT:MODELED`` so that :func:`read_c3d` returns them in
+        ``extra_points`` again.
+
+    Notes
+    -----
+    ``read_c3d(path)`` gives back the same arrays within float32 precision (about 1e-7
+    relative), except that a seen sample at exactly (0, 0, 0) reads as missing and a marker
+    never seen is dropped: both are the C3D conventions the reader follows.
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shapes, repeated or empty labels, infinite values, bad rate or frame.
+    """
+    p = Path(path)
+    xyz = np.asarray(markers, dtype=np.float64)
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[0] == 0 or xyz.shape[1] == 0:
+        raise ValueError(f"markers must be (T>0, M>0, 3), got {xyz.shape}")
+    n_frames = xyz.shape[0]
+    names = _check_labels(labels, "marker")
+    if len(names) != xyz.shape[1]:
+        raise ValueError(f"{xyz.shape[1]} marker columns but {len(names)} labels")
+    extras = dict(extra_points or {})
+    extra_names = _check_labels(list(extras), "extra point")
+    clash = set(names) & set(extra_names)
+    if clash:
+        raise ValueError(f"extra point labels also used by markers: {sorted(clash)}")
+    columns = [xyz]
+    for name in extra_names:
+        e = np.asarray(extras[name], dtype=np.float64)
+        if e.shape != (n_frames, 3):
+            raise ValueError(f"extra point {name!r} must be ({n_frames}, 3), got {e.shape}")
+        columns.append(e[:, None, :])
+    allxyz = np.concatenate(columns, axis=1)
+    if np.isinf(allxyz).any():
+        raise ValueError("positions must be finite or NaN (missing); got infinities")
+    if not (np.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate must be positive, got {rate}")
+    if int(first_frame) != first_frame or not 0 <= first_frame < _MAX_HEADER_FRAME:
+        raise ValueError(f"first_frame must be an integer in 0..65534, got {first_frame}")
+
+    missing: NDArray[np.bool_] = np.asarray(np.isnan(allxyz).any(axis=2))
+    mm = np.where(missing[..., None], 0.0, allxyz * 1000.0)
+    n_all = allxyz.shape[1]
+    pts = np.ones((4, n_all, n_frames))
+    pts[:3] = mm.transpose(2, 1, 0)
+
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(names + extra_names)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    if extra_names:
+        c.add_parameter("POINT", "MODELED", extra_names)
+    c["data"]["points"] = pts
+    c["data"]["meta_points"]["residuals"] = np.where(missing, -1.0, 0.0).T[None]
+    c["data"]["meta_points"]["camera_masks"] = np.zeros((7, n_all, n_frames), dtype=bool)
+    c["header"]["points"]["first_frame"] = int(first_frame)
+
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{p}: the directory {p.parent} does not exist")
+    # ezc3d appends ".c3d" to names without it, so the temporary name ends with it.
+    tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}.tmp.c3d")
+    try:
+        c.write(str(tmp))
+        if not tmp.is_file():  # ezc3d reports a failed open by writing nothing
+            raise OSError(f"{p}: ezc3d could not write the temporary file {tmp}")
+        with tmp.open("rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -1,0 +1,413 @@
+"""TRC (Motion Analysis track row column) files in and out, in the array convention.
+
+The format, as written by Cortex, OpenSim, Vicon and others::
+
+    PathFileType  4  (X/Y/Z)  take.trc
+    DataRate  CameraRate  NumFrames  NumMarkers  Units  OrigDataRate  OrigDataStartFrame  ...
+    120       120         3000       41          mm     120           1                   ...
+    Frame#  Time   LASI                RASI  ...
+                   X1     Y1    Z1     X2  ...
+    <blank line>
+    1       0.000  12.3   45.6  78.9   ...
+
+with tabs between cells. Writers differ in the details, and the reader accepts what they do:
+empty cells (missing samples), trailing tabs, rows that stop early when their last markers are
+missing, blank lines, CRLF line ends, mm/cm/m. Anything else (a row with too many values, a
+cell that is not a number, a missing header line) is a :class:`ReaderError` naming the line.
+
+TRC has no up-axis metadata: the axes are kept as stored (OpenSim's files are often Y up).
+
+The data block is parsed without a Python loop over rows: the bytes are normalised with a few
+regular expressions (empty cells become ``nan``, short rows are padded) and handed to numpy's
+C tokenizer; per-line checks (blank lines, surplus cells) run on numpy views of the bytes.
+Only the error path walks the lines one by one, to name the first bad one.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from replay_tools.c3d import resolve_length_scale
+from replay_tools.errors import ReaderError
+from replay_tools.take import Take
+
+__all__ = ["read_trc", "write_trc"]
+
+_HEADER_LINES = 5
+_WRITE_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+# Decimals per unit so that every unit keeps about 10 nm: far below marker noise.
+_WRITE_DECIMALS = {"mm": 5, "cm": 6, "m": 8}
+
+
+def _header_fields(path: Path, lines: list[str]) -> dict[str, str]:
+    """The ``DataRate ... OrigNumFrames`` block (lines 2 and 3) as a key -> value map."""
+    keys = [k.strip() for k in lines[1].split("\t")]
+    values = [v.strip() for v in lines[2].split("\t")]
+    if "DataRate" not in keys and "CameraRate" not in keys:
+        raise ReaderError(
+            f"{path}: line 2 should name the header fields (DataRate CameraRate NumFrames "
+            f"NumMarkers Units ...), got {lines[1][:80]!r}"
+        )
+    fields = {k: v for k, v in zip(keys, values, strict=False) if k}
+    for key in ("NumMarkers", "Units"):
+        if key not in keys:
+            raise ReaderError(f"{path}: line 2 has no {key} field")
+        if not fields.get(key):
+            raise ReaderError(f"{path}: line 3 gives no value for {key}")
+    return fields
+
+
+def _number(path: Path, fields: dict[str, str], key: str, line: int) -> float:
+    try:
+        return float(fields[key])
+    except (KeyError, ValueError) as exc:
+        raise ReaderError(
+            f"{path}: line {line}: {key} should be a number, got {fields.get(key)!r}"
+        ) from exc
+
+
+def read_trc(path: str | os.PathLike[str]) -> Take:
+    """Read a TRC file into a :class:`Take` in the array convention.
+
+    Parameters
+    ----------
+    path : a ``.trc`` file.
+
+    Returns
+    -------
+    Take
+        ``markers`` ``(T, M, 3)`` float64 metres, NaN where a cell is empty (or a marker is
+        exactly (0, 0, 0), which some writers use for gaps); ``frames`` from the ``Frame#``
+        column; ``times`` from the ``Time`` column (``(frame - first) / rate`` where empty);
+        ``rate`` from ``DataRate``. Markers never seen are dropped and repeated labels made
+        unique with ``#2``, as for C3D; each correction is in ``notes``.
+
+    Raises
+    ------
+    ReaderError
+        Missing or malformed header lines, label and coordinate lines that disagree with
+        ``NumMarkers``, rows with too many cells or non-numeric cells, no data rows, or
+        units no length unit makes plausible. The message names the line.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ReaderError(f"{p}: no such file")
+    raw = p.read_bytes()
+    if not raw.strip():
+        raise ReaderError(f"{p}: empty file; expected a TRC file")
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    parts = raw.split(b"\n", _HEADER_LINES)
+    head = [line.decode("utf-8", errors="replace") for line in parts[:_HEADER_LINES]]
+    if not head[0].startswith("PathFileType"):
+        raise ReaderError(
+            f"{p}: not a TRC file: line 1 should start with 'PathFileType', got {head[0][:60]!r}"
+        )
+    have = len(head) - (1 if len(parts) <= _HEADER_LINES and not head[-1] else 0)
+    if have < _HEADER_LINES:
+        expected = (
+            "the DataRate ... field names",
+            "the header values",
+            "the Frame# Time <labels> line",
+            "the X1 Y1 Z1 ... line",
+        )
+        raise ReaderError(
+            f"{p}: truncated TRC header: {have} of {_HEADER_LINES} header lines "
+            f"(line {have + 1} should be {expected[have - 1]})"
+        )
+    block = parts[_HEADER_LINES] if len(parts) > _HEADER_LINES else b""
+    fields = _header_fields(p, head)
+    n_markers_f = _number(p, fields, "NumMarkers", 3)
+    if n_markers_f != int(n_markers_f) or n_markers_f < 1:
+        raise ReaderError(
+            f"{p}: line 3: NumMarkers should be a positive integer, got {n_markers_f}"
+        )
+    n_markers = int(n_markers_f)
+    rate_key = "DataRate" if fields.get("DataRate") else "CameraRate"
+    rate = _number(p, fields, rate_key, 3)
+    if not (np.isfinite(rate) and rate > 0):
+        raise ReaderError(f"{p}: line 3: {rate_key} should be positive, got {rate}")
+
+    label_cells = head[3].split("\t")
+    if [c.strip().lower() for c in label_cells[:2]] != ["frame#", "time"]:
+        raise ReaderError(f"{p}: line 4 should start with 'Frame#<tab>Time', got {head[3][:40]!r}")
+    labels = [c.strip() for c in label_cells[2:] if c.strip()]
+    if len(labels) != n_markers:
+        raise ReaderError(
+            f"{p}: line 4 names {len(labels)} markers but line 3 says NumMarkers={n_markers}"
+        )
+    n_coords = sum(1 for c in head[4].split("\t")[2:] if c.strip())
+    if n_coords != 3 * n_markers:
+        raise ReaderError(
+            f"{p}: line 5 names {n_coords} coordinates (X1 Y1 Z1 ...), expected "
+            f"3 x {n_markers} markers = {3 * n_markers}"
+        )
+
+    width = 2 + 3 * n_markers
+    data, line_no = _parse_rows(p, block, width, first_line=_HEADER_LINES + 1)
+    notes: list[str] = []
+    frames_f, times, xyz = data[:, 0], data[:, 1], data[:, 2:].reshape(-1, n_markers, 3)
+
+    bad_frame = np.isnan(frames_f) | (frames_f != np.round(frames_f))
+    if bad_frame.any():
+        k = int(np.flatnonzero(bad_frame)[0])
+        raise ReaderError(
+            f"{p}: line {line_no[k]}: the Frame# cell should be an integer, got {frames_f[k]!r}"
+        )
+    frames = frames_f.astype(np.int64)
+    declared_frames = fields.get("NumFrames", "")
+    if declared_frames and declared_frames != str(len(frames)):
+        notes.append(
+            f"frames: header says NumFrames={declared_frames}, file has {len(frames)} rows"
+        )
+    if np.isnan(times).any():
+        fill = np.isnan(times)
+        times = np.where(fill, (frames - frames[0]) / rate, times)
+        notes.append(f"times: {int(fill.sum())} empty Time cells computed from Frame# and rate")
+
+    nan = np.isnan(xyz)
+    partial = nan.any(axis=2) & ~nan.all(axis=2)
+    zero = (xyz == 0.0).all(axis=2)
+    missing = nan.any(axis=2) | zero
+    xyz[missing] = np.nan
+    if partial.any():
+        notes.append(f"gaps: {int(partial.sum())} samples with only some coordinates set to NaN")
+    if zero.any():
+        notes.append(f"gaps: {int(zero.sum())} samples stored as exact (0,0,0) set to NaN")
+
+    labels, label_notes = _unique(labels)
+    notes += label_notes
+    never = missing.all(axis=0)
+    if never.all():
+        raise ReaderError(f"{p}: no marker is ever seen (every cell is empty or zero)")
+    if never.any():
+        gone = [s for s, n in zip(labels, never, strict=True) if n]
+        notes.append(f"never seen: dropped {len(gone)} markers with no valid sample: {gone}")
+        xyz = xyz[:, ~never]
+        labels = [s for s, n in zip(labels, never, strict=True) if not n]
+
+    units = fields["Units"]
+    factor, unit_notes = resolve_length_scale(units, xyz, str(p))
+    notes += unit_notes
+    if not unit_notes and factor != 1.0:
+        notes.append(f"units: Units {units!r}, scaled by {factor:g} to metres")
+    return Take(
+        markers=np.ascontiguousarray(xyz * factor, dtype=np.float64),
+        labels=tuple(labels),
+        rate=rate,
+        frames=frames,
+        times=np.ascontiguousarray(times, dtype=np.float64),
+        notes=tuple(notes),
+        source=str(p),
+    )
+
+
+def _unique(labels: list[str]) -> tuple[list[str], list[str]]:
+    """Labels made unique with ``#2``, ``#3`` ... suffixes, and a note if any changed."""
+    out: list[str] = []
+    renamed: list[str] = []
+    count: dict[str, int] = {}
+    taken = set(labels)
+    for s in labels:
+        if s in count:
+            k = count[s] + 1
+            while f"{s}#{k}" in taken:
+                k += 1
+            count[s] = k
+            taken.add(f"{s}#{k}")
+            renamed.append(f"{s}#{k}")
+            out.append(f"{s}#{k}")
+        else:
+            count[s] = 1
+            out.append(s)
+    notes = [f"labels: repeated labels made unique: {renamed}"] if renamed else []
+    return out, notes
+
+
+_SPACES_AROUND_TABS = re.compile(rb"[ ]*\t[ ]*")
+_LINE_EDGE_SPACES = re.compile(rb"(?m)^[ ]+|[ ]+$")
+
+
+def _parse_rows(
+    path: Path, block: bytes, width: int, first_line: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Rows of the data block as ``(n_rows, width)`` floats (NaN = empty) and their line numbers.
+
+    Only ``bytes.replace`` and numpy touch every byte (regular expressions are ten times slower
+    and run only when the file has spaces to trim). Raises :class:`ReaderError` on surplus
+    cells, non-numeric cells or no rows at all.
+    """
+    if b" " in block:
+        block = _LINE_EDGE_SPACES.sub(b"", _SPACES_AROUND_TABS.sub(b"\t", block))
+    if not block.endswith(b"\n"):
+        block += b"\n"
+    buf = np.frombuffer(block, dtype=np.uint8)
+    ends = np.flatnonzero(buf == 0x0A)
+    starts = np.r_[0, ends[:-1] + 1]
+    tab_pos = np.flatnonzero(buf == 0x09)
+    # Index in tab_pos of each line's first tab, and the number of tabs on each line.
+    first_tab: NDArray[np.intp] = np.asarray(np.searchsorted(tab_pos, starts))
+    tabs = np.searchsorted(tab_pos, ends) - first_tab
+    blank = (ends - starts) == tabs  # nothing but tabs (spaces are trimmed above)
+    keep = ~blank
+    line_no = np.flatnonzero(keep) + first_line
+    if line_no.size == 0:
+        raise ReaderError(f"{path}: no data rows after the header (line {first_line} on)")
+
+    # Cells past the last coordinate must be empty (trailing tabs are common, values are not).
+    over = np.flatnonzero(keep & (tabs >= width))
+    if over.size:
+        last_sep = tab_pos[first_tab[over] + width - 1]  # the tab closing the last coordinate
+        surplus = (ends[over] - last_sep - 1) - (tabs[over] - width)  # non-tab bytes after it
+        if (surplus > 0).any():
+            k = int(over[np.flatnonzero(surplus > 0)[0]])
+            raise ReaderError(
+                f"{path}: line {k + first_line}: {int(tabs[k]) + 1} cells, expected at most "
+                f"{width} (Frame#, Time and 3 x {(width - 2) // 3} coordinates)"
+            )
+
+    # Drop blank lines: one slice per run of non-blank lines (a handful: after the header and
+    # at the end), not one per row.
+    edges = np.flatnonzero(np.diff(np.r_[False, keep, False]))
+    rows = b"".join(
+        block[starts[a] : ends[b - 1] + 1] for a, b in zip(edges[::2], edges[1::2], strict=True)
+    )
+    # Empty cells become "nan". Two passes of "\t\t" fill any run of empty cells, since
+    # ``replace`` does not see the overlapping second pair of "\t\t\t" on the first pass.
+    rows = rows.replace(b"\t\t", b"\tnan\t").replace(b"\t\t", b"\tnan\t")
+    rows = rows.replace(b"\t\n", b"\tnan\n").replace(b"\n\t", b"\nnan\t")
+    if rows.startswith(b"\t"):
+        rows = b"nan" + rows
+    if (tabs[keep] < width - 1).any():
+        # Rows that end early (their last markers missing) are padded to ``width`` cells;
+        # padding past ``width`` is ignored through ``usecols``.
+        rows = rows.replace(b"\n", b"\tnan" * width + b"\n")
+    try:
+        data = np.loadtxt(
+            io.BytesIO(rows),
+            delimiter="\t",
+            usecols=range(width),
+            dtype=np.float64,
+            comments=None,
+            ndmin=2,
+            encoding="latin-1",
+        )
+    except ValueError as exc:
+        raise _locate_bad_cell(path, block, width, first_line) from exc
+    return data, line_no
+
+
+def _locate_bad_cell(path: Path, block: bytes, width: int, first_line: int) -> ReaderError:
+    """The error for the first cell numpy would not parse (cold path: a loop is fine)."""
+    for i, line in enumerate(block.decode("latin-1").split("\n")):
+        for j, cell in enumerate(line.split("\t")[:width]):
+            if not cell:
+                continue
+            try:
+                float(cell)
+            except ValueError:
+                column = ["Frame#", "Time"][j] if j < 2 else f"coordinate {j - 1}"
+                return ReaderError(
+                    f"{path}: line {i + first_line}, cell {j + 1} ({column}): "
+                    f"{cell[:30]!r} is not a number"
+                )
+    return ReaderError(f"{path}: the data rows (line {first_line} on) cannot be parsed")
+
+
+def write_trc(
+    path: str | os.PathLike[str],
+    markers: ArrayLike,
+    labels: Sequence[str],
+    rate: float,
+    first_frame: int = 1,
+    units: str = "mm",
+) -> None:
+    """Write marker trajectories as a standard tab-separated TRC file.
+
+    Parameters
+    ----------
+    path : destination; written to a temporary file beside it and renamed.
+    markers : (T, M, 3) metres, NaN where not seen (written as empty cells).
+    labels : M unique labels without tabs.
+    rate : frame rate, Hz (DataRate, CameraRate and OrigDataRate).
+    first_frame : number of the first row (TRC counts from 1).
+    units : "mm", "cm" or "m".
+
+    ``read_trc`` gives the same arrays back to about 10 nm, except that a marker never seen
+    is dropped and a seen sample at exactly (0, 0, 0) reads as missing.
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shapes or labels, infinite values, bad rate, frame or units.
+    """
+    p = Path(path)
+    xyz = np.asarray(markers, dtype=np.float64)
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[0] == 0 or xyz.shape[1] == 0:
+        raise ValueError(f"markers must be (T>0, M>0, 3), got {xyz.shape}")
+    n_frames, n_markers = xyz.shape[:2]
+    names = [str(s) for s in labels]
+    if len(names) != n_markers:
+        raise ValueError(f"{n_markers} marker columns but {len(names)} labels")
+    if any(not s.strip() or s != s.strip() or "\t" in s or "\n" in s for s in names):
+        raise ValueError(f"labels must be non-empty, without tabs or surrounding spaces: {names}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"labels repeat: {sorted({s for s in names if names.count(s) > 1})}")
+    if units not in _WRITE_UNITS:
+        raise ValueError(f"units must be one of {sorted(_WRITE_UNITS)}, got {units!r}")
+    if np.isinf(xyz).any():
+        raise ValueError("positions must be finite or NaN (missing); got infinities")
+    if not (np.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate must be positive, got {rate}")
+    if int(first_frame) != first_frame:
+        raise ValueError(f"first_frame must be an integer, got {first_frame}")
+
+    steps = np.arange(n_frames)
+    table = np.column_stack(
+        [first_frame + steps, steps / rate, (xyz / _WRITE_UNITS[units]).reshape(n_frames, -1)]
+    )
+    decimals = _WRITE_DECIMALS[units]
+    body = io.StringIO()
+    np.savetxt(
+        body, table, fmt=["%d", "%.8f"] + [f"%.{decimals}f"] * (3 * n_markers), delimiter="\t"
+    )
+    rows = body.getvalue().replace("nan", "")  # only NaN cells spell "nan": they become empty
+
+    label_line = "\t".join(["Frame#", "Time"] + [f"{s}\t\t" for s in names])
+    coord_line = "\t".join(["", ""] + [f"X{i}\tY{i}\tZ{i}" for i in range(1, n_markers + 1)])
+    rate_s = f"{rate:.12g}"
+    header = "\n".join(
+        [
+            f"PathFileType\t4\t(X/Y/Z)\t{p.name}",
+            "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+            "OrigDataStartFrame\tOrigNumFrames",
+            f"{rate_s}\t{rate_s}\t{n_frames}\t{n_markers}\t{units}\t{rate_s}\t"
+            f"{int(first_frame)}\t{n_frames}",
+            label_line,
+            coord_line,
+            "",
+            "",
+        ]
+    )
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{p}: the directory {p.parent} does not exist")
+    tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with tmp.open("w", encoding="utf-8", newline="\n") as f:
+            f.write(header)
+            f.write(rows)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

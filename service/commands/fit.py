@@ -1,0 +1,105 @@
+"""``bonestream fit RECORDING --out skeleton.json [--report report.json]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from solver.calibrate import FitReport, fit_with_report
+from solver.skeleton import Skeleton
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr (no dependency; silent when not a terminal)."""
+
+    def __init__(self, stream: TextIO = sys.stderr, width: int = 30) -> None:
+        self.stream = stream
+        self.width = width
+        self.t0 = time.perf_counter()
+        self.tty = stream.isatty()
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        n = round(fraction * self.width)
+        bar = "#" * n + "-" * (self.width - n)
+        line = f"[{bar}] {fraction * 100:5.1f}% {stage:<16} {time.perf_counter() - self.t0:6.1f}s"
+        if self.tty:
+            self.stream.write("\r" + line)
+            if fraction >= 1.0:
+                self.stream.write("\n")
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def summary(skel: Skeleton, report: FitReport) -> str:
+    """A short human summary: bodies, tree, bone lengths, joints not well determined."""
+    lines = [
+        f"{len(skel.bodies)} bodies, {len(skel.joints)} joints, "
+        f"{len(skel.marker_labels)} markers, {len(skel.roots)} tree(s); "
+        f"fitted in {sum(report.stage_seconds.values()):.2f} s",
+    ]
+    for b in skel.bodies:
+        parent = b.parent or "(root)"
+        lines.append(f"  {b.name:<5} <- {parent:<7} markers: {' '.join(b.markers)}")
+    if skel.bones:
+        lines.append("bones (m): " + ", ".join(f"{b.body} {b.length:.3f}" for b in skel.bones))
+    weak = [j for j in skel.joints if not j.identifiable or j.coverage < 0.5 or j.hinge_axis]
+    for j in weak:
+        why = []
+        if not j.identifiable:
+            why.append("not identifiable: the joint barely moved")
+        elif j.coverage < 0.5:
+            why.append(f"motion coverage only {j.coverage:.0%}")
+        if j.hinge_axis is not None:
+            why.append("moved as a hinge: centre fixed only up to a slide along its axis")
+        lines.append(f"  joint {j.name}: " + "; ".join(why))
+    if report.unused_markers:
+        lines.append(
+            "markers set aside: "
+            + ", ".join(f"{k} ({v})" for k, v in report.unused_markers.items())
+        )
+    if report.cut_edges:
+        lines.append(f"spanning-tree edges cut as implausible: {report.cut_edges}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from replay_tools.take import load_take
+
+    take = load_take(args.recording)
+    bar = ProgressBar()
+    bar("reading", 0.0)
+    skel, report = fit_with_report(take.markers, take.rate, take.labels, progress=bar)
+    out = Path(args.out)
+    skel.save(out)
+    doc: dict[str, Any] = report.to_dict()
+    doc["source"] = str(args.recording)
+    doc["reader_notes"] = list(take.notes)
+    if args.report:
+        Path(args.report).write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    print(summary(skel, report))
+    print(f"skeleton written to {out}")
+    if getattr(args, "solve", None):
+        from service.commands.solve import solve_to_file  # type: ignore[attr-defined]
+
+        solve_to_file(take, skel, Path(args.solve))
+        print(f"poses written to {args.solve}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "fit",
+        help="fit a skeleton to a recording (C3D, TRC or .mcap)",
+        description="Estimate bodies, tree, joints and bone lengths from marker "
+        "trajectories alone, and write the skeleton JSON.",
+    )
+    p.add_argument("recording", help="input take: .c3d, .trc or .mcap")
+    p.add_argument("--out", required=True, help="skeleton JSON to write")
+    p.add_argument("--report", help="also write a JSON report (stage times, residuals)")
+    p.add_argument("--solve", metavar="POSES", help="also solve poses into this .npz/.csv")
+    p.set_defaults(func=run)

@@ -1,0 +1,666 @@
+"""The sans-IO core of ``bonestream serve``: frames and commands in, messages out.
+
+:class:`Session` owns everything the service *decides* and nothing it *does*: it never
+touches a socket, an event loop or a thread (the websockets/h11 model). The asyncio shell
+(:mod:`service.server`), ``bonestream demo`` and the tests all drive this same object:
+
+* :meth:`Session.receive_frame` ``(markers, now_ns) -> [outgoing]`` for every markers
+  payload (bytes or a decoded :class:`~service.protocol.Markers`);
+* :meth:`Session.receive_command` ``(command) -> Reply``; messages the command caused
+  (a new skeleton, a status) are collected with :meth:`Session.take_outgoing`;
+* :meth:`Session.tick` ``(now_ns) -> [outgoing]`` about every 0.1-0.5 s: status at least
+  once per ``status_interval_s``;
+* :meth:`Session.refit_done` ``(skeleton | exception, request) -> [outgoing]``.
+
+Outgoing items are protocol message dataclasses (``Pose``, ``SkeletonMessage``, ``Status``,
+``Event``) to publish, plus :class:`RefitRequest` objects: the core asks, the shell runs
+``request.run()`` in a worker (a refit takes seconds) and hands the result back. The shell
+stamps ``seq`` and ``t_pub`` when it sends.
+
+Ingest rules
+------------
+* Every payload counts as ``received``. Undecodable ones count as ``malformed``, frames of
+  another stage as ``wrong_stage``; neither changes anything else.
+* A frame whose number is not newer than the newest accepted one (late or duplicate) is
+  dropped and counted as ``dropped``. Exception: if ``stale_restart_s`` seconds' worth of
+  consecutive frames are all stale, the source evidently restarted its numbering; the
+  session accepts the new numbering and emits a ``source_restarted`` event (otherwise a
+  restarted capture system would be ignored forever).
+* Markers are matched by label: the calibrator keeps the label order of the first frame;
+  later frames may list labels in any order, omit some (not seen) or add unknown ones
+  (ignored).
+
+Calibration data flow
+---------------------
+Frames are batched (``chunk_frames``) into ``IncrementalCalibrator.partial_fit`` so the
+calibrator sees vectorised chunks, not a Python call per frame. While a refit runs in the
+worker, frames are held back in a pending buffer (bounded to one window, oldest dropped)
+and flushed when the refit is done: ``partial_fit`` rewrites the buffer the worker is
+reading, so the two must never overlap. ``recalibrate`` builds a *new* calibrator rather
+than resetting the old one for the same reason; a result that comes back for a replaced
+calibrator is ignored.
+
+The only I/O here is writing/reading the small skeleton JSON (atomic, via
+:meth:`Skeleton.save`) for ``save``/``load`` and the state directory; it is synchronous
+and takes well under a millisecond.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service import protocol as P
+from service.states import IllegalCommandError, State, allowed, next_state
+from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
+from solver.errors import SkeletonFileError, SolverError
+from solver.pose import PoseFrame
+from solver.skeleton import Skeleton
+
+__all__ = [
+    "STATE_FILE",
+    "CommandError",
+    "Outgoing",
+    "PoseSolverLike",
+    "RefitRequest",
+    "Session",
+    "SessionSettings",
+    "make_pose_solver",
+]
+
+#: Name of the locked skeleton inside the state directory.
+STATE_FILE = "skeleton.json"
+
+Clock = Callable[[], int]
+
+
+class PoseSolverLike(Protocol):
+    """What the session needs from a pose solver (``solver.ik.PoseSolver`` fits)."""
+
+    def order(self, labels: Any) -> Callable[[Any], NDArray[np.float64]]: ...
+
+    def solve_frame(self, xyz: Any) -> PoseFrame: ...
+
+
+def make_pose_solver(skeleton: Skeleton) -> PoseSolverLike:
+    """The pose solver for a locked skeleton.
+
+    The one place that names the IK implementation, so switching solvers (or the API of
+    ``solver.ik`` changing) touches one function. Imported lazily: ``solver.ik`` builds
+    its model at construction, which only tracking needs.
+    """
+    from solver.ik import PoseSolver
+
+    return PoseSolver(skeleton)
+
+
+class CommandError(Exception):
+    """A command that is legal in this state but cannot be carried out (bad args, no fit,
+    unreadable file). Nothing was changed."""
+
+
+@dataclass(frozen=True, eq=False)
+class RefitRequest:
+    """Ask the shell to run :meth:`run` in a worker and pass the result to
+    :meth:`Session.refit_done` together with this request."""
+
+    token: int
+    calibrator: IncrementalCalibrator
+
+    def run(self) -> Skeleton:
+        """The heavy part: steps 1-4 of the fit on the buffered window (seconds)."""
+        return self.calibrator.refit()
+
+
+Outgoing = P.Pose | P.SkeletonMessage | P.Status | P.Event | RefitRequest
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """Settings of the core (the shell's config maps onto these).
+
+    ``window_s``: seconds of calibration data kept; ``refit_every_s``: seconds of *new*
+    data between refits; ``min_seconds``: data needed before the first refit; ``rate``:
+    frame rate used when frames carry none; ``state_dir``: where the locked skeleton is
+    kept so a restarted service resumes tracking (``None`` = nowhere).
+    """
+
+    stage: str = P.DEFAULT_STAGE
+    window_s: float = 60.0
+    refit_every_s: float = 2.0
+    min_seconds: float = 5.0
+    rate: float = 120.0
+    status_interval_s: float = 1.0
+    state_dir: Path | None = None
+    skeleton_id: str | None = None
+    chunk_frames: int = 24
+    stale_restart_s: float = 2.0
+    fit_settings: FitSettings | None = None
+    tolerance_m: float = 0.004
+
+
+@dataclass
+class _Rates:
+    last_ns: int | None = None
+    last_in: int = 0
+    last_out: int = 0
+    rate_in: float = 0.0
+    rate_out: float = 0.0
+
+
+@dataclass
+class _LabelMap:
+    """Where a frame's markers go in the calibrator's label order."""
+
+    src: NDArray[np.intp]
+    dst: NDArray[np.intp]
+    identity: bool
+
+
+@dataclass
+class _Latency:
+    """Running latency figures of the last poses (ns), for status."""
+
+    samples: collections.deque[int] = field(default_factory=lambda: collections.deque(maxlen=512))
+
+    def figures(self) -> dict[str, float]:
+        if not self.samples:
+            return {}
+        a = np.fromiter(self.samples, np.float64)
+        p50, p99 = np.percentile(a, [50, 99])
+        return {"p50_ms": float(p50) / 1e6, "p99_ms": float(p99) / 1e6}
+
+
+class Session:
+    """One capture volume's calibration and tracking state machine (see module docstring).
+
+    Not thread-safe: one task drives it. ``clock`` must be the clock the caller's
+    ``now_ns`` comes from (``lat_ns`` of a pose is ``clock() - now_ns`` when it is built).
+    """
+
+    def __init__(
+        self,
+        settings: SessionSettings | None = None,
+        *,
+        clock: Clock = time.monotonic_ns,
+        solver_factory: Callable[[Skeleton], PoseSolverLike] = make_pose_solver,
+    ) -> None:
+        self.settings = settings or SessionSettings()
+        P.topic(self.settings.stage, "status")  # validate the stage name now
+        self._clock = clock
+        self._solver_factory = solver_factory
+        self.state = State.WAITING
+        self.counters: dict[str, int] = dict.fromkeys(
+            (
+                "received",
+                "accepted",
+                "dropped",
+                "malformed",
+                "wrong_stage",
+                "poses",
+                "solve_errors",
+                "refits",
+                "refit_failures",
+                "pending_dropped",
+                "commands",
+                "commands_failed",
+            ),
+            0,
+        )
+        self.last_error = ""
+        self._outbox: list[Outgoing] = []
+        self._newest: int | None = None
+        self._stale_run = 0
+        self._rate = self.settings.rate
+        # calibration
+        self._cal: IncrementalCalibrator | None = None
+        self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
+        self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
+        self._flushed_since_refit = 0
+        self._token = 0
+        self._running: RefitRequest | None = None
+        self._fit: Skeleton | None = None
+        self._cal_status: CalibrationStatus | None = None
+        self._message = "waiting for markers frames"
+        # tracking
+        self.skeleton: Skeleton | None = None
+        self._solver: PoseSolverLike | None = None
+        self._reorder: dict[tuple[str, ...], Callable[[Any], NDArray[np.float64]]] = {}
+        self._sver = 0
+        self._latency = _Latency()
+        self._rates = _Rates()
+        self._last_status_ns: int | None = None
+        self._resume_from_state_dir()
+
+    # ------------------------------------------------------------------ state dir
+    @property
+    def state_file(self) -> Path | None:
+        d = self.settings.state_dir
+        return None if d is None else Path(d) / STATE_FILE
+
+    def _resume_from_state_dir(self) -> None:
+        """Reload the locked skeleton so a restarted service tracks at once."""
+        path = self.state_file
+        if path is None or not path.exists():
+            return
+        try:
+            skel = Skeleton.load(path)
+        except SkeletonFileError as exc:
+            # Do not crash on a bad state file: calibrate afresh, and say why.
+            self.last_error = f"ignored state file {path}: {exc}"
+            return
+        self._sver = skel.skeleton_version
+        self._install(skel)
+        self.state = State.TRACKING
+        self._message = f"resumed skeleton {skel.id!r} v{skel.skeleton_version} from {path}"
+        self._outbox.append(self._event("resumed", self._message))
+
+    def _persist(self, skel: Skeleton) -> None:
+        path = self.state_file
+        if path is None:
+            return
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            skel.save(path)  # temp file + fsync + rename: a kill -9 never leaves half a file
+        except OSError as exc:
+            self.last_error = f"cannot write state file {path}: {exc}"
+            self._outbox.append(self._event("warning", self.last_error))
+
+    # ------------------------------------------------------------------ outputs
+    def take_outgoing(self) -> list[Outgoing]:
+        """Everything queued for publishing since the last call (and forget it)."""
+        out, self._outbox = self._outbox, []
+        return out
+
+    def _event(self, name: str, message: str = "", data: Mapping[str, Any] | None = None) -> P.Event:
+        return P.Event(stage=self.settings.stage, event=name, message=message, data=data or {})
+
+    def skeleton_message(self) -> P.SkeletonMessage | None:
+        """The current (locked) skeleton as a message, for late joiners and retained MQTT."""
+        if self.skeleton is None:
+            return None
+        return P.SkeletonMessage(stage=self.settings.stage, doc=self.skeleton.to_dict())
+
+    def status_message(self) -> P.Status:
+        """The status right now (also the ``status`` command's result)."""
+        st = self._cal_status
+        missing: dict[str, float] = {}
+        progress = 0.0
+        extra: dict[str, Any] = {
+            "message": self._message,
+            "allowed": list(allowed(self.state)),
+            "refit_running": self._running is not None,
+        }
+        if self.state is State.TRACKING:
+            progress = 1.0
+        elif self.state is State.CALIBRATING and st is not None:
+            progress = float(min(max(st.progress, 0.0), 1.0))
+            missing = {j.name: float(j.coverage) for j in st.joints if not j.identified or j.coverage < 1.0}
+            extra["seconds_seen"] = float(st.seconds_seen)
+            extra["bodies_found"] = int(st.bodies_found)
+            extra["joints_found"] = len(st.joints)
+        if self.skeleton is not None:
+            extra["skel"] = self.skeleton.id
+            extra["sver"] = self.skeleton.skeleton_version
+        lat = self._latency.figures()
+        if lat:
+            extra["latency"] = lat
+        if self.last_error:
+            extra["last_error"] = self.last_error
+        return P.Status(
+            stage=self.settings.stage,
+            state=self.state.value,
+            progress=progress,
+            missing=missing,
+            rates={"in": self._rates.rate_in, "out": self._rates.rate_out},
+            counters=dict(self.counters),
+            extra=extra,
+        )
+
+    def _queue_status(self, now_ns: int | None = None) -> None:
+        self._last_status_ns = self._clock() if now_ns is None else now_ns
+        self._outbox.append(self.status_message())
+
+    def tick(self, now_ns: int) -> list[Outgoing]:
+        """Periodic work: rates, calibration progress, and a status every interval."""
+        r = self._rates
+        interval = int(self.settings.status_interval_s * 1e9)
+        if r.last_ns is None:
+            r.last_ns, r.last_in, r.last_out = now_ns, self.counters["accepted"], self.counters["poses"]
+        elif now_ns - r.last_ns >= interval // 2:
+            dt = (now_ns - r.last_ns) / 1e9
+            r.rate_in = (self.counters["accepted"] - r.last_in) / dt
+            r.rate_out = (self.counters["poses"] - r.last_out) / dt
+            r.last_ns, r.last_in, r.last_out = now_ns, self.counters["accepted"], self.counters["poses"]
+        if self._last_status_ns is None or now_ns - self._last_status_ns >= interval:
+            if self.state is State.CALIBRATING and self._cal is not None:
+                self._cal_status = self._cal.status()
+                self._message = self._cal_status.message
+            self._queue_status(now_ns)
+        return self.take_outgoing()
+
+    # ------------------------------------------------------------------ ingest
+    def count_malformed(self, reason: str) -> None:
+        """A payload the shell could not even turn into a frame (e.g. a bad OSC datagram)."""
+        self.counters["received"] += 1
+        self.counters["malformed"] += 1
+        self.last_error = reason
+
+    def receive_frame(self, msg: P.Markers | bytes, now_ns: int) -> list[Outgoing]:
+        """Take one markers payload received at ``now_ns`` (``clock`` time); see the
+        ingest rules in the module docstring. Returns what to publish / run."""
+        c = self.counters
+        c["received"] += 1
+        if not isinstance(msg, P.Markers):
+            try:
+                msg = P.decode_markers(msg)
+            except P.ProtocolError as exc:
+                c["malformed"] += 1
+                self.last_error = f"malformed markers frame: {exc}"
+                return self.take_outgoing()
+        if msg.stage != self.settings.stage:
+            c["wrong_stage"] += 1
+            return self.take_outgoing()
+        if not self._accept_number(msg.frame):
+            c["dropped"] += 1
+            return self.take_outgoing()
+        c["accepted"] += 1
+        if msg.rate is not None and self._cal is None:
+            self._rate = msg.rate
+        if self.state is State.WAITING:
+            self.state = next_state(self.state, "frame")
+            self._start_calibrator(msg)
+            self._message = "collecting motion: move every joint"
+            self._queue_status()
+        if self.state is State.CALIBRATING:
+            self._calibrate(msg)
+        elif self.state is State.TRACKING:
+            self._track(msg, now_ns)
+        return self.take_outgoing()
+
+    def _accept_number(self, frame: int) -> bool:
+        if self._newest is None or frame > self._newest:
+            self._newest = frame
+            self._stale_run = 0
+            return True
+        self._stale_run += 1
+        if self._stale_run >= max(1, int(self.settings.stale_restart_s * self._rate)):
+            self._outbox.append(
+                self._event(
+                    "source_restarted",
+                    f"{self._stale_run} consecutive frames were not newer than frame "
+                    f"{self._newest}: accepting the new numbering from frame {frame}",
+                    {"old_newest": self._newest, "frame": frame},
+                )
+            )
+            self._newest = frame
+            self._stale_run = 0
+            return True
+        return False
+
+    # ------------------------------------------------------------------ calibrating
+    def _start_calibrator(self, msg: P.Markers) -> None:
+        s = self.settings
+        self._cal = IncrementalCalibrator(
+            msg.ids,
+            self._rate,
+            window_s=s.window_s,
+            settings=s.fit_settings,
+            tolerance_m=s.tolerance_m,
+            min_seconds=s.min_seconds,
+        )
+        self._label_maps.clear()
+        self._pending.clear()
+        self._flushed_since_refit = 0
+        self._fit = None
+        self._cal_status = None
+
+    def _to_cal_order(self, msg: P.Markers) -> NDArray[np.float64]:
+        assert self._cal is not None
+        lm = self._label_maps.get(msg.ids)
+        if lm is None:
+            if len(self._label_maps) > 64:  # a source that keeps changing its label set
+                self._label_maps.clear()
+            where = {lab: i for i, lab in enumerate(self._cal.labels)}
+            pairs = [(k, where[i]) for k, i in enumerate(msg.ids) if i in where]
+            src = np.array([a for a, _ in pairs], np.intp)
+            dst = np.array([b for _, b in pairs], np.intp)
+            identity = tuple(self._cal.labels) == msg.ids
+            lm = self._label_maps[msg.ids] = _LabelMap(src, dst, identity)
+        if lm.identity:
+            return msg.xyz.astype(np.float64)
+        out = np.full((len(self._cal.labels), 3), np.nan)
+        out[lm.dst] = msg.xyz[lm.src]
+        return out
+
+    def _calibrate(self, msg: P.Markers) -> None:
+        assert self._cal is not None
+        self._pending.append(self._to_cal_order(msg))
+        cap = max(1, int(self.settings.window_s * self._rate))
+        while len(self._pending) > cap:  # only while a very long refit runs
+            self._pending.popleft()
+            self.counters["pending_dropped"] += 1
+        if self._running is None and len(self._pending) >= self.settings.chunk_frames:
+            self._flush()
+            self._maybe_request_refit()
+
+    def _flush(self) -> None:
+        if not self._pending or self._cal is None:
+            return
+        chunk = np.stack(self._pending)
+        self._pending.clear()
+        self._cal.partial_fit(chunk)
+        self._flushed_since_refit += chunk.shape[0]
+
+    def _maybe_request_refit(self) -> None:
+        cal = self._cal
+        if cal is None or self._running is not None:
+            return
+        s = self.settings
+        if cal.frames_seen_ < s.min_seconds * self._rate:
+            return
+        if self._flushed_since_refit < s.refit_every_s * self._rate and self._token > 0:
+            return
+        self._token += 1
+        self._flushed_since_refit = 0
+        self._running = RefitRequest(self._token, cal)
+        self._outbox.append(self._running)
+
+    def refit_done(self, result: Skeleton | BaseException, request: RefitRequest) -> list[Outgoing]:
+        """The worker finished ``request`` with a skeleton or an exception."""
+        if self._running is request:
+            self._running = None
+        if request.calibrator is not self._cal or self.state is not State.CALIBRATING:
+            # recalibrated, locked or loaded meanwhile: this result is about old data.
+            return self.take_outgoing()
+        if isinstance(result, BaseException):
+            self.counters["refit_failures"] += 1
+            why = str(result) if isinstance(result, SolverError) else repr(result)
+            self._message = f"fit not possible yet: {why}"
+            self._outbox.append(self._event("fit_failed", self._message))
+        else:
+            self.counters["refits"] += 1
+            self._fit = result
+            self._cal_status = request.calibrator.status()
+            self._message = self._cal_status.message
+            self._outbox.append(
+                self._event(
+                    "fit",
+                    self._message,
+                    {
+                        "bodies": len(result.bodies),
+                        "joints": len(result.joints),
+                        "converged": bool(request.calibrator.converged_),
+                        "progress": float(self._cal_status.progress),
+                    },
+                )
+            )
+            if request.calibrator.converged_:
+                self._lock(result, "converged")
+                return self.take_outgoing()
+        self._flush()
+        self._maybe_request_refit()
+        self._queue_status()
+        return self.take_outgoing()
+
+    # ------------------------------------------------------------------ tracking
+    def _install(self, skel: Skeleton) -> None:
+        self.skeleton = skel
+        self._solver = self._solver_factory(skel)
+        self._reorder.clear()
+
+    def _lock(self, fit: Skeleton, trigger: str, *, keep_version: bool = False) -> None:
+        """Start tracking with ``fit``; the caller has checked ``trigger`` is legal."""
+        new_state = next_state(self.state, trigger)
+        if keep_version:
+            self._sver = max(self._sver + 1, fit.skeleton_version)
+            skel = fit.with_version(self._sver)
+        else:
+            self._sver += 1
+            skel = fit.with_version(self._sver, self.settings.skeleton_id or self.settings.stage)
+        self._install(skel)  # may raise (solver refuses the skeleton): state unchanged
+        self.state = new_state
+        self._cal = None
+        self._running = None
+        self._pending.clear()
+        self._cal_status = None
+        self._persist(skel)
+        self._message = f"tracking with skeleton {skel.id!r} v{skel.skeleton_version} ({trigger})"
+        msg = self.skeleton_message()
+        assert msg is not None
+        self._outbox.append(msg)
+        self._outbox.append(
+            self._event(
+                "calibrated" if trigger in ("converged", "lock") else "skeleton_changed",
+                self._message,
+                {"skel": skel.id, "sver": skel.skeleton_version, "trigger": trigger},
+            )
+        )
+        self._queue_status()
+
+    def _track(self, msg: P.Markers, now_ns: int) -> None:
+        assert self._solver is not None and self.skeleton is not None
+        reorder = self._reorder.get(msg.ids)
+        try:
+            if reorder is None:
+                if len(self._reorder) > 64:
+                    self._reorder.clear()
+                reorder = self._reorder[msg.ids] = self._solver.order(msg.ids)
+            pf = self._solver.solve_frame(reorder(msg.xyz))
+        except SolverError as exc:
+            self.counters["solve_errors"] += 1
+            self.last_error = f"frame {msg.frame}: {exc}"
+            return
+        skel = self.skeleton
+        lat = self._clock() - now_ns
+        self._latency.samples.append(lat)
+        self.counters["poses"] += 1
+        self._outbox.append(
+            P.Pose(
+                stage=msg.stage,
+                frame=msg.frame,
+                t_src=msg.t_src,
+                skel=skel.id,
+                sver=skel.skeleton_version,
+                pos=pf.body_positions,
+                rot=pf.local_rotations,
+                wrot=pf.body_rotations,
+                joints=pf.joint_positions,
+                err=pf.err,
+                lat_ns=max(0, lat),
+                rate=msg.rate,
+                tc=msg.tc,
+            )
+        )
+
+    # ------------------------------------------------------------------ commands
+    def receive_command(self, cmd: P.Command | bytes) -> P.Reply:
+        """Answer one command. Illegal or failing commands change nothing and get an
+        ``ok: false`` reply whose ``error`` says what to do; messages the command caused
+        are left for :meth:`take_outgoing`."""
+        self.counters["commands"] += 1
+        stage = self.settings.stage
+        if not isinstance(cmd, P.Command):
+            try:
+                cmd = P.decode_command(cmd)
+            except P.ProtocolError as exc:
+                self.counters["commands_failed"] += 1
+                return P.Reply(stage=stage, id="", ok=False, error=f"malformed command: {exc}")
+        handler = getattr(self, f"_cmd_{cmd.cmd}", None)
+        try:
+            if handler is None:
+                next_state(self.state, cmd.cmd)  # raises with the list of commands
+                raise CommandError(f"unknown command {cmd.cmd!r}")  # pragma: no cover
+            result = handler(cmd.args)
+        except (IllegalCommandError, CommandError) as exc:
+            self.counters["commands_failed"] += 1
+            return P.Reply(stage=stage, id=cmd.id, ok=False, error=str(exc))
+        return P.Reply(stage=stage, id=cmd.id, ok=True, result=result)
+
+    def _cmd_status(self, args: Mapping[str, Any]) -> Any:
+        next_state(self.state, "status")
+        return self.status_message().to_dict()
+
+    def _cmd_lock(self, args: Mapping[str, Any]) -> Any:
+        next_state(self.state, "lock")
+        if self._fit is None:
+            raise CommandError(
+                "no fit yet: the first refit needs "
+                f"{self.settings.min_seconds:g} s of motion; watch status.progress and retry"
+            )
+        self._lock(self._fit, "lock")
+        assert self.skeleton is not None
+        return {"skel": self.skeleton.id, "sver": self.skeleton.skeleton_version}
+
+    def _cmd_recalibrate(self, args: Mapping[str, Any]) -> Any:
+        self.state = next_state(self.state, "recalibrate")
+        self._cal = None
+        self._running = None
+        self._pending.clear()
+        self._fit = None
+        self._cal_status = None
+        self.skeleton = None
+        self._solver = None
+        self._reorder.clear()
+        self._message = "recalibrating: waiting for markers frames"
+        self._outbox.append(self._event("recalibrating", self._message))
+        self._queue_status()
+        return {"state": self.state.value}
+
+    def _path_arg(self, args: Mapping[str, Any], *, required: bool) -> Path:
+        p = args.get("path")
+        if p is None and not required and self.state_file is not None:
+            return self.state_file
+        if not isinstance(p, str) or not p:
+            raise CommandError("args.path must be the skeleton file's path (a non-empty string)")
+        return Path(p)
+
+    def _cmd_save(self, args: Mapping[str, Any]) -> Any:
+        next_state(self.state, "save")
+        skel = self.skeleton if self.state is State.TRACKING else self._fit
+        if skel is None:
+            raise CommandError("no fit yet, nothing to save; watch status.progress and retry")
+        path = self._path_arg(args, required=False)
+        try:
+            skel.save(path)
+        except OSError as exc:
+            raise CommandError(f"cannot save the skeleton to {path}: {exc}") from exc
+        return {"path": str(path), "skel": skel.id, "sver": skel.skeleton_version}
+
+    def _cmd_load(self, args: Mapping[str, Any]) -> Any:
+        next_state(self.state, "load")
+        path = self._path_arg(args, required=True)
+        try:
+            skel = Skeleton.load(path)
+            self._lock(skel, "load", keep_version=True)
+        except (SkeletonFileError, SolverError) as exc:
+            raise CommandError(f"cannot load {path}: {exc}") from exc
+        assert self.skeleton is not None
+        return {"skel": self.skeleton.id, "sver": self.skeleton.skeleton_version}

@@ -1,0 +1,619 @@
+"""The calibration solver: a skeleton from marker trajectories (steps 1-4 of the method).
+
+Two faces on one implementation:
+
+* batch: :func:`fit_skeleton` (and :func:`fit_with_report` for the per-stage report);
+* incremental: :class:`IncrementalCalibrator`, fed chunk by chunk by the live service.
+  ``partial_fit`` is cheap (it buffers and updates the pairwise-distance statistics of
+  the frame samplings); ``refit`` runs the full pipeline on the buffered window and is
+  meant to run in a worker; ``status`` says at any time what is known.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
+from solver.errors import NotIdentifiableError, TooFewFramesError
+from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time, fit_free_joints, pack_pairs
+from solver.preprocess import trim_and_select, validate_markers
+from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
+from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
+from solver.topology import PairScores, Tree, best_start_fit, score_pairs, spanning_forest
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Solver settings. None of them describe the subject: bodies, tree and joints come
+    out of the data."""
+
+    n_samplings: int = 5
+    sample_interval_s: float = 0.5
+    topology_frames: int = 300
+    refit_max_frames: int = 3600
+    trim_frames: int = 2
+    min_run_s: float = 0.5
+    merge_factor: float = 2.5
+    cluster_method: str = "rigid"
+    seed: int = 0
+
+
+@dataclass
+class FitReport:
+    """What happened during a fit (``report.json``)."""
+
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    n_frames: int = 0
+    rate: float = 0.0
+    unused_markers: dict[str, str] = field(default_factory=dict)
+    noise_floor_m: float = 0.0
+    sampling_agreement: float = 1.0
+    pair_scores_m: list[list[float]] = field(default_factory=list)
+    cut_edges: list[tuple[str, str]] = field(default_factory=list)
+    joints: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        def clean(x: Any) -> Any:
+            if isinstance(x, float):
+                return x if np.isfinite(x) else None
+            if isinstance(x, list | tuple):
+                return [clean(v) for v in x]
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            return x
+
+        return clean(
+            {
+                "stage_seconds": self.stage_seconds,
+                "total_seconds": sum(self.stage_seconds.values()),
+                "n_frames": self.n_frames,
+                "rate": self.rate,
+                "unused_markers": self.unused_markers,
+                "noise_floor_m": self.noise_floor_m,
+                "sampling_agreement": self.sampling_agreement,
+                "pair_scores_m": self.pair_scores_m,
+                "cut_edges": self.cut_edges,
+                "joints": self.joints,
+            }
+        )
+
+
+def _noop(stage: str, fraction: float) -> None:
+    return None
+
+
+def fit_skeleton(
+    markers: Array,
+    rate: float,
+    labels: Sequence[str] | None = None,
+    settings: FitSettings | None = None,
+    progress: Progress | None = None,
+) -> Skeleton:
+    """Fit a skeleton to marker trajectories.
+
+    Parameters
+    ----------
+    markers : (T, M, 3) float, metres, NaN where not seen.
+    rate : frame rate, Hz.
+    labels : M marker labels (default ``M000``...); they name the skeleton's markers only.
+    settings : solver settings (:class:`FitSettings`).
+    progress : optional ``callback(stage, fraction)``.
+
+    Raises
+    ------
+    BadInputError : malformed arrays, NaN/inf misuse, wrong units.
+    TooFewFramesError : too short a take, or too few usable markers.
+    NotIdentifiableError : the performer did not move enough to find any joint.
+    """
+    return fit_with_report(markers, rate, labels, settings, progress)[0]
+
+
+def fit_with_report(
+    markers: Array,
+    rate: float,
+    labels: Sequence[str] | None = None,
+    settings: FitSettings | None = None,
+    progress: Progress | None = None,
+) -> tuple[Skeleton, FitReport]:
+    """:func:`fit_skeleton`, also returning the :class:`FitReport`."""
+    settings = settings or FitSettings()
+    progress = progress or _noop
+    X = validate_markers(markers, rate, labels)
+    labels = list(labels) if labels is not None else [f"M{i:03d}" for i in range(X.shape[1])]
+    report = FitReport(n_frames=X.shape[0], rate=float(rate))
+    t0 = time.perf_counter()
+    cleaned = trim_and_select(X, rate, settings.trim_frames, settings.min_run_s)
+    report.unused_markers = {labels[j]: why for j, why in cleaned.unused.items()}
+    if cleaned.used.size < 2:
+        raise TooFewFramesError(
+            "fewer than two markers are seen long enough to use "
+            f"(set aside: {report.unused_markers})"
+        )
+    used_labels = [labels[j] for j in cleaned.used]
+    report.stage_seconds["preprocess"] = time.perf_counter() - t0
+    progress("clustering", 0.0)
+    rng = np.random.default_rng(settings.seed)
+    stats = []
+    for _ in range(settings.n_samplings):
+        st = PairDistanceStats(cleaned.markers.shape[1])
+        st.update(
+            cleaned.markers[
+                sample_frames(len(cleaned.markers), rate, rng, settings.sample_interval_s)
+            ]
+        )
+        stats.append(st)
+    skel = _fit_from_stats(cleaned.markers, rate, used_labels, stats, settings, report, progress)
+    return skel, report
+
+
+def _fit_from_stats(
+    Y: Array,
+    rate: float,
+    labels: list[str],
+    stats: list[PairDistanceStats],
+    settings: FitSettings,
+    report: FitReport,
+    progress: Progress,
+) -> Skeleton:
+    t = time.perf_counter()
+    clus = cluster_markers(stats, settings.cluster_method, settings.merge_factor)
+    report.noise_floor_m = clus.floor
+    report.sampling_agreement = clus.agreement
+    report.stage_seconds["clustering"] = time.perf_counter() - t
+    progress("topology", 0.2)
+    bodies = [np.flatnonzero(clus.labels == k) for k in range(clus.labels.max() + 1)]
+    if len(bodies) == 1:
+        raise NotIdentifiableError(
+            "all markers stayed rigid relative to each other: the performer did not move "
+            "any joint. Record a range-of-motion take (move every joint through its range).",
+            which=("all joints",),
+        )
+    t = time.perf_counter()
+    T = Y.shape[0]
+    ntop = min(T, settings.topology_frames)
+    top_idx = np.unique(np.linspace(0, T - 1, ntop).astype(np.intp))
+    scores = score_pairs(Y[top_idx], bodies)
+    tree = spanning_forest(scores, np.array([len(b) for b in bodies]))
+    report.stage_seconds["topology"] = time.perf_counter() - t
+    progress("joints", 0.5)
+    t = time.perf_counter()
+    step = max(1, int(np.ceil(T / settings.refit_max_frames)))
+    ref_idx = np.arange(0, T, step)
+    Yr = Y[ref_idx]
+    joint_traj = _refit_joints(Yr, bodies, tree)
+    joint_traj = slide_hinges(Yr, bodies, tree, joint_traj)
+    report.stage_seconds["joints"] = time.perf_counter() - t
+    progress("rigid skeleton", 0.8)
+    t = time.perf_counter()
+    skel = _build_skeleton(Yr, labels, bodies, tree, joint_traj, scores, clus, report, ref_idx)
+    report.stage_seconds["rigid_skeleton"] = time.perf_counter() - t
+    progress("done", 1.0)
+    return skel
+
+
+def _refit_joints(Y: Array, bodies: list[IntArray], tree: Tree) -> dict[tuple[int, int], Array]:
+    """Step 3: refit every tree joint on (nearly) all frames; returns (F, 3) per edge."""
+    if not tree.edges:
+        return {}
+    pairs = list(tree.edges)
+    centres, _, _, _, _ = best_start_fit(Y, bodies, pairs, smooth=0.3)
+    return {e: centres[k] for k, e in enumerate(pairs)}
+
+
+HINGE_RATIO = 0.35
+
+
+def slide_hinges(
+    Y: Array, bodies: list[IntArray], tree: Tree, joint_traj: dict[tuple[int, int], Array]
+) -> dict[tuple[int, int], Array]:
+    """Put near-hinge joint centres on the bone line instead of wherever the fit slid.
+
+    A joint that rotates mostly about one axis (knee, elbow) fixes its centre only up to a
+    slide along that axis: the fit ends wherever noise and the small distance penalty
+    leave it (4-5 cm off on synthetic knees). Anatomically the centre lies where the
+    hinge axis passes closest to the line from the parent's other joint to the child's
+    other joint (hip-ankle for a knee), so each hinge-like joint is moved along its axis
+    to that point (median over frames, at most 15 cm). Ball joints, joints that barely
+    moved and joints of leaf bodies (no bone line beyond them) are left alone.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from solver.rigid_frames import body_frames
+
+    edges = list(tree.edges)
+    frames = {}
+    for b in range(len(bodies)):
+        mine = [joint_traj[e] for e in edges if b in e]
+        pts = np.concatenate([Y[:, bodies[b]], *(j[:, None] for j in mine)], axis=1)
+        R, _, ok, shape = body_frames(pts)
+        frames[b] = (R, ok) if shape is not None and ok.sum() >= 20 else None
+    out = dict(joint_traj)
+    for p, c in edges:
+        if frames[p] is None or frames[c] is None:
+            continue
+        Rp, okp = frames[p]
+        Rc, okc = frames[c]
+        ok = okp & okc
+        if ok.sum() < 20:
+            continue
+        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", Rp[ok], Rc[ok]))
+        rv = (rel * rel.mean().inv()).as_rotvec()
+        w, v = np.linalg.eigh(np.cov(rv.T))
+        # only a hinge that really swung (> ~17 deg) and sits mid-chain has a bone line
+        if w[2] <= 0.09 or np.sqrt(max(w[1], 0) / w[2]) > HINGE_RATIO:
+            continue
+        kids = [joint_traj[e] for e in edges if e[0] == c]
+        if not kids:
+            continue
+        axis_p = v[:, 2]
+        a = np.einsum("tij,j->ti", Rp, axis_p)
+        J = joint_traj[(p, c)]
+        gp = int(tree.parent[p])
+        A = joint_traj[(gp, p)] if gp >= 0 else nan_centroid_points(Y[:, bodies[p]])
+        B = np.mean(kids, axis=0)
+        dvec = B - A
+        # closest point of line J + s a to line A + u d
+        w0 = J - A
+        aa = (a * a).sum(1)
+        ad = (a * dvec).sum(1)
+        dd = (dvec * dvec).sum(1)
+        aw = (a * w0).sum(1)
+        dw = (dvec * w0).sum(1)
+        den = aa * dd - ad**2
+        with np.errstate(all="ignore"):
+            sv = (ad * dw - dd * aw) / den
+        good = ok & np.isfinite(sv) & (den > 1e-8 * np.maximum(aa * dd, 1e-30))
+        if good.sum() < 20:
+            continue
+        shift = float(np.clip(np.median(sv[good]), -0.15, 0.15))
+        out[(p, c)] = J + shift * a
+    return out
+
+
+def nan_centroid_points(points: Array) -> Array:
+    from solver.jointfit import nan_centroid
+
+    return fill_nan_time(nan_centroid(points))
+
+
+def _build_skeleton(
+    Y: Array,
+    labels: list[str],
+    bodies: list[IntArray],
+    tree: Tree,
+    joint_traj: dict[tuple[int, int], Array],
+    scores: PairScores,
+    clus: Clustering,
+    report: FitReport,
+    frame_index: IntArray,
+) -> Skeleton:
+    """Step 4 and the document: body shapes, offsets, bones, joint identifiability."""
+    order = [int(b) for b in tree.order]
+    name_of = {b: f"b{k}" for k, b in enumerate(order)}
+    rest = choose_rest_frame(Y)
+    edges = list(tree.edges)
+    eidx = {e: k for k, e in enumerate(edges)}
+    shapes = {}
+    for b in order:
+        mine = [e for e in edges if b in e]
+        jt = (
+            np.stack([joint_traj[e] for e in mine], axis=1)
+            if mine
+            else np.zeros((Y.shape[0], 0, 3))
+        )
+        prox = next((eidx[e] for e in mine if e[1] == b), None)
+        shapes[b] = fit_body_shape(Y[:, bodies[b]], jt, tuple(eidx[e] for e in mine), prox, rest)
+    out_bodies = []
+    out_markers: list[tuple[str, MarkerModel]] = []
+    for b in order:
+        sh = shapes[b]
+        p = int(tree.parent[b])
+        mk = tuple(labels[i] for i in bodies[b])
+        out_bodies.append(
+            Body(
+                name=name_of[b],
+                parent=None if p < 0 else name_of[p],
+                markers=mk,
+                rest_position=tuple(map(float, sh.origin_world_rest)),  # type: ignore[arg-type]
+            )
+        )
+        for k, lab in enumerate(mk):
+            out_markers.append(
+                (
+                    lab,
+                    MarkerModel(
+                        name_of[b],
+                        tuple(map(float, sh.marker_offsets[k])),  # type: ignore[arg-type]
+                        float(sh.marker_sd[k]),
+                    ),
+                )
+            )
+    out_joints = []
+    report.joints = []
+    for p, c in edges:
+        k = eidx[(p, c)]
+        ps, cs = shapes[p], shapes[c]
+        off_p = ps.joint_offsets[ps.joint_ids.index(k)]
+        off_c = cs.joint_offsets[cs.joint_ids.index(k)]
+        mot = joint_motion(
+            ps.R,
+            ps.ok,
+            cs.R,
+            cs.ok,
+            joint_traj[(p, c)],
+            Y[:, bodies[c]],
+            Y[:, bodies[p]],
+            ps.R[int(np.flatnonzero(ps.ok)[0])] if ps.ok.any() else np.eye(3),
+        )
+        resid = float(scores.rms[p, c])
+        name = f"{name_of[p]}-{name_of[c]}"
+        out_joints.append(
+            Joint(
+                name=name,
+                parent=name_of[p],
+                child=name_of[c],
+                offset_in_parent=tuple(map(float, off_p)),  # type: ignore[arg-type]
+                offset_in_child=tuple(map(float, off_c)),  # type: ignore[arg-type]
+                residual=resid,
+                identifiable=mot.identifiable,
+                coverage=mot.coverage,
+                hinge_axis=None if mot.hinge_axis is None else tuple(map(float, mot.hinge_axis)),  # type: ignore[arg-type]
+            )
+        )
+        report.joints.append(
+            {
+                "name": name,
+                "residual_m": resid,
+                "score_m": float(scores.score[p, c]),
+                "identifiable": mot.identifiable,
+                "coverage": mot.coverage,
+                "primary_spread_deg": mot.primary_deg,
+                "secondary_spread_deg": mot.secondary_deg,
+                "hinge": mot.hinge_axis is not None,
+            }
+        )
+    # Bones: median over frames of joint-to-joint distances on each body.
+    bones = []
+    for b in order:
+        mine = [e for e in edges if b in e]
+        prox = [e for e in mine if e[1] == b]
+        dist = [e for e in mine if e[0] == b]
+        if prox:
+            starts = prox
+        elif len(dist) >= 2:
+            starts, dist = dist[:1], dist[1:]
+        else:
+            continue
+        s = starts[0]
+        for e in dist:
+            d = np.linalg.norm(joint_traj[e] - joint_traj[s], axis=1)
+            bones.append(
+                Bone(name_of[b], _jname(s, name_of), _jname(e, name_of), float(np.nanmedian(d)))
+            )
+    report.cut_edges = [(name_of[a], name_of[b]) for a, b in tree.cut]
+    report.pair_scores_m = [[float(scores.score[a, b]) for b in order] for a in order]
+    return Skeleton(
+        bodies=tuple(out_bodies),
+        joints=tuple(out_joints),
+        markers=tuple(out_markers),
+        bones=tuple(bones),
+        rest_frame=int(frame_index[rest]),
+        info=(("unused_markers", dict(report.unused_markers)),),
+    )
+
+
+def _jname(e: tuple[int, int], name_of: dict[int, str]) -> str:
+    return f"{name_of[e[0]]}-{name_of[e[1]]}"
+
+
+# ---------------------------------------------------------------------- incremental
+@dataclass(frozen=True)
+class JointStatus:
+    name: str
+    identified: bool
+    coverage: float
+    residual: float
+
+
+@dataclass(frozen=True)
+class CalibrationStatus:
+    """What the incremental calibrator knows right now."""
+
+    frames_seen: int
+    seconds_seen: float
+    bodies_found: int
+    joints: tuple[JointStatus, ...]
+    converged: bool
+    progress: float
+    message: str
+
+
+class IncrementalCalibrator:
+    """Calibrate from a live stream (scikit-learn style: settings in ``__init__``).
+
+    ``partial_fit(chunk)`` buffers up to ``window_s`` seconds and updates the sampled
+    pairwise statistics (cheap); ``refit()`` runs steps 1-4 on the window (heavy: call it
+    from a worker); ``status()`` reports progress; ``skeleton_`` is the latest fit.
+    Convergence: two consecutive refits with the same bodies and tree, every joint
+    identified, and no joint offset moved by more than ``tolerance_m``.
+    """
+
+    def __init__(
+        self,
+        labels: Sequence[str],
+        rate: float,
+        window_s: float = 60.0,
+        settings: FitSettings | None = None,
+        tolerance_m: float = 0.004,
+        min_seconds: float = 5.0,
+    ) -> None:
+        self.labels = list(labels)
+        self.rate = float(rate)
+        self.window = int(window_s * rate)
+        self.settings = settings or FitSettings()
+        self.tolerance_m = tolerance_m
+        self.min_seconds = min_seconds
+        M = len(self.labels)
+        self._buf = np.full((max(self.window, 1), M, 3), np.nan)
+        self._n = 0  # frames held in the buffer
+        self.frames_seen_ = 0
+        self._rng = np.random.default_rng(self.settings.seed)
+        self._stats = [PairDistanceStats(M) for _ in range(self.settings.n_samplings)]
+        step = max(1.0, self.settings.sample_interval_s * self.rate / 4)
+        self._step = step
+        self._next = self._rng.uniform(0, step, size=self.settings.n_samplings)
+        self.skeleton_: Skeleton | None = None
+        self.report_: FitReport | None = None
+        self._history: list[Skeleton] = []
+        self.converged_ = False
+
+    def partial_fit(self, chunk: Array) -> IncrementalCalibrator:
+        """Add frames ``(F, M, 3)`` (metres, NaN = not seen) in this calibrator's label order."""
+        chunk = np.asarray(chunk, np.float64)
+        if chunk.ndim == 2:
+            chunk = chunk[None]
+        if chunk.ndim != 3 or chunk.shape[1:] != (len(self.labels), 3):
+            from solver.errors import BadInputError
+
+            raise BadInputError(f"chunk must be (frames, {len(self.labels)}, 3), got {chunk.shape}")
+        chunk = np.where(np.isfinite(chunk), chunk, np.nan)
+        F = chunk.shape[0]
+        start = self.frames_seen_
+        # sampled frames for each sampling: a jittered schedule carried across chunks
+        for k, st in enumerate(self._stats):
+            idx = []
+            while self._next[k] < start + F:
+                idx.append(int(self._next[k]) - start)
+                self._next[k] += self._step * self._rng.uniform(0.6, 1.4)
+            if idx:
+                st.update(chunk[np.clip(idx, 0, F - 1)])
+        # ring-less window: keep the newest ``window`` frames
+        if F >= len(self._buf):
+            self._buf[:] = chunk[-len(self._buf) :]
+            self._n = len(self._buf)
+        else:
+            room = len(self._buf) - self._n
+            if F > room:
+                shift = F - room
+                self._buf[: self._n - shift] = self._buf[shift : self._n]
+                self._n -= shift
+            self._buf[self._n : self._n + F] = chunk
+            self._n += F
+        self.frames_seen_ += F
+        return self
+
+    def refit(self) -> Skeleton:
+        """Run the full fit on the buffered window (heavy; call from a worker)."""
+        X = self._buf[: self._n]
+        if self._n / self.rate < self.min_seconds:
+            raise TooFewFramesError(
+                f"{self._n / self.rate:.1f} s buffered; need {self.min_seconds:g} s to fit"
+            )
+        skel, report = fit_with_report(X, self.rate, self.labels, self.settings)
+        prev = self.skeleton_
+        self.skeleton_ = skel
+        self.report_ = report
+        self.converged_ = prev is not None and _same_fit(prev, skel, self.tolerance_m)
+        return skel
+
+    def status(self) -> CalibrationStatus:
+        secs = self.frames_seen_ / self.rate
+        bodies = 0
+        if self.frames_seen_ > 0 and all(st.n.max() >= 8 for st in self._stats):
+            try:
+                bodies = int(cluster_markers(self._stats).labels.max() + 1)
+            except Exception:
+                bodies = 0
+        joints: tuple[JointStatus, ...] = ()
+        if self.skeleton_ is not None:
+            joints = tuple(
+                JointStatus(j.name, j.identifiable, j.coverage, j.residual)
+                for j in self.skeleton_.joints
+            )
+        cover = np.mean([j.coverage for j in joints]) if joints else 0.0
+        progress = (
+            float(min(1.0, 0.5 * min(1.0, secs / max(self.min_seconds, 1e-9)) * 0.2 + 0.8 * cover))
+            if joints
+            else min(0.2, secs / 60)
+        )
+        if self.converged_:
+            progress = 1.0
+        missing = [j.name for j in joints if not j.identified or j.coverage < 1.0]
+        if self.converged_:
+            msg = "fit converged"
+        elif not joints:
+            msg = "collecting motion: move every joint"
+        elif missing:
+            msg = "keep moving: " + ", ".join(missing[:6]) + (" ..." if len(missing) > 6 else "")
+        else:
+            msg = "all joints identified; confirming the fit"
+        return CalibrationStatus(
+            frames_seen=self.frames_seen_,
+            seconds_seen=secs,
+            bodies_found=bodies,
+            joints=joints,
+            converged=self.converged_,
+            progress=progress,
+            message=msg,
+        )
+
+    def reset(self) -> IncrementalCalibrator:
+        """Forget everything (``recalibrate``)."""
+        fresh = IncrementalCalibrator(
+            self.labels,
+            self.rate,
+            self.window / self.rate,
+            self.settings,
+            self.tolerance_m,
+            self.min_seconds,
+        )
+        self.__dict__.update(fresh.__dict__)
+        return self
+
+
+def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
+    """Same bodies (marker sets), same tree, joint offsets within ``tol``, all identified."""
+    if len(a.bodies) != len(b.bodies) or len(a.joints) != len(b.joints):
+        return False
+    ka = {frozenset(x.markers): x for x in a.bodies}
+    kb = {frozenset(x.markers): x for x in b.bodies}
+    if set(ka) != set(kb):
+        return False
+    name_map = {ka[k].name: kb[k].name for k in ka}
+    jb = {(j.parent, j.child): j for j in b.joints}
+    for j in a.joints:
+        other = jb.get((name_map[j.parent], name_map[j.child]))
+        if other is None:
+            return False
+        if not (j.identifiable and other.identifiable):
+            return False
+        d = np.subtract(j.offset_in_parent, other.offset_in_parent)
+        if float(np.linalg.norm(d)) > tol:
+            return False
+    return True
+
+
+__all__ = [
+    "DISTANCE_WEIGHT",
+    "CalibrationStatus",
+    "FitReport",
+    "FitSettings",
+    "IncrementalCalibrator",
+    "JointStatus",
+    "fill_nan_time",
+    "fit_free_joints",
+    "fit_skeleton",
+    "fit_with_report",
+    "pack_pairs",
+    "replace",
+]

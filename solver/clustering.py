@@ -1,0 +1,274 @@
+"""Step 1 of the method: which markers ride on one rigid body.
+
+Two markers on one bone keep a constant distance, so the statistic is the standard
+deviation over time of each pairwise distance (frames where both are seen). Where the
+paper spectrally clusters a Gaussian affinity of it, we found (on synthetic skin and the
+real 44-marker take) that a single kernel scale cannot serve both a clean pelvis cluster
+(1-2 mm) and a wobbly thigh (up to 16 mm) while neighbouring segments share 4-5 mm pairs
+near the joint. So each sampling is clustered by a *rigidity-tested agglomeration*:
+
+* groups merge in order of average linkage (mean deviation over all cross pairs, which a
+  single low pair near a joint cannot fake);
+* a merge is accepted only if the median cross deviation is within ``merge_factor`` times
+  the larger of the two groups' own internal deviation (or the take's noise floor for a
+  singleton): the threshold comes from the groups themselves, never from the user;
+* the noise floor is the median over markers of each marker's nearest-neighbour deviation.
+
+Spectral clustering with an eigengap is kept as ``method="spectral"`` for comparison.
+Several jittered frame samplings are clustered independently and merged through a
+co-association matrix (how often two markers end in one group), cut at one half: a
+partition that only one sampling produced cannot win, and no sampling's group count is
+forced on the others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import squareform
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+class PairDistanceStats:
+    """Running sums of pairwise distances over sampled frames (for incremental use).
+
+    ``update`` is cheap: one ``(F, M, M)`` distance computation for the sampled frames of a
+    chunk. The standard deviation comes from the sums; with distances near 1 m and
+    deviations near 1 mm the float64 cancellation error is about 1e-10 m, far below noise.
+    """
+
+    def __init__(self, n_markers: int) -> None:
+        self.n = np.zeros((n_markers, n_markers))
+        self.s1 = np.zeros((n_markers, n_markers))
+        self.s2 = np.zeros((n_markers, n_markers))
+        self.offset: Array | None = None  # per-pair shift for numerical stability
+
+    def update(self, frames: Array) -> None:
+        """Add frames ``(F, M, 3)`` (NaN = missing)."""
+        if frames.shape[0] == 0:
+            return
+        diff = frames[:, :, None, :] - frames[:, None, :, :]
+        d = np.sqrt((diff**2).sum(axis=3))
+        seen = np.isfinite(d)
+        if self.offset is None:
+            with np.errstate(invalid="ignore"):
+                off = np.nanmedian(np.where(seen, d, np.nan), axis=0) if seen.any() else None
+            self.offset = np.nan_to_num(off if off is not None else np.zeros_like(self.n))
+        dz = np.where(seen, d - self.offset, 0.0)
+        self.n += seen.sum(axis=0)
+        self.s1 += dz.sum(axis=0)
+        self.s2 += (dz**2).sum(axis=0)
+
+    def std(self, min_count: int = 8) -> tuple[Array, Array]:
+        """(M, M) deviation (inf where co-seen fewer than ``min_count`` times) and mean."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = self.s1 / self.n
+            var = self.s2 / self.n - mean**2
+        sd = np.sqrt(np.maximum(var, 0.0))
+        sd[self.n < min_count] = np.inf
+        np.fill_diagonal(sd, 0.0)
+        off = self.offset if self.offset is not None else 0.0
+        return sd, mean + off
+
+
+def sample_frames(
+    n_frames: int,
+    rate: float,
+    rng: np.random.Generator,
+    interval_s: float = 0.5,
+    min_samples: int = 200,
+) -> IntArray:
+    """Frame indices every ``interval_s`` with a jitter of a few frames.
+
+    The interval shrinks for short takes so every sampling has about ``min_samples``
+    frames; the jitter keeps periodic motion from biasing which phases are seen.
+    """
+    step = max(1.0, min(interval_s * rate, n_frames / min_samples))
+    base = np.arange(0.0, n_frames, step)
+    jitter = rng.uniform(-0.4, 0.4, size=base.shape) * step
+    idx = np.clip(np.round(base + jitter), 0, n_frames - 1).astype(np.intp)
+    return np.unique(idx)
+
+
+def noise_floor(sd: Array) -> float:
+    """Median over markers of their nearest-neighbour deviation (the take's noise level)."""
+    s = sd.copy()
+    np.fill_diagonal(s, np.inf)
+    nn = s.min(axis=1)
+    nn = nn[np.isfinite(nn)]
+    return float(np.median(nn)) if nn.size else 1e-3
+
+
+QUANTILE = 0.75
+"""Upper quartile of pair deviations, for both the cross pairs and the group's own pairs:
+an articulation shows in the pairs far from the joint, which a median can outvote."""
+
+
+def rigid_agglomerate(sd: Array, merge_factor: float = 2.5) -> IntArray:
+    """Cluster markers by rigidity-tested average-linkage agglomeration (see module doc)."""
+    M = sd.shape[0]
+    floor = max(noise_floor(sd), 2e-4)
+    big = 1e3
+    s = np.where(np.isfinite(sd), sd, big)
+    groups: list[list[int]] = [[i] for i in range(M)]
+    internal = [floor] * M
+    forbidden: set[tuple[int, int]] = set()
+    while len(groups) > 1:
+        G = len(groups)
+        # average linkage between all group pairs (tiny G: the loop is over groups)
+        best = None
+        for a in range(G):
+            for b in range(a + 1, G):
+                key = (min(groups[a][0], groups[b][0]), max(groups[a][0], groups[b][0]))
+                if key in forbidden:
+                    continue
+                cross = s[np.ix_(groups[a], groups[b])]
+                link = float(cross.mean())
+                if best is None or link < best[0]:
+                    best = (link, a, b, key, float(np.quantile(cross, QUANTILE)))
+        if best is None:
+            break
+        link, a, b, key, med = best
+        tau = merge_factor * max(internal[a], internal[b], floor)
+        if med <= tau and link < big / 2:
+            merged = groups[a] + groups[b]
+            sub = s[np.ix_(merged, merged)]
+            iu = np.triu_indices(len(merged), 1)
+            # bounded growth: a merged group may not widen its own tolerance by more than
+            # half, or a wobbly trunk snowballs into every neighbour
+            cap = 1.5 * max(internal[a], internal[b], floor)
+            if len(groups[a]) > 1 and len(groups[b]) > 1:
+                internal_val = max(internal[a], internal[b])
+            else:
+                internal_val = min(float(np.quantile(sub[iu], QUANTILE)), cap)
+            groups = [g for k, g in enumerate(groups) if k not in (a, b)] + [merged]
+            internal = [v for k, v in enumerate(internal) if k not in (a, b)] + [
+                max(internal_val, floor)
+            ]
+            forbidden = {f for f in forbidden if f[0] not in (key[0], key[1]) and f[1] not in key}
+        else:
+            forbidden.add(key)
+    labels = np.empty(M, np.intp)
+    for k, g in enumerate(groups):
+        labels[g] = k
+    return labels
+
+
+def spectral_eigengap(sd: Array, scale: float | None = None, max_k: int | None = None) -> IntArray:
+    """Paper-style spectral clustering (Ng-Jordan-Weiss) with the eigengap choosing k."""
+    from scipy.cluster.vq import kmeans2
+
+    M = sd.shape[0]
+    sigma = scale if scale is not None else 2.0 * max(noise_floor(sd), 5e-4)
+    s = np.where(np.isfinite(sd), sd, 1e3)
+    A = np.exp(-0.5 * (s / sigma) ** 2)
+    np.fill_diagonal(A, 0.0)
+    deg = A.sum(axis=1)
+    dinv = 1.0 / np.sqrt(np.maximum(deg, 1e-12))
+    L = np.eye(M) - dinv[:, None] * A * dinv[None, :]
+    w, v = np.linalg.eigh(L)
+    kmax = max_k or M - 1
+    gaps = np.diff(w[: kmax + 1])
+    k = int(np.argmax(gaps)) + 1
+    Y = v[:, :k]
+    Y = Y / np.maximum(np.linalg.norm(Y, axis=1, keepdims=True), 1e-12)
+    rng = np.random.default_rng(0)
+    _, labels = kmeans2(Y, k, minit="++", seed=rng)
+    return labels.astype(np.intp)
+
+
+def coassociation_merge(partitions: list[IntArray]) -> IntArray:
+    """Merge several partitions: average linkage on 1 - co-association, cut at 1/2."""
+    P = np.stack(partitions)
+    M = P.shape[1]
+    if M == 1:
+        return np.zeros(1, np.intp)
+    C = (P[:, :, None] == P[:, None, :]).mean(axis=0)
+    D = 1.0 - C
+    np.fill_diagonal(D, 0.0)
+    Z = linkage(squareform(D, checks=False), method="average")
+    labels = fcluster(Z, t=0.5, criterion="distance") - 1
+    return _canonical(labels.astype(np.intp))
+
+
+def _canonical(labels: IntArray) -> IntArray:
+    """Relabel so groups are numbered by their first marker (stable across runs)."""
+    _, first = np.unique(labels, return_index=True)
+    order = np.argsort(first)
+    remap = np.empty(order.size, np.intp)
+    remap[order] = np.arange(order.size)
+    uniq = np.unique(labels)
+    lut = {int(u): int(remap[i]) for i, u in enumerate(uniq)}
+    return np.array([lut[int(x)] for x in labels], np.intp)
+
+
+@dataclass(frozen=True)
+class Clustering:
+    """Result of step 1."""
+
+    labels: IntArray  # (M,) body index per marker (of the markers given)
+    sd: Array  # (M, M) pooled pairwise deviation, metres
+    floor: float  # noise floor, metres
+    agreement: float  # mean co-association purity across samplings (1 = all agreed)
+    partitions: tuple[IntArray, ...]
+
+
+def cluster_markers(
+    stats: list[PairDistanceStats], method: str = "rigid", merge_factor: float = 2.5
+) -> Clustering:
+    """Cluster from one deviation matrix per sampling and merge the samplings.
+
+    Parameters
+    ----------
+    stats : one :class:`PairDistanceStats` per frame sampling (several, jittered).
+    method : ``"rigid"`` (default, see module doc) or ``"spectral"`` (paper's eigengap).
+    """
+    parts = []
+    sds = []
+    for st in stats:
+        sd, _ = st.std()
+        sds.append(sd)
+        if method == "spectral":
+            parts.append(spectral_eigengap(sd))
+        else:
+            parts.append(rigid_agglomerate(sd, merge_factor))
+    labels = coassociation_merge(parts)
+    pooled = np.median(np.stack(sds), axis=0)
+    agree = float(np.mean([_ari_like(p, labels) for p in parts]))
+    return Clustering(labels, pooled, noise_floor(pooled), agree, tuple(parts))
+
+
+def _ari_like(a: IntArray, b: IntArray) -> float:
+    """Fraction of marker pairs on which two partitions agree (Rand index)."""
+    sa = a[:, None] == a[None, :]
+    sb = b[:, None] == b[None, :]
+    iu = np.triu_indices(a.size, 1)
+    return float((sa == sb)[iu].mean()) if iu[0].size else 1.0
+
+
+def adjusted_rand_index(a: IntArray, b: IntArray) -> float:
+    """Adjusted Rand index of two labelings (1 = identical partitions)."""
+    a = np.asarray(a)
+    b = np.asarray(b)
+    _, ai = np.unique(a, return_inverse=True)
+    _, bi = np.unique(b, return_inverse=True)
+    table = np.zeros((ai.max() + 1, bi.max() + 1))
+    np.add.at(table, (ai, bi), 1)
+
+    def comb2(x: Array) -> Array:
+        return x * (x - 1) / 2
+
+    sum_ij = comb2(table).sum()
+    sa = comb2(table.sum(axis=1)).sum()
+    sb = comb2(table.sum(axis=0)).sum()
+    total = comb2(np.array(float(a.size)))
+    expected = sa * sb / total if total > 0 else 0.0
+    maxv = 0.5 * (sa + sb)
+    if maxv == expected:
+        return 1.0
+    return float((sum_ij - expected) / (maxv - expected))

@@ -1,0 +1,289 @@
+"""Step 2/3 of the method: a joint point whose distance to every marker stays constant.
+
+Theory of operation
+-------------------
+For a pair of bodies A, B with markers ``m_i(t)`` (both bodies pooled), the joint is a free
+point ``c_t`` per frame and a radius ``r_i`` per marker. The cost (Kirk et al. 2005) is::
+
+    E = mean_i Var_t |c_t - m_i(t)|  +  w * mean_{i,t} |c_t - m_i(t)|
+
+No body rotation is needed, which is what lets the method work with one or two markers
+per bone. Writing ``d_it = |c_t - m_i(t)|``, for fixed ``c`` the best radii are
+``r_i = mean_t d_it``; for fixed radii, since ``(d - r)^2 + w d = (d - (r - w/2))^2 + const``,
+each frame is a multilateration towards the shrunk radii ``r_i - w/2``: the distance
+penalty just pulls the point a hair towards the markers, which is enough to stop it
+running off to infinity. We alternate one radius update with one damped Gauss-Newton step
+on every ``c_t``; all pairs and all frames are processed together as padded, weighted
+``(P, F, N)`` arrays, so a whole stage is a few dozen batched 3x3 solves.
+
+Local minima are real (a frame can sit in a mirror solution; a pair can converge far from
+the joint). We run several starts (the midpoint of the two bodies, and a joint fixed in a
+rigid frame of one body when it has three or more points - a sphere fit that is linear
+and close to the answer) and keep the best per pair; then every frame is retried from its
+neighbours' solution and kept where that is better.
+
+Residual degrees of freedom: with ``n`` markers and 3 free coordinates per frame, a
+perfect-noise fit still leaves ``n - 3`` residual dimensions per frame, so the raw cost
+of pairs with few markers is biased low. :func:`dof_corrected` rescales the mean squared
+residual by ``n / (n - 3)`` (infinite below four markers), which is the fair score for a
+topology edge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.rigid_frames import body_frames
+
+Array = NDArray[np.float64]
+
+DISTANCE_WEIGHT = 0.125e-3
+"""Weight of the mean-distance term, in metres (0.125 with distances in mm, as published)."""
+
+
+@dataclass(frozen=True)
+class FreeJointFit:
+    """Result of a batched free-point joint fit over P problems and F frames."""
+
+    centres: Array  # (P, F, 3) joint point per frame, NaN where undetermined
+    radii: Array  # (P, N) constant distance to each (padded) marker
+    rms: Array  # (P,) RMS of d_it - r_i over the weighted samples, metres
+    mean_distance: Array  # (P,) mean joint-to-marker distance, metres
+    frame_rms: Array  # (P, F) per-frame RMS residual
+    n_markers: NDArray[np.intp]  # (P,) real (unpadded) markers per problem
+    cost: Array  # (P,) the objective E
+
+
+def pack_pairs(
+    markers: Array, groups: list[NDArray[np.intp]]
+) -> tuple[Array, Array, NDArray[np.intp]]:
+    """Stack marker subsets into padded ``(P, F, N, 3)`` arrays with weights ``(P, F, N)``."""
+    P = len(groups)
+    F = markers.shape[0]
+    N = max(len(g) for g in groups)
+    X = np.zeros((P, F, N, 3))
+    W = np.zeros((P, F, N))
+    for p, g in enumerate(groups):
+        sub = markers[:, g]
+        seen = np.isfinite(sub).all(axis=2)
+        X[p, :, : len(g)] = np.where(seen[..., None], sub, 0.0)
+        W[p, :, : len(g)] = seen
+    return X, W, np.array([len(g) for g in groups], np.intp)
+
+
+def _cost_terms(c: Array, X: Array, W: Array, r: Array) -> tuple[Array, Array]:
+    d = np.linalg.norm(c[:, :, None] - X, axis=3)
+    e = (d - r[:, None]) * W
+    return d, e
+
+
+def fit_free_joints(
+    X: Array,
+    W: Array,
+    start: Array,
+    *,
+    distance_weight: float = DISTANCE_WEIGHT,
+    n_iter: int = 15,
+    min_seen: int = 4,
+    smooth: float = 0.0,
+) -> FreeJointFit:
+    """Minimise the Kirk cost for P problems at once.
+
+    Parameters
+    ----------
+    X : (P, F, N, 3) marker positions (padded, any value where ``W == 0``), metres.
+    W : (P, F, N) sample weights (0 = missing or padding).
+    start : (P, F, 3) initial joint points (no NaN).
+    distance_weight : weight of the mean-distance term, metres.
+    n_iter : maximum joint Gauss-Newton iterations.
+    min_seen : frames with fewer seen markers do not enter the radius update or the
+        residual (they are weakly constrained and were the main error source under
+        occlusion); their point is still solved, damped towards its start.
+    smooth : weight of a pull of each frame's point towards the mean of its two
+        neighbours in the frame sequence (use on consecutive frames only).
+    """
+    _P, F, N, _ = X.shape
+    c = start.copy()
+    nseen = W.sum(axis=2)  # (P, F)
+    frame_ok = (nseen >= min_seen).astype(np.float64)
+    Wr = W * frame_ok[..., None]
+    denom_r = np.maximum(Wr.sum(axis=1), 1e-12)  # (P, N)
+    shrink = 0.5 * distance_weight
+    d = np.maximum(np.linalg.norm(c[:, :, None] - X, axis=3), 1e-9)
+    r = (Wr * d).sum(axis=1) / denom_r
+    pad = W.sum(axis=1) == 0  # (P, N) padded or never-seen columns
+    for _it in range(n_iter):
+        # Joint Gauss-Newton on (c_t, r_i): block-diagonal in the frames, so the radii are
+        # solved through the (N x N) Schur complement and each c_t by a 3x3 adjugate.
+        diff = c[:, :, None] - X
+        d = np.maximum(np.sqrt((diff**2).sum(axis=3)), 1e-9)
+        u = diff / d[..., None]
+        e = d - (r[:, None] - shrink)
+        Wu = u * W[..., None]
+        Hcc = np.matmul(Wu.swapaxes(-1, -2), u)  # (P,F,3,3)
+        lam = 1e-3 * np.trace(Hcc, axis1=2, axis2=3)[..., None, None] / 3 + 1e-9
+        Hcc = Hcc + lam * np.eye(3)
+        gc = (Wu * e[..., None]).sum(axis=2)  # (P,F,3)
+        if smooth > 0 and F >= 3:
+            nb = np.empty_like(c)
+            nb[:, 1:-1] = 0.5 * (c[:, :-2] + c[:, 2:])
+            nb[:, 0] = c[:, 1]
+            nb[:, -1] = c[:, -2]
+            Hcc = Hcc + smooth * np.eye(3)
+            gc = gc + smooth * (c - nb)
+        Wru = u * Wr[..., None]
+        Hcr = -Wru.swapaxes(-1, -2)  # (P,F,3,N): d e_i / d r_i = -1 on radius rows
+        gr = -(Wr * e).sum(axis=1)  # (P,N)
+        Hrr = Wr.sum(axis=1) + pad  # (P,N) diagonal
+        Hinv = inv3(Hcc)
+        K = np.matmul(Hinv, Hcr)  # (P,F,3,N)
+        S = -np.matmul(Hcr.swapaxes(-1, -2), K).sum(axis=1)  # (P,N,N)
+        S[:, np.arange(N), np.arange(N)] += Hrr * (1 + 1e-6) + 1e-12
+        rhs = -gr + np.einsum("pfin,pfi->pn", K, gc)
+        dr = np.linalg.solve(S, rhs[..., None])[..., 0]
+        dr[pad] = 0.0
+        dc = -np.einsum("pfij,pfj->pfi", Hinv, gc + np.einsum("pfin,pn->pfi", Hcr, dr))
+        # Cap the step so a bad frame cannot fling its point across the room.
+        norm = np.linalg.norm(dc, axis=2, keepdims=True)
+        dc = dc * np.minimum(1.0, 0.05 / np.maximum(norm, 1e-12))
+        c = c + dc
+        r = r + np.clip(dr, -0.05, 0.05)
+        if float(np.abs(dc).max()) < 2e-6 and float(np.abs(dr).max()) < 2e-6:
+            break
+    d = np.linalg.norm(c[:, :, None] - X, axis=3)
+    r = (Wr * d).sum(axis=1) / denom_r
+    e2 = ((d - r[:, None]) ** 2) * Wr
+    wsum = np.maximum(Wr.sum(axis=(1, 2)), 1e-12)
+    msq = e2.sum(axis=(1, 2)) / wsum
+    mean_d = (Wr * d).sum(axis=(1, 2)) / wsum
+    frame_rms = np.sqrt((((d - r[:, None]) ** 2) * W).sum(axis=2) / np.maximum(nseen, 1))
+    n_real = (W.sum(axis=1) > 0).sum(axis=1)
+    return FreeJointFit(
+        centres=c,
+        radii=r,
+        rms=np.sqrt(msq),
+        mean_distance=mean_d,
+        frame_rms=frame_rms,
+        n_markers=n_real.astype(np.intp),
+        cost=msq + distance_weight * mean_d,
+    )
+
+
+def inv3(H: Array) -> Array:
+    """Invert many symmetric 3x3 matrices by the adjugate (much faster than a batched
+    LAPACK call for tiny matrices)."""
+    a, b, c = H[..., 0, 0], H[..., 0, 1], H[..., 0, 2]
+    e, f, i = H[..., 1, 1], H[..., 1, 2], H[..., 2, 2]
+    A = e * i - f * f
+    B = c * f - b * i
+    C = b * f - c * e
+    E = a * i - c * c
+    F = b * c - a * f
+    I_ = a * e - b * b
+    det = a * A + b * B + c * C
+    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+    out = np.stack([A, B, C, B, E, F, C, F, I_], axis=-1) / det[..., None]
+    return out.reshape(H.shape)
+
+
+def solve3(H: Array, g: Array) -> Array:
+    """Solve many symmetric 3x3 systems ``H x = g`` by the adjugate."""
+    a, b, c = H[..., 0, 0], H[..., 0, 1], H[..., 0, 2]
+    e, f, i = H[..., 1, 1], H[..., 1, 2], H[..., 2, 2]
+    A = e * i - f * f
+    B = c * f - b * i
+    C = b * f - c * e
+    E = a * i - c * c
+    F = b * c - a * f
+    I_ = a * e - b * b
+    det = a * A + b * B + c * C
+    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+    g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
+    x0 = (A * g0 + B * g1 + C * g2) / det
+    x1 = (B * g0 + E * g1 + F * g2) / det
+    x2 = (C * g0 + F * g1 + I_ * g2) / det
+    return np.stack([x0, x1, x2], axis=-1)
+
+
+def dof_corrected(fit: FreeJointFit, distance_weight: float = DISTANCE_WEIGHT) -> Array:
+    """Edge score: DoF-corrected variance plus the distance term, as an RMS (metres).
+
+    With ``n`` markers and 3 free coordinates per frame the residual variance of a perfect
+    fit is biased low by ``(n - 3) / n``; we undo that (for ``n <= 3`` nothing is left to
+    measure and the variance is counted four-fold). The distance term ``w * mean d`` is
+    kept in the score as in the published cost: it is what stops a pair of unrelated
+    bodies from scoring well with a joint far from both.
+    """
+    n = fit.n_markers.astype(np.float64)
+    factor = np.where(n > 3, n / np.maximum(n - 3, 1.0), 4.0)
+    return np.sqrt(fit.rms**2 * factor + distance_weight * fit.mean_distance)
+
+
+def nan_centroid(points: Array) -> Array:
+    """(T, n, 3) -> (T, 3) centroid of the seen points, NaN where none is seen."""
+    seen = np.isfinite(points).all(axis=2)
+    s = np.where(seen[..., None], points, 0.0).sum(axis=1)
+    k = seen.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = s / k[:, None]
+    out[k == 0] = np.nan
+    return out
+
+
+def fill_nan_time(x: Array) -> Array:
+    """Fill NaN rows of a (F, 3) series by nearest-neighbour in time (for starts only)."""
+    ok = np.isfinite(x).all(axis=1)
+    if ok.all():
+        return x
+    if not ok.any():
+        return np.zeros_like(x)
+    idx = np.flatnonzero(ok)
+    pos = np.searchsorted(idx, np.arange(len(x)))
+    pos = np.clip(pos, 0, len(idx) - 1)
+    prev = np.clip(pos - 1, 0, len(idx) - 1)
+    ar = np.arange(len(x))
+    choose = np.where(np.abs(idx[prev] - ar) < np.abs(idx[pos] - ar), idx[prev], idx[pos])
+    return x[choose]
+
+
+def sphere_fit_start(anchor: Array, moving: Array) -> Array | None:
+    """Joint fixed in the rigid frame of ``anchor`` (>= 3 points): a linear sphere fit.
+
+    Each ``moving`` point, seen from the anchor's frame, stays on a sphere about the joint.
+    Solving ``2 y.p + k_i = |y|^2`` (``k_i = rho_i^2 - |p|^2``) is linear least squares; it
+    is biased for small motion ranges but lands next to the answer, which is all a start
+    needs. Returns (F, 3) world joint points, or None when the anchor has no frame.
+    """
+    R, t, ok, shape = body_frames(anchor)
+    if shape is None or ok.sum() < 10:
+        return None
+    y = np.einsum("tji,tnj->tni", R, moving - t[:, None])  # into anchor frame
+    y = y[ok]
+    n = moving.shape[1]
+    rows_A = []
+    rows_b = []
+    for i in range(n):
+        yi = y[:, i]
+        good = np.isfinite(yi).all(axis=1)
+        if good.sum() < 10:
+            continue
+        yi = yi[good]
+        A = np.zeros((len(yi), 3 + n))
+        A[:, :3] = 2 * yi
+        A[:, 3 + i] = 1.0
+        rows_A.append(A)
+        rows_b.append((yi**2).sum(axis=1))
+    if not rows_A:
+        return None
+    A = np.concatenate(rows_A)
+    b = np.concatenate(rows_b)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    p = sol[:3]
+    if not np.isfinite(p).all():
+        return None
+    world = np.einsum("tij,j->ti", R, p) + t
+    world[~ok] = np.nan
+    return fill_nan_time(world)

@@ -1,0 +1,120 @@
+"""Input checks and cleaning before any fitting.
+
+Bad input must produce an error naming the problem, never a traceback or a silently
+wrong skeleton. Labelling systems are least reliable at the ends of each visible stretch
+of a marker, so those frames are trimmed, and markers never seen for half a second in a
+row are set aside (reported, not used).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from solver.errors import BadInputError, TooFewFramesError
+
+Array = NDArray[np.float64]
+
+MIN_SECONDS = 2.0
+MIN_FRAMES = 60
+
+
+def validate_markers(markers: object, rate: float, labels: object = None) -> Array:
+    """Check shape, dtype, finiteness, units and length; return a float64 copy.
+
+    Raises :class:`BadInputError` or :class:`TooFewFramesError` with an actionable message.
+    """
+    if not (isinstance(rate, int | float) and np.isfinite(rate) and rate > 0):
+        raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
+    try:
+        X = np.array(markers, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BadInputError(f"markers must be a numeric (T, M, 3) array: {exc}") from exc
+    if X.ndim != 3 or X.shape[2] != 3:
+        raise BadInputError(f"markers must have shape (frames, markers, 3); got {X.shape}")
+    if np.isinf(X).any():
+        n = int(np.isinf(X).any(axis=2).sum())
+        raise BadInputError(
+            f"markers contain {n} infinite samples; use NaN for markers that were not seen"
+        )
+    T, M, _ = X.shape
+    if labels is not None and len(labels) != M:  # type: ignore[arg-type]
+        raise BadInputError(f"{len(labels)} labels for {M} marker columns")  # type: ignore[arg-type]
+    if M < 2:
+        raise BadInputError(f"a skeleton needs at least two markers; this take has {M}")
+    need = max(MIN_FRAMES, int(MIN_SECONDS * rate))
+    if T < need:
+        raise TooFewFramesError(
+            f"{T} frames ({T / rate:.2f} s at {rate:g} Hz) are too few to calibrate; "
+            f"need at least {need} ({need / rate:.1f} s) of the performer moving"
+        )
+    seen = np.isfinite(X).all(axis=2)
+    if not seen.any():
+        raise BadInputError("no marker is ever seen in this take (all samples missing)")
+    X[~seen] = np.nan
+    # Units: a capture volume spans metres. Per-frame extents of thousands of "metres" are
+    # millimetres; extents of a few thousandths are kilometres or a broken export.
+    with np.errstate(all="ignore"):
+        ext = np.nanmax(X, axis=1) - np.nanmin(X, axis=1)
+    spread = float(np.nanmedian(np.nanmax(ext, axis=1)))
+    if spread > 50.0:
+        raise BadInputError(
+            f"markers span {spread:.0f} units per frame: these look like millimetres; "
+            "positions must be in metres (divide by 1000)"
+        )
+    if np.isfinite(spread) and M >= 3 and spread < 0.01:
+        raise BadInputError(
+            f"markers span only {spread * 1000:.2f} mm per frame: check the units "
+            "(positions must be in metres) or whether the export is broken"
+        )
+    return X
+
+
+@dataclass(frozen=True)
+class Cleaned:
+    """Markers ready for fitting."""
+
+    markers: Array  # (T, K, 3) the usable markers, trimmed
+    used: NDArray[np.intp]  # (K,) their column indices in the input
+    unused: dict[int, str]  # column -> why it was set aside
+
+
+def trim_and_select(X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5) -> Cleaned:
+    """Trim ``trim`` frames at both ends of every visible stretch; drop rarely-seen markers."""
+    seen = np.isfinite(X).all(axis=2)
+    T = seen.shape[0]
+    keep = seen.copy()
+    for k in range(1, trim + 1):  # loop over the trim width, not over frames
+        keep[k:] &= seen[:-k]
+        keep[:-k] &= seen[k:]
+    # the take's own first/last frames are not stretch ends
+    keep[:trim] |= seen[:trim] & keep[trim : 2 * trim].any(axis=0)
+    keep[T - trim :] |= seen[T - trim :] & keep[T - 2 * trim : T - trim].any(axis=0)
+    longest = _longest_run(keep)
+    need = max(3, int(min_run_s * rate))
+    unused: dict[int, str] = {}
+    for j in np.flatnonzero(~seen.any(axis=0)):
+        unused[int(j)] = "never seen"
+    for j in np.flatnonzero(seen.any(axis=0) & (longest < need)):
+        unused[int(j)] = f"never seen for {min_run_s:g} s in a row"
+    used = np.array([j for j in range(X.shape[1]) if j not in unused], np.intp)
+    Y = np.where(keep[..., None], X, np.nan)[:, used]
+    return Cleaned(Y, used, unused)
+
+
+def _longest_run(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """Longest run of True along axis 0, per column (vectorised)."""
+    T, M = mask.shape
+    padded = np.zeros((T + 2, M), np.int8)
+    padded[1:-1] = mask
+    d = np.diff(padded, axis=0)
+    out = np.zeros(M, np.intp)
+    starts_r, starts_c = np.nonzero(d == 1)
+    ends_r, ends_c = np.nonzero(d == -1)
+    o1 = np.lexsort((starts_r, starts_c))
+    o2 = np.lexsort((ends_r, ends_c))
+    lengths = ends_r[o2] - starts_r[o1]
+    np.maximum.at(out, starts_c[o1], lengths)
+    return out

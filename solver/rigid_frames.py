@@ -1,0 +1,103 @@
+"""Rigid point sets: batched absolute orientation, reference shapes and body frames.
+
+Everything here is vectorised over frames: one batched SVD over ``(T, 3, 3)``. Missing
+points (NaN) simply get zero weight, so a body whose markers are partly occluded still
+gets a frame whenever three of its points are seen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+def kabsch(
+    ref: Array, obs: Array, weights: Array | None = None
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Best rotation and translation with ``obs ≈ R @ ref + t``, per frame.
+
+    Parameters
+    ----------
+    ref : (n, 3) or (T, n, 3) reference points.
+    obs : (T, n, 3) observed points, NaN where missing.
+    weights : optional (n,) or (T, n) non-negative weights.
+
+    Returns
+    -------
+    R : (T, 3, 3) rotations (world_from_ref), identity where undetermined.
+    t : (T, 3) translations, NaN where undetermined.
+    ok : (T,) True where at least three non-collinear points were seen.
+    """
+    obs = np.asarray(obs, np.float64)
+    T, n, _ = obs.shape
+    ref_b = np.broadcast_to(ref, (T, n, 3))
+    seen = np.isfinite(obs).all(axis=2) & np.isfinite(ref_b).all(axis=2)
+    w = seen.astype(np.float64)
+    if weights is not None:
+        w = w * np.broadcast_to(weights, (T, n))
+    wsum = w.sum(axis=1)
+    safe = np.maximum(wsum, 1e-300)[:, None]
+    o = np.where(seen[..., None], obs, 0.0)
+    r = np.where(seen[..., None], ref_b, 0.0)
+    co = (w[..., None] * o).sum(axis=1) / safe
+    cr = (w[..., None] * r).sum(axis=1) / safe
+    a = (r - cr[:, None]) * w[..., None]
+    b = np.where(seen[..., None], o - co[:, None], 0.0)
+    H = np.einsum("tni,tnj->tij", a, b)
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("tji,tkj->tik", Vt, U)))
+    d[d == 0] = 1.0
+    D = np.ones((T, 3))
+    D[:, 2] = d
+    R = np.einsum("tji,tj,tkj->tik", Vt, D, U)
+    # Three non-collinear points: the second singular value must be clearly non-zero.
+    scale = np.maximum(S[:, 0], 1e-300)
+    ok = (seen.sum(axis=1) >= 3) & (S[:, 1] > 1e-6 * scale) & (S[:, 0] > 0)
+    R[~ok] = np.eye(3)
+    t = co - np.einsum("tij,tj->ti", R, cr)
+    t[~ok] = np.nan
+    return R, t, ok
+
+
+def reference_shape(points: Array, n_iter: int = 3, max_frames: int = 2000) -> Array | None:
+    """Mean rigid shape of a point set by generalised Procrustes (centred, arbitrary axes).
+
+    Uses frames where every point is seen; returns None when there are none (the caller
+    then falls back to frames with partial visibility).
+
+    Parameters
+    ----------
+    points : (T, n, 3) trajectories, NaN where missing.
+    """
+    full = np.isfinite(points).all(axis=(1, 2))
+    idx = np.flatnonzero(full)
+    if idx.size == 0:
+        return None
+    if idx.size > max_frames:
+        idx = idx[np.linspace(0, idx.size - 1, max_frames).astype(int)]
+    P = points[idx]
+    shape = P[idx.size // 2] - P[idx.size // 2].mean(axis=0)
+    for _ in range(n_iter):
+        R, t, ok = kabsch(shape, P)
+        if not ok.any():
+            return shape
+        # Bring every frame into the shape's axes and average.
+        local = np.einsum("tji,tnj->tni", R[ok], P[ok] - t[ok][:, None])
+        shape = np.median(local, axis=0)
+        shape = shape - shape.mean(axis=0)
+    return shape
+
+
+def body_frames(points: Array) -> tuple[Array, Array, NDArray[np.bool_], Array | None]:
+    """Per-frame frame of a rigid point set (markers, possibly with joint points).
+
+    Returns ``(R, t, ok, shape)`` with ``points[t] ≈ R[t] @ shape + t[t]``.
+    """
+    shape = reference_shape(points)
+    if shape is None:
+        T = points.shape[0]
+        return np.tile(np.eye(3), (T, 1, 1)), np.full((T, 3), np.nan), np.zeros(T, bool), None
+    R, t, ok = kabsch(shape, points)
+    return R, t, ok, shape

@@ -1,0 +1,176 @@
+"""Step 2 of the method: score every pair of bodies as a joint, keep the spanning tree.
+
+Each pair's free-point joint fit (:mod:`solver.jointfit`) gives a residual; the residuals
+weight a complete graph whose minimum spanning tree is the skeleton. A spanning *tree*
+must connect everything, so two performers in one volume would get a bogus edge: an edge
+whose score or whose joint-to-marker distance is far above the tree's median is cut,
+leaving a forest. Each tree is rooted at its centre (smallest hop eccentricity), which
+for a human is the pelvis or trunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
+
+from solver.jointfit import (
+    dof_corrected,
+    fill_nan_time,
+    fit_free_joints,
+    nan_centroid,
+    pack_pairs,
+    sphere_fit_start,
+)
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+CUT_SCORE_FACTOR = 5.0
+CUT_DISTANCE_FACTOR = 3.0
+MIN_CUT_DISTANCE = 0.35
+
+
+@dataclass(frozen=True)
+class PairScores:
+    """Pairwise joint scores between bodies (symmetric ``(B, B)``, inf on the diagonal)."""
+
+    score: Array  # DoF-corrected RMS residual, metres
+    rms: Array  # raw RMS residual, metres
+    mean_distance: Array  # mean joint-to-marker distance, metres
+
+
+def best_start_fit(
+    markers: Array, bodies: list[IntArray], pairs: list[tuple[int, int]], **fit_kw: float
+) -> tuple[Array, Array, Array, Array, Array]:
+    """Fit the free joint of every pair from several starts; keep the best per pair.
+
+    Returns ``(centres (P,F,3), rms (P,), score (P,), mean_distance (P,), radii (P,N))``.
+    """
+    groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
+    X, W, _ = pack_pairs(markers, groups)
+    starts = []
+    mid = []
+    sph = []
+    for a, b in pairs:
+        ca = fill_nan_time(nan_centroid(markers[:, bodies[a]]))
+        cb = fill_nan_time(nan_centroid(markers[:, bodies[b]]))
+        mid.append(0.5 * (ca + cb))
+        s = None
+        # A body with three or more markers has a frame the joint is fixed in.
+        for anchor, moving in ((a, b), (b, a)):
+            if len(bodies[anchor]) >= 3:
+                s = sphere_fit_start(markers[:, bodies[anchor]], markers[:, bodies[moving]])
+                if s is not None:
+                    break
+        sph.append(s if s is not None else mid[-1])
+    starts.append(np.stack(mid))
+    starts.append(np.stack(sph))
+    best = None
+    for start in starts:
+        fit = fit_free_joints(X, W, start, **fit_kw)  # type: ignore[arg-type]
+        score = dof_corrected(fit)
+        key = np.where(np.isfinite(score), score, fit.rms * 1e3)
+        if best is None:
+            best = (fit, score, key)
+        else:
+            better = key < best[2]
+            f0 = best[0]
+            best = (
+                type(fit)(
+                    centres=np.where(better[:, None, None], fit.centres, f0.centres),
+                    radii=np.where(better[:, None], fit.radii, f0.radii),
+                    rms=np.where(better, fit.rms, f0.rms),
+                    mean_distance=np.where(better, fit.mean_distance, f0.mean_distance),
+                    frame_rms=np.where(better[:, None], fit.frame_rms, f0.frame_rms),
+                    n_markers=fit.n_markers,
+                    cost=np.where(better, fit.cost, f0.cost),
+                ),
+                np.where(better, score, best[1]),
+                np.minimum(key, best[2]),
+            )
+    assert best is not None
+    fit, score, _ = best
+    return fit.centres, fit.rms, score, fit.mean_distance, fit.radii
+
+
+def score_pairs(markers: Array, bodies: list[IntArray]) -> PairScores:
+    """Score all body pairs on (already subsampled) frames ``markers (F, M, 3)``."""
+    B = len(bodies)
+    pairs = [(a, b) for a in range(B) for b in range(a + 1, B)]
+    score = np.full((B, B), np.inf)
+    rms = np.full((B, B), np.inf)
+    dist = np.full((B, B), np.inf)
+    if pairs:
+        _, r, s, d, _ = best_start_fit(markers, bodies, pairs)
+        # Pairs with three markers or fewer are not scored by the free point alone: fall
+        # back to the raw residual inflated by the noise it cannot see (handled later).
+        for k, (a, b) in enumerate(pairs):
+            sk = s[k] if np.isfinite(s[k]) else np.inf
+            score[a, b] = score[b, a] = sk
+            rms[a, b] = rms[b, a] = r[k]
+            dist[a, b] = dist[b, a] = d[k]
+    return PairScores(score, rms, dist)
+
+
+@dataclass(frozen=True)
+class Tree:
+    """The skeleton's topology."""
+
+    parent: IntArray  # (B,) parent body index, -1 for roots
+    order: IntArray  # (B,) bodies parents-first
+    edges: tuple[tuple[int, int], ...]  # (parent, child) in ``order``
+    cut: tuple[tuple[int, int], ...]  # spanning-tree edges removed as implausible
+
+
+def spanning_forest(scores: PairScores, n_markers: IntArray) -> Tree:
+    """Minimum spanning tree of the pair scores, with implausible edges cut."""
+    B = scores.score.shape[0]
+    if B == 1:
+        return Tree(np.array([-1], np.intp), np.array([0], np.intp), (), ())
+    w = scores.score.copy()
+    finite = np.isfinite(w)
+    big = (np.nanmax(w[finite]) if finite.any() else 1.0) * 1e3 + 1.0
+    w[~finite] = big
+    np.fill_diagonal(w, 0.0)
+    mst = minimum_spanning_tree(w + 1e-12 * (1 - np.eye(B))).toarray()
+    edges = [(int(a), int(b)) for a, b in zip(*np.nonzero(mst), strict=True)]
+    e_score = np.array([scores.score[a, b] for a, b in edges])
+    e_dist = np.array([scores.mean_distance[a, b] for a, b in edges])
+    med_s = float(np.median(e_score[np.isfinite(e_score)])) if np.isfinite(e_score).any() else 0
+    med_d = float(np.median(e_dist[np.isfinite(e_dist)])) if np.isfinite(e_dist).any() else 0
+    keep = []
+    cut = []
+    for (a, b), s, d in zip(edges, e_score, e_dist, strict=True):
+        too_far = d > max(CUT_DISTANCE_FACTOR * med_d, MIN_CUT_DISTANCE)
+        too_bad = (not np.isfinite(s)) or s > CUT_SCORE_FACTOR * med_s
+        (cut if (too_far or too_bad) else keep).append((a, b))
+    adj = np.zeros((B, B))
+    for a, b in keep:
+        adj[a, b] = adj[b, a] = 1
+    hops = shortest_path(adj, unweighted=True, directed=False)
+    parent = np.full(B, -1, np.intp)
+    order: list[int] = []
+    seen = np.zeros(B, bool)
+    for start in range(B):
+        if seen[start]:
+            continue
+        comp = np.flatnonzero(np.isfinite(hops[start]))
+        ecc = hops[np.ix_(comp, comp)].max(axis=1)
+        # centre of the tree; ties go to the body with more markers
+        cand = comp[ecc == ecc.min()]
+        root = int(cand[np.argmax(n_markers[cand])])
+        queue = [root]
+        seen[root] = True
+        while queue:
+            u = queue.pop(0)
+            order.append(u)
+            for v in np.flatnonzero(adj[u]):
+                if not seen[v]:
+                    seen[v] = True
+                    parent[v] = u
+                    queue.append(int(v))
+    tree_edges = tuple((int(parent[c]), int(c)) for c in order if parent[c] >= 0)
+    return Tree(parent, np.array(order, np.intp), tree_edges, tuple(cut))

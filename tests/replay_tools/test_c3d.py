@@ -1,0 +1,468 @@
+"""read_c3d / write_c3d on the real files, on files made to misbehave, and on garbage."""
+
+from __future__ import annotations
+
+import functools
+import re
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+import pytest
+
+from replay_tools.c3d import read_c3d, write_c3d
+from replay_tools.errors import ReaderError
+from replay_tools.take import Take, load_take
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _real(path: str) -> Take:
+    """Each real file is read once per session: the tests only look at the result."""
+    return read_c3d(path)
+
+
+def _spread_m(markers: np.ndarray) -> float:
+    pts = markers.reshape(-1, 3)
+    pts = pts[~np.isnan(pts).any(axis=1)]
+    lo, hi = np.percentile(pts, [1, 99], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def _raw_c3d(
+    path: Path,
+    xyz: np.ndarray,
+    labels: Sequence[str],
+    *,
+    units: str = "mm",
+    rate: float = 100.0,
+    residuals: np.ndarray | None = None,
+    params: Mapping[str, list[str]] | None = None,
+) -> Path:
+    """Write a C3D with ezc3d directly, exactly as given: file units, zeros and all.
+
+    ``xyz`` is (T, N, 3) in file units; ``residuals`` (T, N); ``params`` extra POINT:<name>.
+    """
+    c = ezc3d.c3d()
+    n_frames, n_points = xyz.shape[:2]
+    pts = np.ones((4, n_points, n_frames))
+    pts[:3] = np.transpose(xyz, (2, 1, 0))
+    c["parameters"]["POINT"]["RATE"]["value"] = [rate]
+    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c["parameters"]["POINT"]["UNITS"]["value"] = [units]
+    for name, value in (params or {}).items():
+        c.add_parameter("POINT", name, list(value))
+    c["data"]["points"] = pts
+    if residuals is not None:
+        c["data"]["meta_points"]["residuals"] = residuals.T[None].astype(np.float64)
+    c.write(str(path))
+    return path
+
+
+def _walk(n_frames: int, n_markers: int, seed: int = 0, scale: float = 1.0) -> np.ndarray:
+    """Human-sized smooth trajectories in metres (times ``scale`` for other units)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0 * np.pi, n_frames)[:, None, None]
+    base = rng.uniform([-0.5, -0.5, 0.1], [0.5, 0.5, 1.8], size=(1, n_markers, 3))
+    sway = 0.3 * np.sin(t + rng.uniform(0, 6, size=(1, n_markers, 3)))
+    return (base + sway) * scale
+
+
+# --------------------------------------------------------------------------------------------
+# The real files (SOURCES.md)
+# --------------------------------------------------------------------------------------------
+
+REAL = {
+    # file: (markers, frames, rate, first frame)
+    "jointloc_fullbody_44Markers_clean_120fps.c3d": (44, 3972, 120.0, 0),
+    "jointloc_arm-4-2-3_clean_120fps.c3d": (9, 10608, 120.0, 0),
+    "numediart_03_rolling.c3d": (68, 2305, 175.0, 1367),
+    "uqam_pig_gait.c3d": (37, 474, 100.0, 260),
+    "uqam_pig_static.c3d": (42, 879, 100.0, 190),
+}
+PIG_MARKERS = (
+    "LFHD RFHD LBHD RBHD C7 T10 CLAV STRN RBAK LSHO LELB LWRA LWRB LFIN RSHO RELB RWRA RWRB "
+    "RFIN LASI RASI LPSI RPSI LTHI LKNE LTIB LANK LHEE LTOE RTHI RKNE RTIB RANK RHEE RTOE"
+).split()
+
+
+@pytest.mark.real_data
+def test_every_real_file_is_known(real_data_dir: Path) -> None:
+    assert sorted(p.name for p in real_data_dir.glob("*.c3d")) == sorted(REAL)
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", sorted(REAL))
+def test_real_file_shape_rate_and_metres(real_data_dir: Path, name: str) -> None:
+    n_markers, n_frames, rate, first = REAL[name]
+    take = _real(str(real_data_dir / name))
+    assert take.markers.shape == (n_frames, n_markers, 3)
+    assert take.markers.dtype == np.float64 and take.markers.flags.c_contiguous
+    assert len(take.labels) == len(set(take.labels)) == n_markers
+    assert take.rate == rate
+    assert take.frames.dtype == np.int64 and take.frames[0] == first
+    np.testing.assert_array_equal(np.diff(take.frames), 1)
+    np.testing.assert_allclose(take.times, (take.frames - first) / rate)
+    # Metres, human-sized: a person in a capture volume spans about 0.5-10 m.
+    assert 0.5 < _spread_m(take.markers) < 10.0
+    assert not (take.markers == 0.0).all(axis=2).any(), "gaps must be NaN, not zeros"
+    # Z up: the median marker is above the floor and below head height.
+    assert 0.0 < np.nanmedian(take.markers[..., 2]) < 2.0
+    assert take.source.endswith(name)
+
+
+@pytest.mark.real_data
+def test_jointloc_fullbody_gaps(real_data_dir: Path) -> None:
+    take = _real(str(real_data_dir / "jointloc_fullbody_44Markers_clean_120fps.c3d"))
+    assert take.labels[0] == "M000" and take.labels[-1] == "M043"
+    missing = np.isnan(take.markers).any(axis=2)
+    assert 0 < missing.mean() < 0.001  # 0.01 %
+    assert any("residual < 0" in n for n in take.notes)
+    assert any("'mm'" in n for n in take.notes)
+
+
+@pytest.mark.real_data
+def test_jointloc_arm_complete(real_data_dir: Path) -> None:
+    take = _real(str(real_data_dir / "jointloc_arm-4-2-3_clean_120fps.c3d"))
+    assert not np.isnan(take.markers).any()
+    assert take.extra_points == {}
+
+
+@pytest.mark.real_data
+def test_numediart_zero_gaps_become_nan(real_data_dir: Path) -> None:
+    take = _real(str(real_data_dir / "numediart_03_rolling.c3d"))
+    missing = np.isnan(take.markers).any(axis=2)
+    assert missing.mean() == pytest.approx(0.2295, abs=0.001)
+    assert missing.any(axis=1).all(), "no frame has every marker"
+    assert "LR-SK1" in take.labels and "LL_TH1" in take.labels  # the typo stays
+    assert any("exact (0,0,0)" in n for n in take.notes)
+    assert any("Y_SCREEN" in n and "kept" in n for n in take.notes)
+    # Rolling on the floor: near the floor most of the time.
+    assert np.nanpercentile(take.markers[..., 2], 50) < 0.5
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", ["uqam_pig_gait.c3d", "uqam_pig_static.c3d"])
+def test_uqam_plug_in_gait(real_data_dir: Path, name: str) -> None:
+    take = _real(str(real_data_dir / name))
+    labels = set(take.labels)
+    assert set(PIG_MARKERS) <= labels
+    unlabelled = sorted(labels - set(PIG_MARKERS))
+    assert all(re.fullmatch(r"\*1[01][0-9]", s) for s in unlabelled), unlabelled
+    for s in unlabelled:  # kept because they are seen at least once
+        assert not np.isnan(take.markers[:, take.labels.index(s)]).all()
+    assert not any("Angle" in s or "Force" in s or "Moment" in s or "Power" in s for s in labels)
+    assert not any(re.fullmatch(r"[LR]?(FE|TI|HU|PEL)[OALP]", s) for s in labels)
+    # The 35 PiG markers are complete.
+    pig = [take.labels.index(s) for s in PIG_MARKERS]
+    assert not np.isnan(take.markers[:, pig]).any()
+
+    extra = take.extra_points
+    for s in ("LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO", "PELO", "HEDO", "LCLO"):
+        assert extra[s].shape == (take.n_frames, 3)
+        assert extra[s].dtype == np.float64
+    assert not any("Angle" in s or "Power" in s for s in extra)
+    for side in "LR":
+        femur = np.linalg.norm(extra[f"{side}FEP"] - extra[f"{side}FEO"], axis=1)
+        assert np.nanmedian(femur) == pytest.approx(0.35, abs=0.03)
+        tibia = np.linalg.norm(extra[f"{side}FEO"] - extra[f"{side}TIO"], axis=1)
+        assert 0.28 < np.nanmedian(tibia) < 0.42
+        # Knee centre lies about half a knee width medial to the knee marker.
+        knee = take.markers[:, take.labels.index(f"{side}KNE")]
+        assert 0.03 < np.nanmedian(np.linalg.norm(knee - extra[f"{side}FEO"], axis=1)) < 0.08
+    # Head above ankles: Z up.
+    head = take.markers[:, take.labels.index("LFHD"), 2]
+    ankle = take.markers[:, take.labels.index("LANK"), 2]
+    assert np.nanmedian(head - ankle) > 1.0
+    assert any("excluded 80" in n for n in take.notes)
+    assert any("extra_points" in n for n in take.notes)
+
+
+@pytest.mark.real_data
+def test_uqam_gait_drops_the_never_seen_point(real_data_dir: Path) -> None:
+    take = _real(str(real_data_dir / "uqam_pig_gait.c3d"))
+    assert "*113" in take.labels and "*114" in take.labels
+    assert "*115" not in take.labels
+    assert any("never seen" in n and "*115" in n for n in take.notes)
+
+
+@pytest.mark.real_data
+def test_load_take_dispatches_c3d(real_data_dir: Path) -> None:
+    take = load_take(real_data_dir / "uqam_pig_gait.c3d")
+    assert take.n_markers == 37 and take.n_frames == 474
+
+
+# --------------------------------------------------------------------------------------------
+# What real files do, made on purpose
+# --------------------------------------------------------------------------------------------
+
+
+def test_zero_gaps_and_negative_residuals_become_nan(tmp_path: Path) -> None:
+    xyz = _walk(30, 3, scale=1000.0)
+    xyz[5:8, 0] = 0.0  # Qualisys-style gap
+    res = np.zeros((30, 3))
+    res[10:12, 1] = -1.0  # C3D-standard gap on valid-looking coordinates
+    take = read_c3d(_raw_c3d(tmp_path / "gaps.c3d", xyz, ["A", "B", "C"], residuals=res))
+    missing = np.isnan(take.markers).any(axis=2)
+    expected = np.zeros((30, 3), dtype=bool)
+    expected[5:8, 0] = expected[10:12, 1] = True
+    np.testing.assert_array_equal(missing, expected)
+    assert np.isnan(take.markers[missing]).all()
+    np.testing.assert_allclose(take.markers[~missing], xyz[~missing] / 1000.0, rtol=1e-6)
+    assert any("exact (0,0,0)" in n and "residual < 0" in n for n in take.notes)
+
+
+@pytest.mark.parametrize(("units", "factor"), [("mm", 1e-3), ("cm", 1e-2), ("m", 1.0)])
+def test_declared_units(tmp_path: Path, units: str, factor: float) -> None:
+    xyz_m = _walk(20, 2)
+    take = read_c3d(_raw_c3d(tmp_path / "u.c3d", xyz_m / factor, ["A", "B"], units=units))
+    np.testing.assert_allclose(take.markers, xyz_m, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("units", ["", "furlong"])
+def test_unknown_units_are_inferred_from_the_spread(tmp_path: Path, units: str) -> None:
+    xyz_m = _walk(20, 4)
+    take = read_c3d(_raw_c3d(tmp_path / "u.c3d", xyz_m * 1000.0, list("ABCD"), units=units))
+    np.testing.assert_allclose(take.markers, xyz_m, rtol=1e-6, atol=1e-7)
+    assert any("inferred mm" in n for n in take.notes)
+
+
+def test_wrong_units_are_overridden(tmp_path: Path) -> None:
+    xyz_m = _walk(20, 4)  # millimetres in a file that says metres: a 2 km "person"
+    take = read_c3d(_raw_c3d(tmp_path / "u.c3d", xyz_m * 1000.0, list("ABCD"), units="m"))
+    np.testing.assert_allclose(take.markers, xyz_m, rtol=1e-6, atol=1e-7)
+    assert any("declared units 'm'" in n and "inferred mm" in n for n in take.notes)
+
+
+def test_absurd_scale_is_refused(tmp_path: Path) -> None:
+    path = _raw_c3d(tmp_path / "huge.c3d", _walk(20, 4) * 1e9, list("ABCD"), units="")
+    with pytest.raises(ReaderError, match=r"huge\.c3d.*not a plausible capture volume"):
+        read_c3d(path)
+
+
+def test_y_up_file_is_rotated_to_z_up(tmp_path: Path) -> None:
+    xyz = np.tile([[[100.0, 1700.0, 300.0]]], (10, 1, 1))  # a head 1.7 m up, Y-up file
+    xyz[:, 0] += np.linspace(0, 1000, 10)[:, None]  # some spread so units are plain
+    path = _raw_c3d(tmp_path / "yup.c3d", xyz, ["HEAD"], params={"Y_SCREEN": ["+Y"]})
+    take = read_c3d(path)
+    np.testing.assert_allclose(take.markers[0, 0], [0.1, -0.3, 1.7], atol=1e-6)
+    assert any("rotated" in n for n in take.notes)
+
+
+def test_model_outputs_are_sorted_out(tmp_path: Path) -> None:
+    xyz = _walk(25, 7, scale=1000.0)
+    xyz[:, 3] = 0.02  # an "angle" stored 1/1000 like Plug-in Gait
+    labels = ["LASI", "RFEO", "hip_centre", "LKneeAngles", "MyThing", "CentreOfMass", "RASI"]
+    path = _raw_c3d(
+        tmp_path / "pig.c3d",
+        xyz,
+        labels,
+        params={"ANGLES": ["LKneeAngles"], "MOMENTS": ["MyThing"], "MODELED": ["hip_centre"]},
+    )
+    take = read_c3d(path)
+    assert take.labels == ("LASI", "RASI")
+    assert sorted(take.extra_points) == ["CentreOfMass", "RFEO", "hip_centre"]
+    np.testing.assert_allclose(take.extra_points["RFEO"], xyz[:, 1] / 1000.0, rtol=1e-6)
+    assert any("excluded 2" in n for n in take.notes)
+
+
+def test_never_seen_points_dropped_but_seen_once_kept(tmp_path: Path) -> None:
+    xyz = _walk(20, 4, scale=1000.0)
+    xyz[:, 1] = 0.0  # never seen: all zeros
+    xyz[:, 2] = np.nan  # never seen: all NaN
+    xyz[1:, 3] = 0.0  # seen once
+    take = read_c3d(_raw_c3d(tmp_path / "n.c3d", xyz, ["A", "Z", "N", "*113"]))
+    assert take.labels == ("A", "*113")
+    assert np.isnan(take.markers[1:, 1]).all() and not np.isnan(take.markers[0, 1]).any()
+    assert any("never seen" in n and "'Z'" not in n and "Z" in n for n in take.notes)
+
+
+def test_duplicated_trajectory_is_merged_into_the_first(tmp_path: Path) -> None:
+    xyz = _walk(20, 3, scale=1000.0)
+    xyz[:, 2] = xyz[:, 0]  # C duplicates A ...
+    xyz[:5, 2] = 0.0  # ... seen on fewer frames
+    xyz[15:, 0] = 0.0  # and A has a gap C fills
+    take = read_c3d(_raw_c3d(tmp_path / "d.c3d", xyz, ["A", "B", "C"]))
+    assert take.labels == ("A", "B")
+    assert not np.isnan(take.markers[:, 0]).any()  # gap filled from C
+    np.testing.assert_allclose(take.markers[15:, 0], xyz[15:, 2] / 1000.0, rtol=1e-6)
+    assert any("'C' is identical to 'A'" in n for n in take.notes)
+
+
+def test_distinct_trajectories_are_not_duplicates(tmp_path: Path) -> None:
+    xyz = _walk(20, 3, scale=1000.0)
+    xyz[:10, 1] = xyz[:10, 0]  # equal on half the frames only
+    xyz[10:, 2] = 0.0
+    xyz[:10, 0] = 0.0  # A and C are never seen together: not evidence of a copy
+    take = read_c3d(_raw_c3d(tmp_path / "d.c3d", xyz, ["A", "B", "C"]))
+    assert take.labels == ("A", "B", "C")
+
+
+def test_labels_are_stripped_and_made_unique(tmp_path: Path) -> None:
+    xyz = _walk(10, 4, scale=1000.0)
+    take = read_c3d(_raw_c3d(tmp_path / "l.c3d", xyz, [" LASI ", "LASI", "RASI", "LASI"]))
+    assert take.labels == ("LASI", "LASI#2", "RASI", "LASI#3")
+    assert any("unique" in n for n in take.notes)
+
+
+# --------------------------------------------------------------------------------------------
+# write_c3d
+# --------------------------------------------------------------------------------------------
+
+
+def test_write_read_round_trip(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    markers = _walk(200, 5, seed=3)
+    gaps = rng.random((200, 5)) < 0.1
+    markers[gaps] = np.nan
+    hip = _walk(200, 1, seed=4)[:, 0]
+    hip[50:60] = np.nan
+    extras = {"LFEP": hip, "knee_centre": _walk(200, 1, seed=5)[:, 0]}
+    path = tmp_path / "take.c3d"
+    labels = ["LASI", "RASI", "LR-SK1", "*12", "a b"]
+    write_c3d(path, markers, labels, 240.0, first_frame=1000, extra_points=extras)
+    take = read_c3d(path)
+    assert take.labels == tuple(labels)
+    assert take.rate == 240.0
+    np.testing.assert_array_equal(take.frames, np.arange(1000, 1200))
+    np.testing.assert_allclose(take.times, np.arange(200) / 240.0)
+    np.testing.assert_array_equal(np.isnan(take.markers), np.isnan(markers))
+    np.testing.assert_allclose(take.markers, markers, atol=1e-6, rtol=0)  # float32 mm
+    assert sorted(take.extra_points) == sorted(extras)
+    for name, xyz in extras.items():
+        np.testing.assert_allclose(take.extra_points[name], xyz, atol=1e-6, rtol=0)
+    assert [p.name for p in tmp_path.iterdir()] == ["take.c3d"]  # no temporary left behind
+
+
+def test_write_replaces_an_existing_file(tmp_path: Path) -> None:
+    path = tmp_path / "t.c3d"
+    write_c3d(path, _walk(10, 2), ["A", "B"], 100.0)
+    write_c3d(path, _walk(30, 3), ["A", "B", "C"], 50.0)
+    take = read_c3d(path)
+    assert take.markers.shape == (30, 3, 3) and take.rate == 50.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"labels": ["A", "A"]}, "repeat"),
+        ({"labels": ["A"]}, "2 marker columns but 1 labels"),
+        ({"labels": ["A", " "]}, "empty"),
+        ({"rate": 0.0}, "rate"),
+        ({"first_frame": -1}, "first_frame"),
+        ({"first_frame": 70000}, "first_frame"),
+        ({"extra_points": {"A": np.zeros((10, 3))}}, "also used by markers"),
+        ({"extra_points": {"X": np.zeros((9, 3))}}, r"\(10, 3\)"),
+    ],
+)
+def test_write_refuses_bad_arguments(tmp_path: Path, kwargs: dict, match: str) -> None:
+    args = {"markers": _walk(10, 2), "labels": ["A", "B"], "rate": 100.0} | kwargs
+    with pytest.raises(ValueError, match=match):
+        write_c3d(tmp_path / "bad.c3d", **args)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_into_missing_directory(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        write_c3d(tmp_path / "no" / "t.c3d", _walk(10, 2), ["A", "B"], 100.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------------
+
+
+def _good_file(tmp_path: Path) -> Path:
+    path = tmp_path / "good.c3d"
+    write_c3d(path, _walk(300, 6), list("ABCDEF"), 100.0)
+    return path
+
+
+def test_empty_file(tmp_path: Path) -> None:
+    (tmp_path / "e.c3d").write_bytes(b"")
+    with pytest.raises(ReaderError, match=r"e\.c3d: empty file"):
+        read_c3d(tmp_path / "e.c3d")
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match="no such file"):
+        read_c3d(tmp_path / "absent.c3d")
+
+
+def test_text_file_named_c3d(tmp_path: Path) -> None:
+    path = tmp_path / "notes.c3d"
+    path.write_text("Frame,X,Y,Z\n1,2,3,4\n")
+    with pytest.raises(ReaderError, match=r"notes\.c3d: not a C3D file.*looks like text"):
+        read_c3d(path)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_bytes(tmp_path: Path, seed: int) -> None:
+    data = bytearray(np.random.default_rng(seed).integers(0, 256, 20_000, dtype=np.uint8))
+    data[1] = 0x00 if data[1] == 0x50 else data[1]
+    path = tmp_path / "noise.c3d"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"noise\.c3d: not a C3D"):
+        read_c3d(path)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_random_bytes_behind_a_plausible_header(tmp_path: Path, seed: int) -> None:
+    """Garbage parameters once made ezc3d try to allocate gigabytes; now a clear error."""
+    data = bytearray(np.random.default_rng(seed).integers(0, 256, 20_000, dtype=np.uint8))
+    data[0:2] = b"\x02\x50"
+    data[2:10] = np.array([3, 0, 1, 10], dtype="<u2").tobytes()  # points, analog, frames
+    data[16:18] = np.array([10], dtype="<u2").tobytes()  # data start block
+    data[512 + 3] = 84  # Intel
+    path = tmp_path / "garbage.c3d"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"garbage\.c3d: (corrupt|ezc3d cannot parse)"):
+        read_c3d(path)
+
+
+def test_truncated_file(tmp_path: Path) -> None:
+    good = _good_file(tmp_path)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.c3d"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ReaderError, match=r"cut\.c3d: truncated C3D: the header declares 300"):
+        read_c3d(cut)
+    cut.write_bytes(data[:300])
+    with pytest.raises(ReaderError, match="truncated C3D"):
+        read_c3d(cut)
+
+
+@pytest.mark.real_data
+def test_truncated_real_file(real_data_dir: Path, tmp_path: Path) -> None:
+    data = (real_data_dir / "numediart_03_rolling.c3d").read_bytes()
+    cut = tmp_path / "numediart_cut.c3d"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    with pytest.raises(ReaderError, match=r"numediart_cut\.c3d: truncated C3D.*2305 frames"):
+        read_c3d(cut)
+
+
+def test_header_with_no_frames_or_no_points(tmp_path: Path) -> None:
+    data = bytearray(_good_file(tmp_path).read_bytes())
+    frames = bytearray(data)
+    frames[8:10] = frames[6:8]
+    frames[6:8] = (int.from_bytes(frames[6:8], "little") + 1).to_bytes(2, "little")
+    (tmp_path / "f.c3d").write_bytes(bytes(frames))
+    with pytest.raises(ReaderError, match="no frames"):
+        read_c3d(tmp_path / "f.c3d")
+    points = bytearray(data)
+    points[2:4] = b"\x00\x00"
+    (tmp_path / "p.c3d").write_bytes(bytes(points))
+    with pytest.raises(ReaderError, match="no 3D points"):
+        read_c3d(tmp_path / "p.c3d")
+
+
+def test_good_file_survives_the_checks(tmp_path: Path) -> None:
+    good = _good_file(tmp_path)
+    copy = tmp_path / "copy.c3d"
+    shutil.copyfile(good, copy)
+    assert read_c3d(copy).markers.shape == (300, 6, 3)

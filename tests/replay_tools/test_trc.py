@@ -1,0 +1,214 @@
+"""read_trc / write_trc: round trips, the variations real writers produce, and bad files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay_tools.errors import ReaderError
+from replay_tools.take import load_take
+from replay_tools.trc import read_trc, write_trc
+
+HEADER = (
+    "PathFileType\t4\t(X/Y/Z)\tt.trc\n"
+    "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+    "OrigDataStartFrame\tOrigNumFrames\n"
+    "{rate}\t{rate}\t{frames}\t2\t{units}\t{rate}\t1\t{frames}\n"
+    "Frame#\tTime\tLASI\t\t\tRASI\t\t\n"
+    "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
+    "\n"
+)
+
+
+def _trc(path: Path, rows: str, *, rate: float = 100, frames: int = 3, units: str = "mm") -> Path:
+    path.write_text(HEADER.format(rate=rate, frames=frames, units=units) + rows)
+    return path
+
+
+def _walk(n_frames: int, n_markers: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0 * np.pi, n_frames)[:, None, None]
+    base = rng.uniform([-0.5, -0.5, 0.1], [0.5, 0.5, 1.8], size=(1, n_markers, 3))
+    return base + 0.3 * np.sin(t + rng.uniform(0, 6, size=(1, n_markers, 3)))
+
+
+# --------------------------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("units", ["mm", "cm", "m"])
+def test_write_read_round_trip(tmp_path: Path, units: str) -> None:
+    markers = _walk(150, 4)
+    gaps = np.random.default_rng(1).random((150, 4)) < 0.15
+    markers[gaps] = np.nan
+    markers[-5:, 3] = np.nan  # trailing markers missing: rows end in empty cells
+    path = tmp_path / "take.trc"
+    write_trc(path, markers, ["LASI", "RASI", "LR-SK1", "with space"], 120.0, 11, units)
+    take = read_trc(path)
+    assert take.labels == ("LASI", "RASI", "LR-SK1", "with space")
+    assert take.rate == 120.0
+    np.testing.assert_array_equal(take.frames, np.arange(11, 161))
+    np.testing.assert_allclose(take.times, np.arange(150) / 120.0, atol=1e-8)
+    np.testing.assert_array_equal(np.isnan(take.markers), np.isnan(markers))
+    np.testing.assert_allclose(take.markers, markers, atol=1e-7, rtol=0)
+    assert take.markers.dtype == np.float64
+    assert [p.name for p in tmp_path.iterdir()] == ["take.trc"]
+
+
+def test_written_file_is_standard_trc(tmp_path: Path) -> None:
+    path = tmp_path / "s.trc"
+    write_trc(path, _walk(3, 2), ["A", "B"], 60.0)
+    lines = path.read_text().split("\n")
+    assert lines[0] == "PathFileType\t4\t(X/Y/Z)\ts.trc"
+    assert lines[1].split("\t")[:5] == [
+        "DataRate",
+        "CameraRate",
+        "NumFrames",
+        "NumMarkers",
+        "Units",
+    ]
+    assert lines[2].split("\t")[:5] == ["60", "60", "3", "2", "mm"]
+    assert lines[3] == "Frame#\tTime\tA\t\t\tB\t\t"
+    assert lines[4] == "\t\tX1\tY1\tZ1\tX2\tY2\tZ2"
+    assert lines[6].split("\t")[:2] == ["1", "0.00000000"]
+    assert len(lines[6].split("\t")) == 8
+
+
+def test_load_take_dispatches_trc(tmp_path: Path) -> None:
+    path = tmp_path / "x.trc"
+    write_trc(path, _walk(5, 2), ["A", "B"], 50.0)
+    assert load_take(path).n_frames == 5
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"labels": ["A", "A"]}, "repeat"),
+        ({"labels": ["A", "B\tC"]}, "tabs"),
+        ({"units": "in"}, "units"),
+        ({"rate": -1.0}, "rate"),
+        ({"markers": np.full((4, 2, 3), np.inf)}, "infinit"),
+    ],
+)
+def test_write_refuses_bad_arguments(tmp_path: Path, kwargs: dict, match: str) -> None:
+    args = {"markers": _walk(4, 2), "labels": ["A", "B"], "rate": 100.0} | kwargs
+    with pytest.raises(ValueError, match=match):
+        write_trc(tmp_path / "bad.trc", **args)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------------
+# What real writers do
+# --------------------------------------------------------------------------------------------
+
+
+def test_empty_cells_trailing_tabs_short_rows_blank_lines(tmp_path: Path) -> None:
+    rows = (
+        "1\t0.00\t1\t2\t3\t4\t5\t6\t\t\n"  # trailing tabs
+        "2\t0.01\t\t\t\t4\t5\t6\n"  # first marker missing
+        "3\t0.02\t7\t8\t9\n"  # stops early: second marker missing
+        "\n\n  \n"  # blank lines at the end
+    )
+    take = read_trc(_trc(tmp_path / "v.trc", rows))
+    expected = np.array(
+        [[[1, 2, 3], [4, 5, 6]], [[np.nan] * 3, [4, 5, 6]], [[7, 8, 9], [np.nan] * 3]]
+    )
+    np.testing.assert_allclose(take.markers, expected / 1000.0)
+    np.testing.assert_array_equal(take.frames, [1, 2, 3])
+    np.testing.assert_allclose(take.times, [0.0, 0.01, 0.02])
+    assert take.labels == ("LASI", "RASI")
+
+
+def test_crlf_and_metres(tmp_path: Path) -> None:
+    text = (
+        HEADER.format(rate=50, frames=2, units="m")
+        + "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.02\t1\t2\t3\t4\t5\t6\n"
+    )
+    path = tmp_path / "w.trc"
+    path.write_bytes(text.replace("\n", "\r\n").encode())
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers[1], [[1, 2, 3], [4, 5, 6]])
+    assert take.rate == 50.0
+    assert not any("units" in n for n in take.notes)
+
+
+def test_zeros_missing_times_and_frame_count(tmp_path: Path) -> None:
+    rows = "1\t\t0\t0\t0\t400\t500\t600\n2\t\t100\t200\t300\t400\t500\t600\n"
+    take = read_trc(_trc(tmp_path / "z.trc", rows, frames=5))
+    assert np.isnan(take.markers[0, 0]).all()
+    np.testing.assert_allclose(take.times, [0.0, 0.01])
+    notes = " ".join(take.notes)
+    assert "(0,0,0)" in notes and "Time" in notes and "NumFrames=5" in notes
+
+
+def test_never_seen_marker_is_dropped(tmp_path: Path) -> None:
+    take = read_trc(_trc(tmp_path / "n.trc", "1\t0\t\t\t\t4\t5\t6\n2\t0.01\n"))
+    assert take.labels == ("RASI",)
+    assert any("never seen" in n for n in take.notes)
+
+
+def test_cm_units(tmp_path: Path) -> None:
+    take = read_trc(_trc(tmp_path / "c.trc", "1\t0\t10\t20\t30\t40\t50\t60\n", units="cm"))
+    np.testing.assert_allclose(take.markers[0], [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
+
+
+# --------------------------------------------------------------------------------------------
+# Bad files
+# --------------------------------------------------------------------------------------------
+
+
+def test_non_numeric_cell_names_the_line(tmp_path: Path) -> None:
+    rows = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.01\t1\tabc\t3\t4\t5\t6\n"
+    with pytest.raises(ReaderError, match=r"b\.trc: line 8, cell 4 .*'abc' is not a number"):
+        read_trc(_trc(tmp_path / "b.trc", rows))
+
+
+def test_too_many_cells_names_the_line(tmp_path: Path) -> None:
+    rows = "1\t0\t1\t2\t3\t4\t5\t6\n\n2\t0.01\t1\t2\t3\t4\t5\t6\t7\n"
+    with pytest.raises(ReaderError, match=r"line 9: 9 cells, expected at most 8"):
+        read_trc(_trc(tmp_path / "b.trc", rows))
+
+
+def test_non_integer_frame(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match=r"line 7: the Frame# cell"):
+        read_trc(_trc(tmp_path / "b.trc", "1.5\t0\t1\t2\t3\t4\t5\t6\n"))
+
+
+def test_missing_header_lines(tmp_path: Path) -> None:
+    path = tmp_path / "h.trc"
+    path.write_text("".join(HEADER.format(rate=1, frames=1, units="mm").splitlines(True)[:3]))
+    with pytest.raises(ReaderError, match=r"h\.trc: truncated TRC header: 3 of 5.*line 4"):
+        read_trc(path)
+
+
+def test_no_data_rows(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match="no data rows"):
+        read_trc(_trc(tmp_path / "e.trc", "\n\n"))
+
+
+def test_label_count_disagrees_with_num_markers(tmp_path: Path) -> None:
+    path = tmp_path / "m.trc"
+    path.write_text(HEADER.format(rate=1, frames=1, units="mm").replace("RASI\t\t\n", "\n"))
+    with pytest.raises(ReaderError, match=r"line 4 names 1 markers but line 3 says NumMarkers=2"):
+        read_trc(path)
+
+
+def test_bad_rate(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match=r"line 3: DataRate should be a number"):
+        read_trc(_trc(tmp_path / "r.trc", "1\t0\t1\t2\t3\t4\t5\t6\n", rate="fast"))
+
+
+def test_not_a_trc(tmp_path: Path) -> None:
+    path = tmp_path / "x.trc"
+    path.write_bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8).tobytes())
+    with pytest.raises(ReaderError, match="not a TRC file"):
+        read_trc(path)
+
+
+def test_empty_file(tmp_path: Path) -> None:
+    (tmp_path / "e.trc").write_text("")
+    with pytest.raises(ReaderError, match="empty file"):
+        read_trc(tmp_path / "e.trc")

@@ -1,0 +1,163 @@
+"""Calibration solver against synthetic ground truth (fixed seeds) and bad input.
+
+Targets from the issue that the solver does not reach yet are written as ``xfail``
+tests with the measured figure in the reason, so they show in every run instead of
+being hidden; they turn into failures of the xfail (XPASS is reported) once reached.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from replay_tools.synth import make_case
+from solver.calibrate import IncrementalCalibrator, fit_with_report
+from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
+from solver.skeleton import Skeleton
+from tests.solver.truth_match import match
+
+
+@pytest.fixture(scope="module")
+def human():
+    synth = make_case("human", seed=0)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    return synth, skel, report, match(skel, synth)
+
+
+def test_human_clusters_and_tree_exact(human) -> None:
+    synth, skel, _, m = human
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges
+    assert not m.false_edges
+    assert len(skel.bodies) == len(synth.truth.segments)
+    assert len(skel.roots) == 1
+
+
+def test_human_joint_centres_and_bones(human) -> None:
+    _, _, _, m = human
+    errs = np.array(list(m.joint_errors_mm.values()))
+    assert len(errs) == 17
+    assert np.median(errs) <= 6.0, m.joint_errors_mm
+    # limb hinges (slid onto the bone line) and hips/shoulders are well within 10 mm
+    for name in ("hip_l", "hip_r", "knee_l", "knee_r", "shoulder_l", "shoulder_r"):
+        assert m.joint_errors_mm[name] <= 10.0, (name, m.joint_errors_mm[name])
+    assert np.median(m.bone_errors_mm) <= 6.0, m.bone_errors_mm
+
+
+@pytest.mark.xfail(
+    reason="worst joint (sternoclavicular, small ROM) is ~35 mm off; target 10 mm", strict=False
+)
+def test_human_worst_joint_within_10mm(human) -> None:
+    _, _, _, m = human
+    assert max(m.joint_errors_mm.values()) <= 10.0
+
+
+def test_report_has_stages_and_joints(human) -> None:
+    _, skel, report, _ = human
+    doc = report.to_dict()
+    assert set(doc["stage_seconds"]) >= {"clustering", "topology", "joints", "rigid_skeleton"}
+    assert len(doc["joints"]) == len(skel.joints)
+    assert all(0.0 <= j["coverage"] <= 1.0 for j in doc["joints"])
+
+
+def test_skeleton_json_round_trip(human, tmp_path) -> None:
+    _, skel, _, _ = human
+    p = tmp_path / "s.json"
+    skel.save(p)
+    back = Skeleton.load(p)
+    assert back == skel
+    np.testing.assert_allclose(back.marker_offsets, skel.marker_offsets)
+    doc = skel.to_dict()
+    assert doc["format"] == "bonestream.skeleton" and doc["units"] == "m"
+    names = [b["name"] for b in doc["bodies"]]
+    for b in doc["bodies"]:  # parents first
+        assert b["parent"] is None or names.index(b["parent"]) < names.index(b["name"])
+
+
+def test_chain_middle_rod_within_1mm() -> None:
+    synth = make_case("chain", seed=0)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert max(m.joint_errors_mm.values()) <= 3.0, m.joint_errors_mm
+    assert m.bone_errors_mm and max(m.bone_errors_mm) <= 1.0, m.bone_errors_mm
+
+
+def test_occluded_clusters_and_tree() -> None:
+    synth = make_case("human_occluded", seed=0)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari >= 0.95
+    assert not m.missing_edges and not m.false_edges
+
+
+@pytest.mark.xfail(
+    reason="sparse bodies: 1-2 marker pairs still make the thorax a hub", strict=False
+)
+def test_sparse_tree() -> None:
+    synth = make_case("sparse", seed=0)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+
+
+def test_still_subject_is_not_identifiable() -> None:
+    synth = make_case("still", seed=0, duration=10.0)
+    with pytest.raises(NotIdentifiableError) as info:
+        fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    assert "move" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("markers", "err", "words"),
+    [
+        (np.zeros((0, 5, 3)), TooFewFramesError, "too few"),
+        (np.zeros((500, 1, 3)), BadInputError, "at least two markers"),
+        (np.zeros((500, 5, 2)), BadInputError, "shape"),
+        (np.full((500, 5, 3), np.nan), BadInputError, "no marker is ever seen"),
+        (np.full((500, 5, 3), np.inf), BadInputError, "infinite"),
+        (np.random.default_rng(0).normal(size=(30, 5, 3)), TooFewFramesError, "too few"),
+        (
+            np.random.default_rng(0).normal(scale=500, size=(500, 5, 3)),
+            BadInputError,
+            "millimetres",
+        ),
+    ],
+)
+def test_bad_input_is_named(markers, err, words) -> None:
+    with pytest.raises(err) as info:
+        fit_with_report(markers, 120.0)
+    assert words in str(info.value)
+
+
+def test_never_seen_marker_is_set_aside() -> None:
+    synth = make_case("chain", seed=1, duration=20.0)
+    X = synth.take.markers.copy()
+    X = np.concatenate([X, np.full((X.shape[0], 1, 3), np.nan)], axis=1)
+    labels = [*synth.take.labels, "GHOST"]
+    skel, report = fit_with_report(X, synth.take.rate, labels)
+    assert "GHOST" not in skel.marker_labels
+    assert report.unused_markers == {"GHOST": "never seen"}
+
+
+def test_incremental_calibrator_converges_like_batch() -> None:
+    synth = make_case("chain", seed=2, duration=30.0)
+    tk = synth.take
+    cal = IncrementalCalibrator(tk.labels, tk.rate, window_s=30.0)
+    chunk = int(tk.rate)
+    fits = 0
+    for s in range(0, tk.n_frames, chunk):
+        cal.partial_fit(tk.markers[s : s + chunk])
+        if (s // chunk) % 10 == 9:
+            cal.refit()
+            fits += 1
+    assert fits >= 2
+    st = cal.status()
+    assert st.frames_seen == tk.n_frames
+    assert st.bodies_found == 3
+    assert len(st.joints) == 2 and all(j.identified for j in st.joints)
+    assert cal.converged_ and st.progress == 1.0
+    m = match(cal.skeleton_, synth)
+    assert m.ari == pytest.approx(1.0) and not m.false_edges

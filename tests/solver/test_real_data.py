@@ -1,0 +1,74 @@
+"""The calibration solver on real optical takes from ../shared/data/real."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from replay_tools.c3d import read_c3d
+from solver.calibrate import fit_with_report
+from solver.clustering import adjusted_rand_index
+
+
+def _groups(real_data_dir, name):
+    doc = json.loads((real_data_dir / f"{name}.groups.json").read_text())
+    return doc["groups"]
+
+
+def _fit(real_data_dir, name):
+    take = read_c3d(real_data_dir / f"{name}.c3d")
+    skel, report = fit_with_report(take.markers, take.rate, take.labels)
+    return take, skel, report
+
+
+def _ari(take, skel, groups) -> float:
+    truth = np.full(take.n_markers, -1)
+    for k, idx in enumerate(groups.values()):
+        truth[idx] = k
+    mm = skel.marker_map
+    est = np.array([skel.body_index[mm[m].body] if m in mm else -1 for m in take.labels])
+    return adjusted_rand_index(est, truth)
+
+
+def test_arm_three_groups_and_chain(real_data_dir) -> None:
+    name = "jointloc_arm-4-2-3_clean_120fps"
+    take, skel, _ = _fit(real_data_dir, name)
+    assert _ari(take, skel, _groups(real_data_dir, name)) == pytest.approx(1.0)
+    assert len(skel.bodies) == 3 and len(skel.joints) == 2
+    # a chain: the two-marker middle group joins both others
+    mid = next(b for b in skel.bodies if len(b.markers) == 2)
+    touching = [j for j in skel.joints if mid.name in (j.parent, j.child)]
+    assert len(touching) == 2
+
+
+@pytest.mark.xfail(
+    reason="real 44-marker take: torso and shoulders (cross s.d. 9-10 mm vs "
+    "torso's own 8-15 mm) merge; 12-15 groups instead of 17",
+    strict=False,
+)
+def test_fullbody_17_groups(real_data_dir) -> None:
+    name = "jointloc_fullbody_44Markers_clean_120fps"
+    take, skel, _ = _fit(real_data_dir, name)
+    assert _ari(take, skel, _groups(real_data_dir, name)) == pytest.approx(1.0)
+
+
+def test_numediart_fits_and_clusters_follow_segment_names(real_data_dir) -> None:
+    take, skel, _report = _fit(real_data_dir, "numediart_03_rolling")
+    assert len(skel.bodies) >= 5
+    # markers of one named cluster (e.g. LL_TH1..4) must share one body
+    prefixes: dict[str, list[str]] = {}
+    for lab in take.labels:
+        if "_" in lab and lab[-1].isdigit():
+            prefixes.setdefault(lab.rstrip("0123456789").replace("-", "_"), []).append(lab)
+    mm = skel.marker_map
+    agree = 0
+    total = 0
+    for labs in prefixes.values():
+        bodies = [mm[m].body for m in labs if m in mm]
+        if len(bodies) >= 2:
+            total += 1
+            agree += len(set(bodies)) == 1
+    assert total >= 3
+    assert agree / total >= 0.75, (agree, total)
