@@ -270,11 +270,20 @@ def _check_header(path: Path) -> _RawHeader:
             f"parameter section at block {param_block}"
         )
     section = section[: (data_start - param_block) * _BLOCK]
-    used = _check_parameter_records(path, section, endian)
-    if used is not None and used != n_points:
+    params = _parameter_records(path, section, endian)
+    used = params.get(("POINT", "USED"))
+    if used is not None and used.kind == 2 and used.first_int != n_points:
         raise ReaderError(
-            f"{path}: corrupt C3D: the header says {n_points} points, POINT:USED says {used}"
+            f"{path}: corrupt C3D: the header says {n_points} points, "
+            f"POINT:USED says {used.first_int}"
         )
+    rot_used, rot_start = params.get(("ROTATION", "USED")), params.get(("ROTATION", "DATA_START"))
+    if rot_used and rot_used.first_int and rot_start and rot_start.first_int is not None:
+        if not 0 < (rot_start.first_int - 1) * _BLOCK < size:
+            raise ReaderError(
+                f"{path}: corrupt C3D: ROTATION:DATA_START block {rot_start.first_int} lies "
+                f"outside the file ({size} bytes)"
+            )
     need = (data_start - 1) * _BLOCK + hdr.n_frames * hdr.frame_bytes
     if size < need:
         held = max(0, size - (data_start - 1) * _BLOCK) // hdr.frame_bytes
@@ -289,15 +298,40 @@ def _check_header(path: Path) -> _RawHeader:
 _PARAM_SIZES = {-1: 1, 1: 1, 2: 2, 4: 4}  # C3D parameter types: char, byte, int16, float
 _MAX_RECORDS = 50_000
 _MAX_DIMS = 7
+# Parameters ezc3d interprets, by the kind of value it expects: a text where it wants a number
+# (or the reverse) made it crash in fuzzing, so such files are refused first.
+_NUMERIC_PARAMS = {
+    "POINT": {"USED", "SCALE", "RATE", "FRAMES", "DATA_START"},
+    "ANALOG": {"USED", "RATE", "GEN_SCALE", "SCALE", "OFFSET", "BITS"},
+    "ROTATION": {"USED", "DATA_START", "RATE", "RATIO"},
+    "TRIAL": {"ACTUAL_START_FIELD", "ACTUAL_END_FIELD"},
+    "EVENT": {"USED", "TIMES"},
+}
+_TEXT_PARAMS = {
+    "POINT": {"LABELS", "DESCRIPTIONS", "UNITS"},
+    "ANALOG": {"LABELS", "DESCRIPTIONS", "UNITS", "FORMAT"},
+    "ROTATION": {"LABELS", "DESCRIPTIONS"},
+    "EVENT": {"LABELS", "CONTEXTS", "DESCRIPTIONS"},
+}
+_INDEX_PARAMS = {"USED", "DATA_START", "RATIO"}  # read as one integer: must hold one
 
 
-def _check_parameter_records(path: Path, section: bytes, endian: str) -> int | None:
-    """Walk the parameter records and return POINT:USED (None if absent).
+@dataclass(frozen=True)
+class _ParamRecord:
+    kind: int  # -1 char, 1 byte, 2 int16, 4 float
+    count: int
+    first_int: int | None  # the first value of an int16 parameter
+
+
+def _parameter_records(
+    path: Path, section: bytes, endian: str
+) -> dict[tuple[str, str], _ParamRecord]:
+    """Walk the parameter records, checking each lies inside the section: (group, name) -> record.
 
     Why: on random bytes behind a plausible header, ezc3d follows whatever lengths and
     dimensions it finds and tries to allocate gigabytes (``std::bad_alloc`` at best, a
-    swapping machine at worst). Every record is checked to lie inside the parameter section
-    before ezc3d is allowed to read it.
+    swapping machine at worst), or crashes. Every record is checked to lie inside the
+    parameter section, and to end before the next one starts, before ezc3d may read it.
     """
     end = len(section)
 
@@ -308,8 +342,8 @@ def _check_parameter_records(path: Path, section: bytes, endian: str) -> int | N
         )
 
     pos = 4  # after the section's own 4-byte header
-    point_group: int | None = None
-    used: dict[int, int] = {}
+    groups: dict[int, str] = {}
+    params: list[tuple[int, str, _ParamRecord]] = []
     for _ in range(_MAX_RECORDS):
         if pos + 2 > end:
             break
@@ -321,41 +355,53 @@ def _check_parameter_records(path: Path, section: bytes, endian: str) -> int | N
         if name_end + 3 > end:
             raise corrupt(pos, "a record runs past the end of the section")
         name = section[pos + 2 : name_end].decode("ascii", errors="replace").upper()
+        label = repr(name[:20])
         (offset,) = struct.unpack(endian + "h", section[name_end : name_end + 2])
         body = name_end + 2
         if group_id < 0:
             desc_end = body + 1 + section[body]
-            if name == "POINT":
-                point_group = -group_id
+            groups[-group_id] = name
         else:
             if body + 2 > end:
-                raise corrupt(pos, f"parameter {name[:20]!r} runs past the section's end")
+                raise corrupt(pos, f"parameter {label} runs past the section's end")
             kind = struct.unpack("b", section[body : body + 1])[0]
             if kind not in _PARAM_SIZES:
-                raise corrupt(pos, f"parameter {name[:20]!r} has unknown data type {kind}")
+                raise corrupt(pos, f"parameter {label} has unknown data type {kind}")
             n_dims = section[body + 1]
             if n_dims > _MAX_DIMS:
-                raise corrupt(pos, f"parameter {name[:20]!r} has {n_dims} dimensions (at most 7)")
+                raise corrupt(pos, f"parameter {label} has {n_dims} dimensions (at most 7)")
             dims = section[body + 2 : body + 2 + n_dims]
             data_at = body + 2 + n_dims
             count = int(np.prod(list(dims))) if n_dims else 1
             data_end = data_at + count * _PARAM_SIZES[kind]
             if data_end + 1 > end or len(dims) != n_dims:
-                raise corrupt(
-                    pos, f"parameter {name[:20]!r} claims {count} values, past the section's end"
-                )
+                raise corrupt(pos, f"parameter {label} claims {count} values, past the end")
             desc_end = data_end + 1 + section[data_end]
-            if name == "USED" and kind == 2 and count >= 1:
-                used[group_id] = struct.unpack(endian + "H", section[data_at : data_at + 2])[0]
+            first = None
+            if kind == 2 and count >= 1:
+                first = struct.unpack(endian + "H", section[data_at : data_at + 2])[0]
+            params.append((group_id, name, _ParamRecord(kind, count, first)))
         if desc_end > end:
-            raise corrupt(pos, f"the description of {name[:20]!r} runs past the section's end")
+            raise corrupt(pos, f"the description of {label} runs past the section's end")
         if offset == 0:
             break
         nxt = name_end + offset
         if offset < 0 or nxt < desc_end or nxt > end:
-            raise corrupt(pos, f"the offset after {name[:20]!r} does not point to the next record")
+            raise corrupt(pos, f"the offset after {label} does not point to the next record")
         pos = nxt
-    return used.get(point_group) if point_group is not None else None
+    out = {(groups.get(g, f"#{g}"), n): r for g, n, r in params}
+    for (group, name), rec in out.items():
+        wants_text = name in _TEXT_PARAMS.get(group, ())
+        wants_number = name in _NUMERIC_PARAMS.get(group, ())
+        if (wants_text and rec.kind != -1) or (wants_number and rec.kind == -1):
+            kind = "text" if wants_text else "a number"
+            raise ReaderError(
+                f"{path}: corrupt C3D: parameter {group}:{name} should be {kind}, "
+                f"has type {rec.kind}"
+            )
+        if wants_number and name in _INDEX_PARAMS and rec.count < 1:
+            raise ReaderError(f"{path}: corrupt C3D: parameter {group}:{name} has no value")
+    return out
 
 
 # --------------------------------------------------------------------------------------------

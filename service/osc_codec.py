@@ -44,6 +44,7 @@ from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
+from pythonosc.parsing import osc_types
 
 from service.protocol import DEFAULT_STAGE, Markers, Pose, ProtocolError
 
@@ -56,6 +57,7 @@ __all__ = [
     "decode_markers_packet",
     "decode_pose_packets",
     "encode_markers_message",
+    "encode_markers_message_reference",
     "encode_pose_packets",
     "encode_pose_packets_reference",
     "markers_from_osc_args",
@@ -191,12 +193,28 @@ def _int32(x: int, what: str) -> int:
 def encode_markers_message(m: Markers) -> bytes:
     """One ``/bonestream/markers`` datagram for a markers frame (float32 positions).
 
+    The replayer sends one per frame, so this avoids python-osc's per-argument builder
+    (0.18 ms for 50 markers): the address and type tags for ``n`` markers and each id's
+    padded OSC string are built once with python-osc and cached; per frame only numbers
+    are packed. :func:`encode_markers_message_reference` is the builder-only version the
+    tests compare with, byte for byte.
+
     Raises ``ValueError`` for a frame outside int32 or an id containing NUL (OSC strings
     are NUL-terminated: the id would silently come out cut).
     """
+    n = len(m.ids)
+    parts = [_markers_prefix(n), struct.pack(">id", _int32(m.frame, "frame"), m.t_src / 1e9)]
+    raw = m.xyz.astype(">f4").tobytes()
+    for k, label in enumerate(m.ids):
+        parts.append(_osc_string(label))
+        parts.append(raw[12 * k : 12 * k + 12])
+    return b"".join(parts)
+
+
+def encode_markers_message_reference(m: Markers) -> bytes:
+    """:func:`encode_markers_message` through python-osc's ``OscMessageBuilder`` only."""
     for label in m.ids:
-        if "\x00" in label:
-            raise ValueError(f"marker id {label!r} contains NUL, which OSC cannot carry")
+        _check_id(label)
     b = OscMessageBuilder(address=MARKERS_ADDRESS)
     b.add_arg(_int32(m.frame, "frame"), OscMessageBuilder.ARG_TYPE_INT)
     b.add_arg(m.t_src / 1e9, OscMessageBuilder.ARG_TYPE_DOUBLE)
@@ -208,6 +226,28 @@ def encode_markers_message(m: Markers) -> bytes:
         b.add_arg(y, f)
         b.add_arg(z, f)
     return bytes(b.build().dgram)
+
+
+def _check_id(label: str) -> None:
+    if "\x00" in label:
+        raise ValueError(f"marker id {label!r} contains NUL, which OSC cannot carry")
+
+
+@functools.lru_cache(maxsize=64)
+def _markers_prefix(n: int) -> bytes:
+    b = OscMessageBuilder(address=MARKERS_ADDRESS)
+    b.add_arg(0, OscMessageBuilder.ARG_TYPE_INT)
+    b.add_arg(0.0, OscMessageBuilder.ARG_TYPE_DOUBLE)
+    dgram = bytes(b.build().dgram)[:-12]  # address + ",id", without the two values
+    tags = ",id" + "sfff" * n
+    address = dgram[: dgram.index(b",id")]
+    return address + osc_types.write_string(tags)
+
+
+@functools.lru_cache(maxsize=4096)
+def _osc_string(label: str) -> bytes:
+    _check_id(label)
+    return osc_types.write_string(label)
 
 
 def body_address(name: str) -> str:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import NotIdentifiableError, TooFewFramesError
-from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time, fit_free_joints, pack_pairs
+from solver.jointfit import fill_nan_time
 from solver.preprocess import trim_and_select, validate_markers
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
@@ -582,7 +582,12 @@ class IncrementalCalibrator:
 
 
 def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
-    """Same bodies (marker sets), same tree, joint offsets within ``tol``, all identified."""
+    """Same bodies (marker sets), same tree, every joint identified in both, and joint
+    geometry unchanged within ``tol``.
+
+    Geometry is compared through distances from each joint to the markers of its two
+    bodies: they do not depend on which rest frame each fit picked (offsets do).
+    """
     if len(a.bodies) != len(b.bodies) or len(a.joints) != len(b.joints):
         return False
     ka = {frozenset(x.markers): x for x in a.bodies}
@@ -593,27 +598,31 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
     jb = {(j.parent, j.child): j for j in b.joints}
     for j in a.joints:
         other = jb.get((name_map[j.parent], name_map[j.child]))
-        if other is None:
+        if other is None or not (j.identifiable and other.identifiable):
             return False
-        if not (j.identifiable and other.identifiable):
-            return False
-        d = np.subtract(j.offset_in_parent, other.offset_in_parent)
-        if float(np.linalg.norm(d)) > tol:
+        if (
+            float(np.max(np.abs(_joint_marker_distances(a, j) - _joint_marker_distances(b, other))))
+            > tol
+        ):
             return False
     return True
 
 
+def _joint_marker_distances(s: Skeleton, j: Joint) -> Array:
+    mm = s.marker_map
+    out = []
+    for body, off in ((j.parent, j.offset_in_parent), (j.child, j.offset_in_child)):
+        labels = sorted(s.bodies[s.body_index[body]].markers)
+        out.extend(np.linalg.norm(np.subtract(mm[m].offset, off)) for m in labels)
+    return np.array(out)
+
+
 __all__ = [
-    "DISTANCE_WEIGHT",
     "CalibrationStatus",
     "FitReport",
     "FitSettings",
     "IncrementalCalibrator",
     "JointStatus",
-    "fill_nan_time",
-    "fit_free_joints",
     "fit_skeleton",
     "fit_with_report",
-    "pack_pairs",
-    "replace",
 ]

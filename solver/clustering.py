@@ -56,9 +56,9 @@ class PairDistanceStats:
         d = np.sqrt((diff**2).sum(axis=3))
         seen = np.isfinite(d)
         if self.offset is None:
-            with np.errstate(invalid="ignore"):
-                off = np.nanmedian(np.where(seen, d, np.nan), axis=0) if seen.any() else None
-            self.offset = np.nan_to_num(off if off is not None else np.zeros_like(self.n))
+            # per-pair shift (any typical distance) so the sums of squares stay small
+            cnt = seen.sum(axis=0)
+            self.offset = np.where(seen, d, 0.0).sum(axis=0) / np.maximum(cnt, 1)
         dz = np.where(seen, d - self.offset, 0.0)
         self.n += seen.sum(axis=0)
         self.s1 += dz.sum(axis=0)

@@ -173,8 +173,22 @@ def _as_float(x: ArrayLike, what: str) -> F64:
 
 
 # ---------------------------------------------------------------------- the model
+def _block_index(blocks: list[tuple[int, int]], P: int) -> NDArray[np.intp]:
+    """Flat indices into a (P, P) matrix of the 3x3 blocks whose top-left corners are given."""
+    rc = np.asarray(blocks, np.intp).reshape(-1, 2)
+    i = np.arange(3)
+    rows = rc[:, 0, None, None] + i[None, :, None]
+    cols = rc[:, 1, None, None] + i[None, None, :]
+    return (rows * P + cols).reshape(-1)
+
+
 class _Model:
-    """Index arrays and rest-aligned offsets derived once from a :class:`Skeleton`."""
+    """Index arrays and rest-aligned offsets derived once from a :class:`Skeleton`.
+
+    Layout: point-like arrays are coordinate-major, ``(N, 3, n_points)``, so sums over
+    points (paths of the tree, bodies' markers, subtrees) are single matrix products with
+    constant 0/1 matrices built here.
+    """
 
     def __init__(self, skel: Skeleton, st: IKSettings) -> None:
         B = len(skel.bodies)
@@ -185,13 +199,15 @@ class _Model:
         self.B, self.M, self.J = B, M, Jn
         self.parent = par
         self.rest = rest
+        self.rest_identity = bool(np.allclose(rest, np.eye(3), atol=1e-12, rtol=0))
         roots = np.flatnonzero(par < 0)
         self.roots = roots
         R = len(roots)
         self.R = R
+        self.P = 3 * R + 3 * B
         tree = np.zeros(B, np.intp)
         depth = np.zeros(B, np.intp)
-        for b in range(B):  # setup only (parents precede children)
+        for b in range(B):  # set-up only; parents precede children
             if par[b] < 0:
                 tree[b] = int(np.flatnonzero(roots == b)[0])
             else:
@@ -204,136 +220,175 @@ class _Model:
                 anc[b] = anc[par[b]]
                 anc[b, par[b]] = True
         self.anc = anc
-        self.children = [np.flatnonzero(par == b) for b in range(B)]
+        children = [np.flatnonzero(par == b) for b in range(B)]
+        self.par_or_self = np.where(par >= 0, par, B)  # index into [Q, I]: roots -> identity
 
-        # Rest-aligned offsets.
+        # Rest-aligned offsets (every body frame turned into world axes at rest).
         pj = np.asarray(skel.proximal_joint_index)
-        jp = np.zeros((B, 3))  # offset_in_parent of b's proximal joint, parent's rest axes
-        jc = np.zeros((B, 3))  # offset_in_child, own rest axes
+        jp = np.zeros((B, 3))  # offset_in_parent of b's proximal joint (parent's axes)
+        jc = np.zeros((B, 3))  # offset_in_child (own axes)
         for b in range(B):
             if pj[b] >= 0:
                 jt = skel.joints[pj[b]]
                 jp[b] = rest[par[b]] @ np.asarray(jt.offset_in_parent)
                 jc[b] = rest[b] @ np.asarray(jt.offset_in_child)
-        self.jp, self.jc = jp, jc
-        mbody = np.asarray(skel.marker_body_index)
-        self.mbody = mbody
-        u = np.einsum("mij,mj->mi", rest[mbody], np.asarray(skel.marker_offsets)) if M else np.zeros(
-            (0, 3)
-        )
-        self.u = u  # marker offsets from the body origin, rest axes
+        mbody = np.asarray(skel.marker_body_index).astype(np.intp)
+        u = np.zeros((M, 3))
+        if M:
+            u = np.einsum("mij,mj->mi", rest[mbody], np.asarray(skel.marker_offsets))
+        self.jp, self.jc, self.u, self.mbody = jp, jc, u, mbody
         self.mtree = tree[mbody]
-        # Which body a joint belongs to as child, in skeleton.joints order.
         self.joint_child = np.array([skel.body_index[j.child] for j in skel.joints], np.intp)
+        self.joint_child = self.joint_child.reshape(Jn)
 
-        # Chain vectors: k < B: segment vector of body k (rest vector from its parent's
-        # proximal joint to its own, rotated by the parent) - zero for roots; then M marker
-        # vectors (from the body's proximal joint); then B origin vectors (-c_b).
-        seg_off = np.where((par >= 0)[:, None], jp - jc[np.maximum(par, 0)], 0.0)
-        self.vec_body = np.concatenate([np.maximum(par, 0), mbody, np.arange(B)])
-        self.vec_off = np.concatenate([seg_off, u - jc[mbody], -jc])
-        self.K = len(self.vec_body)
-        self.k_marker = B  # first marker vector
-        self.k_origin = B + M
-        # path[b, k]: segment vector k lies on the path root -> b (k = b included).
+        # Chain vectors, per body b (all turned by Q_b): the segment vector of each child c
+        # (rest vector from b's proximal joint to c's: jp[c] - jc[b]), each marker
+        # (u_m - jc[b]), b's origin (-jc[b]); padded with zero columns.
+        cols: list[list[tuple[str, int, F64]]] = []
+        for b in range(B):
+            row = [("seg", int(c), jp[c] - jc[b]) for c in children[b]]
+            row += [("mk", int(m), u[m] - jc[b]) for m in np.flatnonzero(mbody == b)]
+            row.append(("org", b, -jc[b]))
+            cols.append(row)
+        Kb = max(len(r) for r in cols) + 1  # >= one zero column per body
+        self.Kb = Kb
+        off = np.zeros((B, 3, Kb))
+        col_seg = np.full(B, Kb - 1, np.intp)  # roots: body 0's zero column
+        col_marker = np.zeros(M, np.intp)
+        col_origin = np.zeros(B, np.intp)
+        for b, row in enumerate(cols):
+            for k, (kind, i, vec) in enumerate(row):
+                off[b, :, k] = vec
+                {"seg": col_seg, "mk": col_marker, "org": col_origin}[kind][i] = b * Kb + k
+        self.off = off
+        self.col_seg, self.col_marker, self.col_origin = col_seg, col_marker, col_origin
+        # path[b, c]: the segment vector of c lies on the path root -> b's proximal joint.
         path = np.zeros((B, B))
         for b in range(B):
             if par[b] >= 0:
                 path[b] = path[par[b]]
                 path[b, b] = 1.0
-        # Point tables: sum of chain vectors giving each marker / joint / origin.
-        pm = np.zeros((M, self.K))
-        pm[:, :B] = path[mbody]
-        pm[np.arange(M), B + np.arange(M)] = 1.0
-        po = np.zeros((B, self.K))
-        po[:, :B] = path
-        po[np.arange(B), B + M + np.arange(B)] = 1.0
-        pjt = path[self.joint_child] if Jn else np.zeros((0, B))
-        self.pm = pm
-        self.pm_T = np.ascontiguousarray(pm.T)
-        self.pts_T = np.ascontiguousarray(
-            np.concatenate([pm, po, np.pad(pjt, ((0, 0), (0, self.K - B)))], 0).T
-        )
-        self.pts_tree = np.concatenate([self.mtree, tree, tree[self.joint_child]])
-        # V index: chain vector of ancestor-or-self a in marker m's position (K = zero row).
-        vidx = np.full((M, B), self.K, np.intp)
+        nk = B * Kb
+        npts = M + B + Jn
+        pts = np.zeros((nk, npts))
+        for b in range(B):
+            segs = col_seg[path[b] > 0]
+            pts[segs, M + b] = 1.0  # origin of b = its proximal joint + origin vector
+            pts[col_origin[b], M + b] = 1.0
         for m in range(M):
-            b = mbody[m]
-            vidx[m, b] = B + m
+            pts[col_seg[path[mbody[m]] > 0], m] = 1.0
+            pts[col_marker[m], m] = 1.0
+        for j in range(Jn):
+            pts[col_seg[path[self.joint_child[j]] > 0], M + B + j] = 1.0
+        self.pts = pts
+        self.pm = np.ascontiguousarray(pts[:, :M])
+        self.pts_tree = np.concatenate([self.mtree, tree, tree[self.joint_child]])
+
+        # Normal-equation assembly by subtree moments (see _gn_step).
+        sub = np.zeros((M, B))  # sub[m, b]: b is an ancestor-or-self of marker m's body
+        for m in range(M):
+            sub[m, mbody[m]] = 1.0
+            sub[m] += anc[mbody[m]]
+        self.sub = sub
+        inc2 = np.zeros((M + B, B))  # marker -> its body; segment of c -> c's parent
+        inc2[np.arange(M), mbody] = 1.0
+        for c in range(B):
+            if par[c] >= 0:
+                inc2[M + c, par[c]] = 1.0
+        self.inc2 = inc2
+        self.col_pts = np.concatenate([col_marker, col_seg])
+        # Ancestor pairs (a strict ancestor of b; c the child of a towards b).
+        pa_, pb_, pc_ = [], [], []
+        for b in range(B):
             c = b
-            while par[c] >= 0:  # the segment vector of c hangs on its parent
-                vidx[m, par[c]] = c
+            while par[c] >= 0:
+                pa_.append(int(par[c]))
+                pb_.append(b)
+                pc_.append(c)
                 c = par[c]
-        self.vidx = vidx
-        self.tree_inc = np.zeros((M, R))
-        self.tree_inc[np.arange(M), self.mtree] = 1.0
+        self.pair_a = np.array(pa_, np.intp)
+        self.pair_b = np.array(pb_, np.intp)
+        self.pair_c_col = col_seg[np.array(pc_, np.intp)] if pc_ else np.zeros(0, np.intp)
+        self.pair_is_parent = (self.pair_a == par[self.pair_b]).astype(np.float64)
+        rot0 = 3 * R
+        blocks = [(rot0 + 3 * b, rot0 + 3 * b) for b in range(B)]
+        blocks += [(rot0 + 3 * a_, rot0 + 3 * b_) for a_, b_ in zip(pa_, pb_, strict=True)]
+        blocks += [(rot0 + 3 * b_, rot0 + 3 * a_) for a_, b_ in zip(pa_, pb_, strict=True)]
+        blocks += [(3 * tree[b], rot0 + 3 * b) for b in range(B)]
+        blocks += [(rot0 + 3 * b, 3 * tree[b]) for b in range(B)]
+        blocks += [(3 * r, 3 * r) for r in range(R)]
+        self.h_index = _block_index(blocks, self.P)
+        self.h_diag = np.arange(self.P) * (self.P + 1)
+        c2p = np.zeros((B, B))
+        for c in range(B):
+            if par[c] >= 0:
+                c2p[c, par[c]] = 1.0
+        self.c2p = c2p
         self.body_inc = np.zeros((M, B))
         self.body_inc[np.arange(M), mbody] = 1.0
-        self.n_markers_body = self.body_inc.sum(0)
+        self.tree_inc = np.zeros((M, R))
+        self.tree_inc[np.arange(M), self.mtree] = 1.0
 
-        sd = np.maximum(np.asarray(skel.marker_sd), st.sd_floor)
-        self.sd = sd
+        sd = np.maximum(np.asarray(skel.marker_sd, np.float64), st.sd_floor)
         self.w0 = 1.0 / sd**2
-        self.tau = np.maximum(st.reject_k * sd, st.reject_min)
+        tau = np.maximum(st.reject_k * sd, st.reject_min)
+        self.tau2 = tau**2
 
         # Rigidity screen: marker pairs of one body, rest distance, tolerance, incidence.
         pi, pk = [], []
         for b in range(B):
             ms = np.flatnonzero(mbody == b)
-            for a_i in range(len(ms)):
-                for a_k in range(a_i + 1, len(ms)):
-                    pi.append(ms[a_i])
-                    pk.append(ms[a_k])
-        self.pair_i = np.array(pi, np.intp)
-        self.pair_k = np.array(pk, np.intp)
-        self.pair_d0 = np.linalg.norm(u[self.pair_i] - u[self.pair_k], axis=-1)
-        self.pair_tol = np.maximum(
-            st.reject_k * np.hypot(sd[self.pair_i], sd[self.pair_k]), st.reject_min
+            for i1 in range(len(ms)):
+                for i2 in range(i1 + 1, len(ms)):
+                    pi.append(int(ms[i1]))
+                    pk.append(int(ms[i2]))
+        self.scr_i = np.array(pi, np.intp)
+        self.scr_k = np.array(pk, np.intp)
+        self.scr_d0 = np.linalg.norm(u[self.scr_i] - u[self.scr_k], axis=-1)
+        self.scr_tol = np.maximum(
+            st.reject_k * np.hypot(sd[self.scr_i], sd[self.scr_k]), st.reject_min
         )
         inc = np.zeros((len(pi), M))
-        inc[np.arange(len(pi)), self.pair_i] = 1.0
-        inc[np.arange(len(pi)), self.pair_k] = 1.0
-        self.pair_inc = inc
+        inc[np.arange(len(pi)), self.scr_i] = 1.0
+        inc[np.arange(len(pi)), self.scr_k] = 1.0
+        self.scr_inc = inc
 
         # Kabsch slots per body: its markers, then its joints to neighbours. A slot has a
         # model point (b's rest axes, from b's origin) and, for a joint, where the neighbour
-        # sees it (the neighbour's rest axes, from its origin): the proximal joint is
-        # ``offset_in_child`` in b and ``offset_in_parent`` in the parent; a distal joint to
-        # child c is ``offset_in_parent`` of c in b and ``offset_in_child`` of c in c.
+        # sees it (its rest axes, from its origin): the proximal joint is offset_in_child in
+        # b and offset_in_parent in the parent; the distal joint to child c is
+        # offset_in_parent of c in b and offset_in_child of c in c.
         slots: list[list[tuple[int, int, int, F64, F64]]] = []
         for b in range(B):
-            row = [(0, int(m), 0, u[m], np.zeros(3)) for m in np.flatnonzero(mbody == b)]
+            srow = [(0, int(m), 0, u[m], np.zeros(3)) for m in np.flatnonzero(mbody == b)]
             if par[b] >= 0:
-                row.append((1, 0, int(par[b]), jc[b], jp[b]))
-            for c in self.children[b]:
-                row.append((1, 0, int(c), jp[c], jc[c]))
-            slots.append(row)
+                srow.append((1, 0, int(par[b]), jc[b], jp[b]))
+            for c in children[b]:
+                srow.append((1, 0, int(c), jp[c], jc[c]))
+            slots.append(srow)
         S = max(1, max(len(r) for r in slots))
         self.S = S
-        self.slot_kind = np.full((B, S), -1, np.int8)
+        kind = np.full((B, S), -1, np.int8)
         self.slot_marker = np.zeros((B, S), np.intp)
         self.slot_nb = np.zeros((B, S), np.intp)
         self.slot_model = np.zeros((B, S, 3))
         self.slot_nb_off = np.zeros((B, S, 3))
-        for b, row in enumerate(slots):
-            for s, (kind, m, nb, model, nboff) in enumerate(row):
-                self.slot_kind[b, s] = kind
-                self.slot_marker[b, s] = m
-                self.slot_nb[b, s] = nb
-                self.slot_model[b, s] = model
-                self.slot_nb_off[b, s] = nboff
-        self.slot_is_marker = self.slot_kind == 0
-        self.slot_is_joint = self.slot_kind == 1
-
-        # Prior incidence D (B, B): +1 at b, -1 at its parent; D^T D for the normal matrix.
-        D = np.eye(B)
-        for b in range(B):
-            if par[b] >= 0:
-                D[b, par[b]] = -1.0
-        self.D = D
-        # Nearest-ancestor choice: score ancestors by depth so argmax picks the deepest.
+        for b, srow in enumerate(slots):
+            for k, (kd, m, nb, model, nboff) in enumerate(srow):
+                kind[b, k] = kd
+                self.slot_marker[b, k] = m
+                self.slot_nb[b, k] = nb
+                self.slot_model[b, k] = model
+                self.slot_nb_off[b, k] = nboff
+        self.slot_is_marker = kind == 0
+        self.slot_is_joint = kind == 1
+        self.slot_model_T = np.ascontiguousarray(np.swapaxes(self.slot_model, -1, -2))
+        # Nearest solved ancestor: score ancestors by depth so argmax picks the deepest.
         self.anc_score = anc * (depth[None, :] + 1.0)
-        self.P = 3 * R + 3 * B
+
+
+# Linear map from a vector (3,) to the 9 entries of -skew(v) (row-major).
+_NEG_SKEW = np.einsum("ijk->kij", EPS).reshape(3, 9)
 
 
 # ---------------------------------------------------------------------- the frame solver
@@ -342,7 +397,7 @@ class _Ref:
     """The previous pose as seen by a block of frames (leading axis N, or broadcast)."""
 
     Q: F64  # (N, B, 3, 3)
-    p: F64  # (N, R, 3)
+    p: F64  # (N, 3, R)
     valid: Bool  # (N, R)
 
 
@@ -355,252 +410,272 @@ class _Result:
     out: dict[str, NDArray[Any]] = field(default_factory=dict)
 
 
-def _fk_vecs(md: _Model, Q: F64) -> F64:
-    """Chain vectors (N, K, 3) for rotations Q (N, B, 3, 3)."""
-    return np.einsum("nkij,kj->nki", Q[:, md.vec_body], md.vec_off)
+def _fk(md: _Model, Q: F64) -> F64:
+    """All chain vectors, coordinate-major: (N, 3, B*Kb) for rotations Q (N, B, 3, 3)."""
+    n = Q.shape[0]
+    return (Q @ md.off).transpose(0, 2, 1, 3).reshape(n, 3, md.B * md.Kb)
 
 
-def _kabsch(
-    a: F64, y: F64, w: F64, min_ratio: float
-) -> tuple[F64, F64, Bool]:
+def _kabsch(a: F64, y: F64, w: F64, min_ratio: float) -> tuple[F64, F64, Bool]:
     """Weighted absolute orientation, batched: model points ``a`` onto observed ``y``.
 
     a, y : (..., S, 3); w : (..., S) weights, 0 for absent points.
     Returns rotation (..., 3, 3), origin (..., 3) with ``y ≈ origin + R a``, and whether the
-    point set determined the rotation (at least 3 points, not collinear).
+    point set determined the rotation (three or more points, not collinear).
     """
     sw = w.sum(-1)
-    ok = np.count_nonzero(w > 0, axis=-1) >= 3
-    inv = 1.0 / np.where(sw > 0, sw, 1.0)
-    abar = np.einsum("...s,...si->...i", w, a) * inv[..., None]
-    ybar = np.einsum("...s,...si->...i", w, y) * inv[..., None]
-    H = np.einsum("...s,...si,...sj->...ij", w, a - abar[..., None, :], y - ybar[..., None, :])
+    ok = (np.count_nonzero(w, axis=-1) >= 3) & (sw > 0)
+    wn = w / np.where(sw > 0, sw, 1.0)[..., None]
+    abar = (wn[..., None, :] @ a)[..., 0, :]
+    ybar = (wn[..., None, :] @ y)[..., 0, :]
+    ac = a - abar[..., None, :]
+    yc = y - ybar[..., None, :]
+    H = np.swapaxes(ac * wn[..., None], -1, -2) @ yc
     U, s, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt) * np.linalg.det(U))
-    d = np.where(d == 0, 1.0, d)
-    Vt[..., 2, :] *= d[..., None]
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    Vt[..., 2, :] *= np.where(d < 0, -1.0, 1.0)[..., None]
     R = np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)
     ok &= s[..., 1] > min_ratio * s[..., 0]
-    ok &= s[..., 0] > 0
-    origin = ybar - np.einsum("...ij,...j->...i", R, abar)
+    origin = ybar - (R @ abar[..., None])[..., 0]
     return R, origin, ok
+
+
+def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tuple[F64, Bool]:
+    """Closed-form start (rotations only): Kabsch passes, then the previous pose's local
+    rotations for what is left. Returns Q (N, B, 3, 3) and which frames used ``ref``."""
+    N, B = x0.shape[0], md.B
+    ys = x0[:, md.slot_marker]  # (N, B, S, 3) marker slots
+    wm = (usable[:, md.slot_marker] & md.slot_is_marker).astype(np.float64)
+    Q, org, solved = _kabsch(md.slot_model, ys, wm, st.kabsch_min_ratio)
+    for _ in range(st.kabsch_passes - 1):
+        n_i, b_i = np.nonzero(~solved)
+        if n_i.size == 0:
+            break
+        nb = md.slot_nb[b_i]  # (L, S)
+        n_col = n_i[:, None]
+        nbs = solved[n_col, nb] & md.slot_is_joint[b_i]
+        if not nbs.any():
+            break
+        jw = (Q[n_col, nb] @ md.slot_nb_off[b_i][..., None])[..., 0] + org[n_col, nb]
+        y = np.where(nbs[..., None], jw, ys[n_i, b_i])
+        Rk, ok_org, ok = _kabsch(md.slot_model[b_i], y, wm[n_i, b_i] + nbs, st.kabsch_min_ratio)
+        n_ok, b_ok = n_i[ok], b_i[ok]
+        Q[n_ok, b_ok] = Rk[ok]
+        org[n_ok, b_ok] = ok_org[ok]
+        solved[n_ok, b_ok] = True
+    uses_ref = np.zeros(N, bool)
+    if not solved.all():
+        # Q_b = Q_s · Q_ref_s⁻¹ · Q_ref_b for the nearest solved ancestor s (Q_ref_b when
+        # none is solved): the previous frame's local rotations below s.
+        need = ~solved
+        uses_ref = need.any(-1)
+        score = np.where(solved[:, None, :], md.anc_score[None], 0.0)
+        s_idx = np.argmax(score, axis=-1)  # (N, B)
+        has_s = score.max(-1) > 0
+        n_ix = np.arange(N)[:, None]
+        refQ = np.broadcast_to(ref.Q, (N, B, 3, 3))
+        comp = Q[n_ix, s_idx] @ np.swapaxes(refQ[n_ix, s_idx], -1, -2) @ refQ
+        Q = np.where(need[..., None, None], np.where(has_s[..., None, None], comp, refQ), Q)
+    return Q, uses_ref
 
 
 def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
     """Solve N frames (x: (N, M, 3), NaN = missing) given each frame's previous pose."""
     N = x.shape[0]
-    B, M, R = md.B, md.M, md.R
-    vis = np.isfinite(x).all(-1) & (np.abs(x) < _MAX_ABS).all(-1)
+    B, M, R, P = md.B, md.M, md.R, md.P
+    with np.errstate(invalid="ignore"):
+        vis = (np.abs(x) < _MAX_ABS).all(-1)  # NaN compares False
     x0 = np.where(vis[..., None], x, 0.0)
-    uses_ref = np.zeros(N, bool)
+    xT = np.ascontiguousarray(x0.transpose(0, 2, 1))  # (N, 3, M)
 
-    # 1. rigidity screen ------------------------------------------------------------
-    if len(md.pair_i):
-        d = np.linalg.norm(x0[:, md.pair_i] - x0[:, md.pair_k], axis=-1)
-        both = vis[:, md.pair_i] & vis[:, md.pair_k]
-        dev = np.abs(d - md.pair_d0)
-        good = (both & (dev <= md.pair_tol)).astype(np.float64)
-        bad = (both & (dev > md.pair_tol)).astype(np.float64)
-        suspect = (bad @ md.pair_inc) > (good @ md.pair_inc)
-        usable = vis & ~suspect
-    else:
-        usable = vis.copy()
+    # 1. rigidity screen: pairwise distances within a body do not depend on the pose.
+    usable = vis
+    if md.scr_i.size:
+        dv = x0[:, md.scr_i] - x0[:, md.scr_k]
+        dev = np.abs(np.sqrt((dv * dv).sum(-1)) - md.scr_d0)
+        both = vis[:, md.scr_i] & vis[:, md.scr_k]
+        good = both & (dev <= md.scr_tol)
+        bad = both & ~good
+        usable = vis & ((bad @ md.scr_inc) <= (good @ md.scr_inc))
 
-    # 2. closed-form start ----------------------------------------------------------
-    Q = np.broadcast_to(np.eye(3), (N, B, 3, 3)).copy()
-    org = np.zeros((N, B, 3))
-    solved = np.zeros((N, B), bool)
-    ys = x0[:, md.slot_marker]  # (N, B, S, 3): marker slots (joint slots filled per pass)
-    wm = (usable[:, md.slot_marker] & md.slot_is_marker).astype(np.float64)
-    for pas in range(st.kabsch_passes):
-        if pas == 0:
-            Rk, ok_org, ok = _kabsch(
-                np.broadcast_to(md.slot_model, (N, B, md.S, 3)), ys, wm, st.kabsch_min_ratio
-            )
-            Q, org, solved = Rk, ok_org, ok
-            continue
-        todo = ~solved
-        if not todo.any():
-            break
-        n_i, b_i = np.nonzero(todo)
-        nb = md.slot_nb[b_i]  # (L, S)
-        nbs = solved[n_i[:, None], nb] & md.slot_is_joint[b_i]
-        if not nbs.any():
-            break
-        jw = np.einsum("lsij,lsj->lsi", Q[n_i[:, None], nb], md.slot_nb_off[b_i])
-        jw += org[n_i[:, None], nb]
-        y = np.where(nbs[..., None], jw, ys[n_i, b_i])
-        w = wm[n_i, b_i] + nbs
-        Rk, ok_org, ok = _kabsch(md.slot_model[b_i], y, w, st.kabsch_min_ratio)
-        n_ok, b_ok = n_i[ok], b_i[ok]
-        Q[n_ok, b_ok] = Rk[ok]
-        org[n_ok, b_ok] = ok_org[ok]
-        solved[n_ok, b_ok] = True
-    Q = np.where(solved[..., None, None], Q, np.eye(3))
-    if not solved.all():
-        # Unsolved bodies: previous local rotations composed onto the nearest solved
-        # ancestor: Q_b = Q_s · Q_ref_s⁻¹ · Q_ref_b (Q_ref_b alone when none is solved).
-        need = ~solved
-        uses_ref |= need.any(-1)
-        score = np.where(solved[:, None, :], md.anc_score[None], 0.0)
-        s_idx = np.argmax(score, axis=-1)  # (N, B)
-        has_s = score.max(-1) > 0
-        n_ix = np.arange(N)[:, None]
-        Qs = Q[n_ix, s_idx]
-        Qrs = ref.Q[n_ix, s_idx]
-        comp = Qs @ np.swapaxes(Qrs, -1, -2) @ ref.Q
-        Qnew = np.where(has_s[..., None, None], comp, ref.Q)
-        Q = np.where(need[..., None, None], Qnew, Q)
-
-    vecs = _fk_vecs(md, Q)
-    rel = np.einsum("mk,nki->nmi", md.pm, vecs)  # marker minus its root origin
-    # A tree whose markers were all set aside by the screen starts from all it has seen.
-    wstart = np.where(usable, md.w0, 0.0)
-    fallback = ((wstart @ md.tree_inc) <= 0)[:, md.mtree]
-    wtree = np.where(fallback & vis, md.w0, wstart)
-    sw = wtree @ md.tree_inc  # (N, R)
-    p = np.einsum("nm,mr,nmi->nri", wtree, md.tree_inc, x0 - rel)
-    p /= np.where(sw > 0, sw, 1.0)[..., None]
+    # 2. closed-form start.
+    Q, uses_ref = _start(md, st, x0, usable, ref)
+    VT = _fk(md, Q)
+    rel = (VT.reshape(3 * N, -1) @ md.pm).reshape(N, 3, M)  # marker minus its root origin
+    wst = np.where(usable, md.w0, 0.0)
+    fallback = ((wst @ md.tree_inc) <= 0)[:, md.mtree]  # screen left the tree nothing
+    wst = np.where(fallback & vis, md.w0, wst)
+    sw = wst @ md.tree_inc  # (N, R)
+    p = (((xT - rel) * wst[:, None, :]).reshape(3 * N, M) @ md.tree_inc).reshape(N, 3, R)
+    p /= np.where(sw > 0, sw, 1.0)[:, None, :]
     held = sw <= 0  # (N, R): the tree has no marker at all this frame
     if held.any():
         uses_ref |= held.any(-1)
-        p = np.where(held[..., None], ref.p, p)
+        p = np.where(held[:, None, :], ref.p, p)
+    held_b = held[:, md.tree]
 
-    # 3. Gauss-Newton ---------------------------------------------------------------
-    inl = usable
-    active = np.ones(N, bool)
-    conv = np.zeros(N, bool)
-    iters = np.zeros(N, np.int64)
-    lam = np.zeros((N, B))
+    # 3. Gauss-Newton.
+    inl = usable.copy()
     prior_body = np.zeros((N, B), bool)
-    idx = np.arange(N)
-    eye3 = np.eye(3)
+    iters = np.zeros(N, np.int64)
+    a = np.arange(N)  # frames still iterating
+    conv = np.zeros(N, bool)
     lam_p = 1.0 / st.prior_sd**2
     for it in range(st.max_iter + 1):
-        a = idx[active]
-        if a.size == 0:
-            break
-        Qa, pa, xa, va = Q[a], p[a], x0[a], vis[a]
-        vecs = _fk_vecs(md, Qa)
-        xh = np.einsum("mk,nki->nmi", md.pm, vecs) + pa[:, md.mtree]
-        r = xa - xh
+        Qa, pa = Q[a], p[a]
+        VT = _fk(md, Qa)
+        n = a.size
+        r = xT[a] - (VT.reshape(3 * n, -1) @ md.pm).reshape(n, 3, M) - pa[:, :, md.mtree]
         if it > 0:
-            e = np.linalg.norm(r, axis=-1)
-            new_inl = va & (e < md.tau)
+            new_inl = vis[a] & ((r * r).sum(1) < md.tau2)
             changed = (new_inl != inl[a]).any(-1)
             inl[a] = new_inl
-            stop = conv[a] & ~changed
-            if it == st.max_iter:
-                stop[:] = True
-            if stop.any():
-                active[a[stop]] = False
-                keep = ~stop
-                a, Qa, pa, r, vecs = a[keep], Qa[keep], pa[keep], r[keep], vecs[keep]
-                if a.size == 0:
+            go = ~(conv[a] & ~changed) if it < st.max_iter else np.zeros(n, bool)
+            if not go.all():
+                a, Qa, pa, VT, r = a[go], Qa[go], pa[go], VT[go], r[go]
+                n = a.size
+                if n == 0:
                     break
         ia = inl[a]
         w = np.where(ia, md.w0, 0.0)
-        n = a.size
-        nin = ia.astype(np.float64) @ md.body_inc  # (n, B) kept markers per body
-        pb = (nin <= st.prior_max_markers) & ~held[a][:, md.tree]
+        pb = ((ia @ md.body_inc) <= st.prior_max_markers) & ~held_b[a]
         prior_body[a] = pb
-        lam_a = np.where(pb, lam_p, 0.0)
-        lam[a] = lam_a
-        uses_ref[a] |= pb.any(-1)
-        r = np.where(ia[..., None], r, 0.0)
-        # Normal equations.
-        vpad = np.concatenate([vecs, np.zeros((n, 1, 3))], axis=1)
-        V = vpad[:, md.vidx].reshape(n, M, 3 * B)
-        wV = V * w[..., None]
-        K2 = np.swapaxes(wV, -1, -2) @ V  # (n, 3B, 3B)
-        K4 = K2.reshape(n, B, 3, B, 3)
-        tr = np.einsum("naibi->nab", K4)
-        H = np.zeros((n, md.P, md.P))
-        Hrr = H[:, 3 * R :, 3 * R :].reshape(n, B, 3, B, 3)
-        Hrr[...] = -K4.transpose(0, 3, 2, 1, 4)
-        Hrr += tr[:, :, None, :, None] * eye3[None, None, :, None, :]
-        C = (np.swapaxes(wV, -1, -2) @ r).reshape(n, B, 3, 3)
-        g = np.empty((n, md.P))
-        g[:, 3 * R :] = np.einsum("ijk,najk->nai", EPS, C).reshape(n, 3 * B)
-        wt = w @ md.tree_inc  # (n, R)
-        g[:, : 3 * R] = np.einsum("mr,nm,nmi->nri", md.tree_inc, w, r).reshape(n, 3 * R)
-        Sv = np.einsum("mr,nmj->nrj", md.tree_inc, wV).reshape(n, R, B, 3)
-        Hpr = np.einsum("ijk,nrak->nriaj", EPS, Sv)  # -skew(S)[i, j] = EPS[i, j, k] S[k]
-        H[:, : 3 * R, 3 * R :] = Hpr.reshape(n, 3 * R, 3 * B)
-        H[:, 3 * R :, : 3 * R] = np.swapaxes(H[:, : 3 * R, 3 * R :], -1, -2)
-        Hpp = H[:, : 3 * R, : 3 * R].reshape(n, R, 3, R, 3)
-        for rr in range(R):  # R is 1 or 2: a tiny setup-sized loop
-            Hpp[:, rr, :, rr, :] = wt[:, rr, None, None] * eye3
-        if pb.any():
-            # Prior residual e_b = Q_b vee(L_ref⁻¹ L_b), Jacobian +I at b, -I at its parent.
-            par = np.maximum(md.parent, 0)
-            isroot = md.parent < 0
-            Qp = np.where(isroot[None, :, None, None], eye3, Qa[:, par])
-            Qrp = np.where(isroot[None, :, None, None], eye3, ref.Q[a][:, par])
-            L = np.swapaxes(Qp, -1, -2) @ Qa
-            Lr = np.swapaxes(Qrp, -1, -2) @ ref.Q[a]
-            E = np.swapaxes(Lr, -1, -2) @ L
-            eb = np.einsum("nbij,nbj->nbi", Qa, vee_skew_part(E))
-            DtLD = np.einsum("bc,nb,bd->ncd", md.D, lam_a, md.D)
-            Hrr += DtLD[:, :, None, :, None] * eye3[None, None, :, None, :]
-            g[:, 3 * R :] -= np.einsum("bc,nb,nbi->nci", md.D, lam_a, eb).reshape(n, 3 * B)
-        dg = np.einsum("nii->ni", H)
-        mu = st.damping * dg.mean(-1) + 1e-12
-        H[:, np.arange(md.P), np.arange(md.P)] += mu[:, None] + st.damping * dg
-        step = np.linalg.solve(H, g[..., None])[..., 0]
-        dp = step[:, : 3 * R].reshape(n, R, 3)
+        any_prior = pb.any(-1)
+        uses_ref[a] |= any_prior
+        lam = np.where(pb, lam_p, 0.0) if any_prior.any() else None
+        step = _gn_step(md, Qa, VT, r, w, lam, ref, a)
+        dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
         dr = step[:, 3 * R :].reshape(n, B, 3)
-        ang = np.linalg.norm(dr, axis=-1)
+        ang = np.sqrt((dr * dr).sum(-1))
         big = ang > st.max_step
         if big.any():
-            dr = np.where(big[..., None], dr * (st.max_step / np.maximum(ang, 1e-300))[..., None], dr)
+            dr = dr * np.where(big, st.max_step / np.where(big, ang, 1.0), 1.0)[..., None]
         Q[a] = exp_so3(dr) @ Qa
         p[a] = pa + dp
         iters[a] += 1
-        conv[a] = (ang.max(-1) < st.tol_rot) & (np.abs(dp).max(axis=(-1, -2)) < st.tol_pos)
+        conv[a] = (ang.max(-1) < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
 
-    # 4. outputs --------------------------------------------------------------------
-    vecs = _fk_vecs(md, Q)
-    pts = np.einsum("kp,nki->npi", md.pts_T, vecs) + p[:, md.pts_tree]
-    xh = pts[:, :M]
-    origins = pts[:, M : M + B]
-    joints = pts[:, M + B :]
-    e = np.linalg.norm(x0 - xh, axis=-1)
-    # ``inl`` is the kept set tested against the final pose (the one the last step used,
-    # unless the iteration cap stopped a frame whose set was still changing).
+    # 4. outputs.
+    VT = _fk(md, Q)
+    pts = (VT.reshape(3 * N, -1) @ md.pts).reshape(N, 3, -1) + p[:, :, md.pts_tree]
+    pts = pts.transpose(0, 2, 1)
+    r = xT - pts[:, :M].transpose(0, 2, 1)
+    e2 = (r * r).sum(1)
     rejected = vis & ~inl
-    ninl = inl.astype(np.float64) @ md.body_inc
-    sse = np.where(inl, e * e, 0.0) @ md.body_inc
-    err = np.sqrt(sse / np.where(ninl > 0, ninl, 1.0))
-    err = np.where(ninl > 0, err, np.nan)
-    held_b = held[:, md.tree]
-    flags = np.zeros((N, B), np.uint8)
-    flags |= np.where(ninl >= 2, SOLVED_FROM_MARKERS, 0).astype(np.uint8)
-    flags |= np.where(prior_body & ~held_b, FROM_PRIOR, 0).astype(np.uint8)
-    flags |= np.where((rejected.astype(np.float64) @ md.body_inc) > 0, OUTLIER_REJECTED, 0).astype(
-        np.uint8
-    )
+    ninl = inl @ md.body_inc
+    err = np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.where(ninl > 0, ninl, 1.0))
+    err[ninl <= 0] = np.nan
+    flags = np.where(ninl >= 2, SOLVED_FROM_MARKERS, 0).astype(np.uint8)
+    flags |= np.where(prior_body, FROM_PRIOR, 0).astype(np.uint8)
+    flags |= np.where((rejected @ md.body_inc) > 0, OUTLIER_REJECTED, 0).astype(np.uint8)
     flags |= np.where(held_b, HELD | FROM_PRIOR, 0).astype(np.uint8)
     valid = ~held | ref.valid
-    Wrot = Q @ md.rest
-    par = np.maximum(md.parent, 0)
-    Qp = np.where((md.parent < 0)[None, :, None, None], np.eye(3), Q[:, par])
-    Lloc = np.swapaxes(Qp, -1, -2) @ Q
+    Qx = np.concatenate([Q, np.broadcast_to(np.eye(3), (N, 1, 3, 3))], axis=1)
+    Lloc = np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q
+    Wrot = Q if md.rest_identity else Q @ md.rest
     quats = quat_from_matrix(np.concatenate([Wrot, Lloc], axis=1))
-    bad_b = ~valid[:, md.tree]
     out: dict[str, NDArray[Any]] = {
-        "body_positions": np.where(bad_b[..., None], np.nan, origins),
-        "body_rotations": np.where(bad_b[..., None], np.nan, quats[:, :B]),
-        "local_rotations": np.where(bad_b[..., None], np.nan, quats[:, B:]),
-        "joint_positions": np.where(bad_b[:, md.joint_child][..., None], np.nan, joints),
-        "root_positions": np.where(~valid[..., None], np.nan, p),
+        "body_positions": pts[:, M : M + B],
+        "body_rotations": quats[:, :B],
+        "local_rotations": quats[:, B:],
+        "joint_positions": pts[:, M + B :],
+        "root_positions": p.transpose(0, 2, 1).copy(),
         "err": err,
         "flags": flags,
         "rejected": rejected,
         "n_used": inl.sum(-1).astype(np.int64),
         "iterations": iters,
     }
+    if not valid.all():  # a held tree with no pose ever solved: nothing to say
+        bad = ~valid[:, md.tree]
+        for k, ax in (("body_positions", bad), ("body_rotations", bad), ("local_rotations", bad)):
+            out[k] = np.where(ax[..., None], np.nan, out[k])
+        out["joint_positions"] = np.where(
+            bad[:, md.joint_child][..., None], np.nan, out["joint_positions"]
+        )
+        out["root_positions"] = np.where(~valid[..., None], np.nan, out["root_positions"])
     return _Result(Q=Q, p=p, valid=valid, uses_ref=uses_ref, out=out)
+
+
+def _gn_step(
+    md: _Model,
+    Q: F64,
+    VT: F64,
+    r: F64,
+    w: F64,
+    lam: F64 | None,
+    ref: _Ref,
+    a: NDArray[np.intp],
+) -> F64:
+    """One Gauss-Newton step for n frames: returns (n, P) = [root origins (R, 3), δ (B, 3)].
+
+    With ``v_ma`` the chain vector of rotation ``a`` in marker ``m`` (zero unless ``a`` is
+    an ancestor-or-self of the marker's body), the normal blocks are
+    ``H_ab = Σ_m w_m ((v_ma·v_mb) I - v_mb v_maᵀ)``. For an ancestor ``a`` of ``b``,
+    ``v_ma`` is the same segment vector ``s_c`` for every marker below ``b`` (``c`` the child
+    of ``a`` towards ``b``), so every block needs only per-body subtree moments: the weight
+    ``W_b``, the first moment ``S_b = Σ w v_mb`` and second ``T_b = Σ w v_mb v_mbᵀ``, each
+    a sum of a body's own markers and its children's segment vectors weighted by their
+    subtree weights: O(M + B) per frame instead of O(M B²).
+    """
+    n = Q.shape[0]
+    B, M, R, P = md.B, md.M, md.R, md.P
+    Wsub = w @ md.sub  # (n, B)
+    pts = VT[:, :, md.col_pts]  # (n, 3, M + B): marker vectors, then segment vectors
+    om = np.concatenate([w, Wsub], axis=-1)
+    wp = pts * om[:, None, :]
+    inc2 = md.inc2
+    S = (wp.reshape(3 * n, -1) @ inc2).reshape(n, 3, B)
+    T = ((wp[:, :, None, :] * pts[:, None, :, :]).reshape(9 * n, -1) @ inc2).reshape(n, 3, 3, B)
+    wr = r * w[:, None, :]
+    Rsub = (wr.reshape(3 * n, M) @ md.sub).reshape(n, 3, B)
+    y = np.concatenate([wr, Rsub], axis=-1)
+    cr = pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)]
+    g_rot = (cr.reshape(3 * n, -1) @ inc2).reshape(n, 3, B).transpose(0, 2, 1)
+    g_p = Rsub[:, :, md.roots].transpose(0, 2, 1)
+    eye = np.eye(3)
+    # Blocks in the order of md.h_index.
+    tr = T[:, 0, 0] + T[:, 1, 1] + T[:, 2, 2]  # (n, B)
+    diag_s = tr
+    if lam is not None:
+        diag_s = tr + lam + lam @ md.c2p
+    diag = diag_s[..., None, None] * eye - T.transpose(0, 3, 1, 2)
+    sc = VT[:, :, md.pair_c_col]  # (n, 3, L)
+    Sb = S[:, :, md.pair_b]
+    pdot = (sc * Sb).sum(1)
+    if lam is not None:
+        pdot = pdot - lam[:, md.pair_b] * md.pair_is_parent
+    pair = pdot[..., None, None] * eye - (Sb[:, :, None, :] * sc[:, None, :, :]).transpose(
+        0, 3, 1, 2
+    )
+    rr = (S.transpose(0, 2, 1) @ _NEG_SKEW).reshape(n, B, 3, 3)  # -skew(S_a)
+    pp = Wsub[:, md.roots][..., None, None] * eye
+    blk = np.concatenate(
+        [diag, pair, np.swapaxes(pair, -1, -2), rr, np.swapaxes(rr, -1, -2), pp], axis=1
+    )
+    H = np.zeros((n, P * P))
+    H[:, md.h_index] = blk.reshape(n, -1)
+    g = np.concatenate([g_p.reshape(n, 3 * R), g_rot.reshape(n, 3 * B)], axis=-1)
+    if lam is not None:
+        # Prior residual e_b = Q_b vee(L_ref⁻¹ L_b); its Jacobian is +I at b, -I at b's
+        # parent, so the gradient gets -λe at b and +λe at the parent.
+        refQ = np.broadcast_to(ref.Q, (ref.Q.shape[0] if ref.Q.shape[0] > 1 else 1, B, 3, 3))
+        rq = refQ[a] if refQ.shape[0] > 1 else np.broadcast_to(refQ, (n, B, 3, 3))
+        Qx = np.concatenate([Q, np.broadcast_to(eye, (n, 1, 3, 3))], axis=1)
+        Rx = np.concatenate([rq, np.broadcast_to(eye, (n, 1, 3, 3))], axis=1)
+        L = np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q
+        Lr = np.swapaxes(Rx[:, md.par_or_self], -1, -2) @ rq
+        e = (Q @ vee_skew_part(np.swapaxes(Lr, -1, -2) @ L)[..., None])[..., 0]
+        le = e * lam[..., None]
+        g[:, 3 * R :] -= (le - np.swapaxes(md.c2p.T @ le, 0, 0)).reshape(n, 3 * B) * 0 + (
+            le - (md.c2p.T @ le)
+        ).reshape(n, 3 * B)
+    dg = H[:, md.h_diag]
+    H[:, md.h_diag] = dg * (1.0 + _DAMP) + (_DAMP * dg.mean(-1) + 1e-12)[:, None]
+    return np.linalg.solve(H.reshape(n, P, P), g[..., None])[..., 0]
+
+
+_DAMP = 1e-9
 
 
 # ---------------------------------------------------------------------- public API
@@ -755,9 +830,7 @@ class PoseSolver:
                 outs[k].append(blk[k])
             if progress is not None:
                 progress(min(T, s0 + ch), T)
-        cat = {
-            k: (np.concatenate(v, 0) if v else _empty(k, md)) for k, v in outs.items()
-        }
+        cat = {k: (np.concatenate(v, 0) if v else _empty(k, md)) for k, v in outs.items()}
         return Poses(
             body_names=self.skeleton.body_names,
             joint_names=self.skeleton.joint_names,

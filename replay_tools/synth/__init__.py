@@ -27,6 +27,7 @@ from replay_tools.synth.cases import (
     case_names,
     generate,
     make_case,
+    with_limb_occluded,
 )
 from replay_tools.synth.skin import OcclusionSettings, SkinSettings
 from replay_tools.synth.truth import (
@@ -62,4 +63,5 @@ __all__ = [
     "make_case",
     "read_synth",
     "truth_paths",
+    "with_limb_occluded",
 ]

@@ -22,7 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay_tools.synth.bodies import Body, chain_body, human_body
-from replay_tools.synth.motion import floor_lift, forward_kinematics, range_of_motion
+from replay_tools.synth.motion import (
+    Kinematics,
+    floor_lift,
+    forward_kinematics,
+    range_of_motion,
+)
 from replay_tools.synth.skin import (
     OcclusionSettings,
     SkinSettings,
@@ -57,6 +62,9 @@ class Subject:
     centre: tuple[float, float] = (0.0, 0.0)
     roam: float = 1.2
     still: bool = False
+    keep: frozenset[str] | None = None
+    """Labels of the markers to output (None: all). The body moves and its skin is drawn
+    as with every marker, so a sparse take is the full take with columns removed."""
 
 
 @dataclass(frozen=True)
@@ -139,52 +147,47 @@ def generate(
         kin = forward_kinematics(body, motion)
         labels, seg, off = marker_tables(body)
         if body.kind == "human":
-            # Keep the soles, hand tips and every joint above the floor. Only the body's own
-            # geometry counts (not its markers), so ``sparse`` moves exactly like ``human``.
-            pts = [(i, p) for i, sg in enumerate(body.segments) for p in sg.contacts]
-            pts += [(i, sg.end) for i, sg in enumerate(body.segments) if sg.end is not None]
-            pts_seg = np.array([i for i, _ in pts], dtype=np.intp)
-            pts_off = np.array([p for _, p in pts], dtype=np.float64).reshape(-1, 3)
-            lowest = np.minimum(
-                np.min(carry(kin, pts_seg, pts_off)[..., 2], axis=1),
-                np.min(kin.positions[..., 2], axis=1),
-            )
-            kin = kin.shifted(floor_lift(lowest, rate, clearance=0.0))
+            kin = kin.shifted(floor_lift(_lowest_point(body, kin), rate, clearance=0.0))
         skinned = skin_markers(body, kin, rate, settings.skin, _rng(seed, k, _SKIN))
-        markers.append(skinned.markers)
+        sel = np.array(
+            [i for i, lab in enumerate(labels) if subj.keep is None or lab in subj.keep],
+            dtype=np.intp,
+        )
+        labels, seg, off = tuple(labels[i] for i in sel), seg[sel], off[sel]
+        markers.append(skinned.markers[:, sel])
         S = len(body.segments)
         for i in range(S):
-            groups.append(list(n_m + np.flatnonzero(seg == i)))
+            groups.append([n_m + int(v) for v in np.flatnonzero(seg == i)])
         n_m += len(labels)
 
         shift = np.array([subj.centre[0], subj.centre[1], 0.0])
         origins = rest_origins(body) + shift
         joint_seg = [i for i, s in enumerate(body.segments) if s.joint is not None]
-        S_ = body.segments
+        segs = body.segments
         parts["seg"].append(
             {
-                "names": [s.name for s in S_],
-                "parents": [s.parent for s in S_],
+                "names": [s.name for s in segs],
+                "parents": [s.parent for s in segs],
                 "pos": kin.positions,
                 "rot": kin.rotations,
                 "loc": kin.local_rotations,
                 "rest": origins,
                 "ends": np.array(
-                    [s.end if s.end is not None else (np.nan,) * 3 for s in S_], dtype=np.float64
+                    [s.end if s.end is not None else (np.nan,) * 3 for s in segs], dtype=np.float64
                 ),
             }
         )
-        jspecs = [S_[i].joint for i in joint_seg]
+        jspecs = [segs[i].joint for i in joint_seg]
         parts["joint"].append(
             {
                 "names": [j.name for j in jspecs if j is not None],
-                "pairs": [(S_[i].parent, S_[i].name) for i in joint_seg],
+                "pairs": [(segs[i].parent, segs[i].name) for i in joint_seg],
                 "kinds": [j.kind for j in jspecs if j is not None],
                 "seqs": [j.seq for j in jspecs if j is not None],
                 "centres": kin.joint_centres,
                 "angles": motion.joint_angles,
                 "rest": origins[joint_seg],
-                "offsets": np.array([S_[i].origin for i in joint_seg]).reshape(-1, 3),
+                "offsets": np.array([segs[i].origin for i in joint_seg]).reshape(-1, 3),
                 "axes": np.array(
                     [_hinge_axis(j.kind, j.seq) for j in jspecs if j is not None]
                 ).reshape(-1, 3),
@@ -194,12 +197,12 @@ def generate(
         parts["mk"].append(
             {
                 "labels": list(labels),
-                "segs": [S_[i].name for i in seg],
-                "blend": list(skinned.blend_segment),
+                "segs": [segs[i].name for i in seg],
+                "blend": [skinned.blend_segment[i] for i in sel],
                 "rest": origins[seg] + off,
                 "off": off,
-                "amp": skinned.amplitude,
-                "bw": skinned.blend_weight,
+                "amp": skinned.amplitude[sel],
+                "bw": skinned.blend_weight[sel],
             }
         )
 
@@ -287,6 +290,47 @@ def generate(
     return SynthTake(take=take, truth=truth)
 
 
+def _lowest_point(body: Body, kin: Kinematics) -> Array:
+    """(T,) height of the body's lowest point: sole contacts, end sites, joints, markers.
+
+    Every marker of the body counts, also those a ``keep`` filter drops later, so a sparse
+    take moves exactly like the full one. A marker is a ball of about 7 mm radius on the
+    skin, so its centre may come no closer to the floor than that.
+    """
+    _, seg, off = marker_tables(body)
+    pts = [(i, p) for i, sg in enumerate(body.segments) for p in sg.contacts]
+    pts += [(i, sg.end) for i, sg in enumerate(body.segments) if sg.end is not None]
+    lowest = np.min(kin.positions[..., 2], axis=1)
+    if pts:
+        pts_seg = np.array([i for i, _ in pts], dtype=np.intp)
+        pts_off = np.array([p for _, p in pts], dtype=np.float64).reshape(-1, 3)
+        lowest = np.minimum(lowest, np.min(carry(kin, pts_seg, pts_off)[..., 2], axis=1))
+    if len(seg):
+        lowest = np.minimum(lowest, np.min(carry(kin, seg, off)[..., 2], axis=1) - 0.007)
+    return lowest
+
+
+def with_limb_occluded(synth: SynthTake, segment: str, t0: float, t1: float) -> SynthTake:
+    """A copy of ``synth`` with ``segment`` and everything below it hidden in [t0, t1) s.
+
+    For inverse-kinematics tests on an existing take: the truth is unchanged, so what the
+    solver reconstructs for the hidden limb can be compared with it.
+    """
+    tr = synth.truth
+    below = set(tr.descendants(segment))
+    cols = [m for m, s in enumerate(tr.marker_segments) if s in below]
+    a = max(0, math.floor(t0 * tr.rate))
+    b = min(tr.n_frames, math.ceil(t1 * tr.rate))
+    markers = synth.take.markers.copy()
+    markers[a:b, cols] = np.nan
+    take = replace(
+        synth.take,
+        markers=markers,
+        notes=(*synth.take.notes, f"{segment} and below hidden from {t0:g} s to {t1:g} s"),
+    )
+    return SynthTake(take=take, truth=tr)
+
+
 def _hinge_axis(kind: str, seq: str) -> tuple[float, float, float]:
     if kind != "hinge":
         return (math.nan, math.nan, math.nan)
@@ -320,7 +364,8 @@ def _human(seed: int, o: Mapping[str, Any], still: bool = False) -> list[Subject
 
 
 def _sparse(seed: int, o: Mapping[str, Any]) -> list[Subject]:
-    return [Subject(body=_human(seed, o)[0].body.sparse())]
+    body = _human(seed, o)[0].body
+    return [Subject(body=body, keep=frozenset(m.label for _, m in body.markers if m.sparse))]
 
 
 def _two(seed: int, o: Mapping[str, Any]) -> list[Subject]:

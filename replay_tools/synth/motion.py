@@ -260,17 +260,21 @@ def forward_kinematics(body: Body, motion: Motion) -> Kinematics:
     return kin
 
 
-def floor_lift(min_z: Array, rate: float, clearance: float = 0.01) -> Array:
-    """(T,) upward shift that keeps ``min_z`` (T,) at or above ``clearance`` metres.
+def floor_lift(min_z: Array, rate: float, clearance: float = 0.0, stand: bool = True) -> Array:
+    """(T,) vertical shift that keeps ``min_z`` (T,) at or above ``clearance`` metres.
 
-    A subject lifting a leg or pointing the toes would otherwise push feet through the
-    floor. The shift is max-filtered and smoothed so the root's vertical motion stays
-    smooth (its acceleration drives the soft-tissue wobble), then floored at the exact
-    requirement.
+    With ``stand`` the subject stands on the floor: the lowest sole point is brought down
+    to it (a subject flexing both hips and knees squats rather than hovering), otherwise
+    the shift only lifts feet that would go through the floor. The shift is smoothed so the
+    root's vertical motion stays smooth (its acceleration drives the soft-tissue wobble);
+    where smoothing would sink a foot the exact requirement wins.
     """
-    need = np.maximum(0.0, clearance - min_z)
-    if not need.any():
-        return need
+    need = clearance - min_z
+    if not stand:
+        need = np.maximum(0.0, need)
+        if not need.any():
+            return need
+    # A max filter 6 sigma wide first, so the smoothed curve stays above the requirement.
     w = max(1, round(0.6 * rate))
-    smooth = gaussian_filter1d(maximum_filter1d(need, size=w, mode="nearest"), 0.12 * rate)
+    smooth = gaussian_filter1d(maximum_filter1d(need, size=w, mode="nearest"), 0.1 * rate)
     return np.maximum(smooth, need)

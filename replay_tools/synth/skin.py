@@ -283,8 +283,8 @@ def skin_markers(
         nb = np.array([index[bseg[m]] for m in blended], dtype=np.intp)
         rest_world = origins[seg[blended]] + off[blended]
         nb_pos = carry(kin, nb, rest_world - origins[nb])
-        w = bw[blended][None, :, None]
-        out[:, blended] = (1.0 - w) * rigid[:, blended] + w * nb_pos
+        wb = bw[blended][None, :, None]
+        out[:, blended] = (1.0 - wb) * rigid[:, blended] + wb * nb_pos
     if np.any(amp > 0) and M:
         d_body = _wobble(body, kin, rigid, seg, rate, settings, rng) * amp[None, :, None]
         out += _to_world(kin.matrices, seg, d_body)
@@ -351,6 +351,7 @@ def occlusion_mask(
     weight = rng.gamma(2.0, 1.0, size=M)
     weight /= weight.sum()
     lo, hi = settings.burst
+    hi = min(hi, max(lo, T / rate / 20.0))  # short takes: shorter bursts, or one overshoots
     mean_len = (hi - lo) / math.log(hi / lo) * rate if hi > lo else lo * rate
     n_clusters = max(1, round(T / rate / 4.0))
     centres = rng.uniform(0, T, size=n_clusters)
@@ -376,12 +377,12 @@ def occlusion_mask(
         whole = rng.random(n) < settings.segment_wide
         rows_m, rows_s, rows_e = [marker[~whole]], [start[~whole]], [start[~whole]]
         rows_e[0] = start[~whole] + length[~whole].astype(np.intp)
-        for b in np.flatnonzero(whole):
-            mem = members[group_of[marker[b]]]
+        for burst in np.flatnonzero(whole):
+            mem = members[group_of[marker[burst]]]
             jitter = rng.integers(0, 4, size=(2, mem.size))  # members vanish a frame or so apart
             rows_m.append(mem)
-            rows_s.append(start[b] + jitter[0])
-            rows_e.append(start[b] + int(length[b]) - jitter[1])
+            rows_s.append(start[burst] + jitter[0])
+            rows_e.append(start[burst] + int(length[burst]) - jitter[1])
         mm = np.concatenate(rows_m)
         ss = np.clip(np.concatenate(rows_s), 0, T)
         ee = np.clip(np.concatenate(rows_e), 0, T)

@@ -283,7 +283,8 @@ class Truth:
         """Write ``FILE.truth.npz`` and ``FILE.truth.json`` beside ``c3d_path``."""
         npz, js = truth_paths(c3d_path)
         with open(npz, "wb") as fh:
-            np.savez(fh, **{k: np.asarray(getattr(self, k)) for k in _ARRAYS})
+            arrays: dict[str, Any] = {k: np.asarray(getattr(self, k)) for k in _ARRAYS}
+            np.savez(fh, **arrays)
         js.write_text(json.dumps(self.to_json_dict(), indent=1, allow_nan=False) + "\n")
         return npz, js
 

@@ -23,6 +23,7 @@ from replay_tools.synth import (
     case_names,
     load_truth,
     make_case,
+    with_limb_occluded,
 )
 
 MM = 1e-3
@@ -159,7 +160,9 @@ def test_range_of_motion_exercises_every_joint() -> None:
     assert np.ptp(root[:, 0]) > 1.0 and np.ptp(root[:, 1]) > 1.0
     yaw = Rotation.from_quat(tr.segment_rotations[:, 0]).as_euler("ZYX")[:, 0]
     assert np.ptp(np.unwrap(yaw)) > np.radians(180)
-    assert tr.rigid_markers()[..., 2].min() >= 0.0099
+    # The subject stands on the floor: the lowest marker is just above it most of the time.
+    lowest = tr.rigid_markers()[..., 2].min(axis=1)
+    assert lowest.min() >= 0.0069 and np.median(lowest) < 0.1
 
 
 def test_still_subject_barely_moves() -> None:
@@ -276,6 +279,16 @@ def test_limb_occlusion_window_and_dropout() -> None:
     assert 0.005 < gone[:, others].mean() < 0.015
 
 
+def test_with_limb_occluded_hides_a_limb_of_an_existing_take() -> None:
+    s = make_case("human", duration=3.0, occlusion=0.0)
+    hidden = with_limb_occluded(s, "thigh_r", 0.5, 1.5)
+    cols = [s.truth.marker_labels.index(m) for m in ("RTHI1", "RKNE", "RANK", "RTOE")]
+    assert np.isnan(hidden.take.markers[60:180, cols]).all()
+    assert not np.isnan(hidden.take.markers[:60]).any()
+    assert not np.isnan(s.take.markers).any()  # the original is untouched
+    assert hidden.truth is s.truth and "thigh_r" in hidden.take.notes[-1]
+
+
 # ---------------------------------------------------------------------- other cases
 def test_sparse_case_moves_like_the_human() -> None:
     full = make_case("human", seed=7, duration=2.0)
@@ -354,11 +367,12 @@ def test_unknown_case_and_override_are_refused() -> None:
 
 
 def test_sixty_second_human_is_quick() -> None:
-    t = time.perf_counter()
+    # CPU time, not wall time: the check is about the code, not about a busy machine.
+    t = time.process_time()
     s = make_case("human")
-    elapsed = time.perf_counter() - t
+    elapsed = time.process_time() - t
     assert s.take.markers.shape == (7200, 53, 3)
-    assert elapsed < 4.0  # about 0.5 s on an idle core; generous for a loaded CI box
+    assert elapsed < 3.0, elapsed  # about 0.5-1 s here
 
 
 # ---------------------------------------------------------------------- files and CLI

@@ -53,7 +53,9 @@ def _bits_equal(a: Markers, b: Markers) -> bool:
 @SETTINGS
 @given(osc_markers())
 def test_markers_round_trip(m: Markers) -> None:
-    (back,) = O.decode_markers_packet(O.encode_markers_message(m), stage="s1", seq=4, t_pub=9)
+    dgram = O.encode_markers_message(m)
+    assert dgram == O.encode_markers_message_reference(m)  # fast path == python-osc builder
+    (back,) = O.decode_markers_packet(dgram, stage="s1", seq=4, t_pub=9)
     assert _bits_equal(m, back)
     assert (back.stage, back.seq, back.t_pub) == ("s1", 4, 9)
     assert not back.xyz.flags.writeable
@@ -159,8 +161,10 @@ def test_nested_bundle_bomb_is_a_protocol_error() -> None:
 def test_encoder_refuses_what_osc_cannot_carry() -> None:
     with pytest.raises(ValueError, match="int32"):
         O.encode_markers_message(Markers(frame=2**31, t_src=0, ids=(), xyz=np.zeros((0, 3))))
-    with pytest.raises(ValueError, match="NUL"):
-        O.encode_markers_message(Markers(frame=0, t_src=0, ids=("a\x00b",), xyz=np.zeros((1, 3))))
+    nul = Markers(frame=0, t_src=0, ids=("a\x00b",), xyz=np.zeros((1, 3)))
+    for enc in (O.encode_markers_message, O.encode_markers_message_reference):
+        with pytest.raises(ValueError, match="NUL"):
+            enc(nul)
 
 
 # ------------------------------------------------------------------ pose out

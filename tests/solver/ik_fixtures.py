@@ -27,14 +27,49 @@ F64 = NDArray[np.float64]
 # (name, parent, joint offset in parent (m), markers [(label, offset)]) - left side and axis;
 # the right side mirrors y. Geometry of a 1.75 m adult facing +X, left at +Y, Z up.
 _AXIAL = [
-    ("pelvis", None, (0.0, 0.0, 0.92), [("LASI", (0.05, 0.12, 0.07)), ("RASI", (0.05, -0.12, 0.07)),
-                                          ("LPSI", (-0.12, 0.045, 0.10)), ("RPSI", (-0.12, -0.045, 0.10))]),
-    ("abdomen", "pelvis", (-0.03, 0.0, 0.10), [("L3", (-0.075, 0.0, 0.085)), ("LABD", (0.105, 0.075, 0.08)),
-                                                ("RABD", (0.10, -0.08, 0.09))]),
-    ("thorax", "abdomen", (0.0, 0.0, 0.18), [("T10", (-0.09, 0.0, 0.06)), ("C7", (-0.075, 0.0, 0.305)),
-                                              ("CLAV", (0.09, 0.0, 0.265)), ("STRN", (0.13, 0.0, 0.085))]),
-    ("head", "thorax", (-0.01, 0.0, 0.30), [("LFHD", (0.11, 0.05, 0.17)), ("RFHD", (0.11, -0.05, 0.17)),
-                                             ("LBHD", (-0.06, 0.055, 0.16)), ("RBHD", (-0.06, -0.055, 0.16))]),
+    (
+        "pelvis",
+        None,
+        (0.0, 0.0, 0.92),
+        [
+            ("LASI", (0.05, 0.12, 0.07)),
+            ("RASI", (0.05, -0.12, 0.07)),
+            ("LPSI", (-0.12, 0.045, 0.10)),
+            ("RPSI", (-0.12, -0.045, 0.10)),
+        ],
+    ),
+    (
+        "abdomen",
+        "pelvis",
+        (-0.03, 0.0, 0.10),
+        [
+            ("L3", (-0.075, 0.0, 0.085)),
+            ("LABD", (0.105, 0.075, 0.08)),
+            ("RABD", (0.10, -0.08, 0.09)),
+        ],
+    ),
+    (
+        "thorax",
+        "abdomen",
+        (0.0, 0.0, 0.18),
+        [
+            ("T10", (-0.09, 0.0, 0.06)),
+            ("C7", (-0.075, 0.0, 0.305)),
+            ("CLAV", (0.09, 0.0, 0.265)),
+            ("STRN", (0.13, 0.0, 0.085)),
+        ],
+    ),
+    (
+        "head",
+        "thorax",
+        (-0.01, 0.0, 0.30),
+        [
+            ("LFHD", (0.11, 0.05, 0.17)),
+            ("RFHD", (0.11, -0.05, 0.17)),
+            ("LBHD", (-0.06, 0.055, 0.16)),
+            ("RBHD", (-0.06, -0.055, 0.16)),
+        ],
+    ),
 ]
 _LIMB = [
     ("clavicle", "thorax", (0.06, 0.02, 0.235), [("SHO", (-0.05, 0.165, 0.06)), ("CLV", (0.01, 0.075, 0.025))]),
@@ -53,7 +88,9 @@ _LIMB = [
 
 
 def _rest_positions(
-    bodies: list[tuple[str, str | None, tuple[float, ...]]], rest: dict[str, F64], oc: dict[str, F64]
+    bodies: list[tuple[str, str | None, tuple[float, ...]]],
+    rest: dict[str, F64],
+    oc: dict[str, F64],
 ) -> dict[str, F64]:
     """Rest origins from joint offsets (roots: their given position)."""
     pos: dict[str, F64] = {}
@@ -108,7 +145,9 @@ def _build(
             )
         for label, mo in mks:
             mb = r0.T @ np.asarray(mo)
-            markers.append((label, MarkerModel(body=name, offset=tuple(float(v) for v in mb), sd=sd)))
+            markers.append(
+                (label, MarkerModel(body=name, offset=tuple(float(v) for v in mb), sd=sd))
+            )
     return Skeleton(bodies=tuple(bodies), joints=tuple(joints), markers=tuple(markers), id=sid)
 
 
@@ -172,7 +211,10 @@ def random_tree_skeleton(
     rest_rot = oc = None
     if general:
         rest_rot = {n: Rotation.random(random_state=rng).as_quat() for n in names}
-        oc = {n: (rng.normal(0, 0.03, 3) if i >= n_roots else np.zeros(3)) for i, n in enumerate(names)}
+        oc = {
+            n: (rng.normal(0, 0.03, 3) if i >= n_roots else np.zeros(3))
+            for i, n in enumerate(names)
+        }
     return _build(segs, rest_rot=rest_rot, offset_in_child=oc, sid="random")
 
 
@@ -208,9 +250,11 @@ def random_motion(
     for i, r in enumerate(roots):
         rv[:, r, 2] += yaw[:, i]
     rest = np.asarray(skel.rest_positions)[roots]
-    p = rest[None] + 0.5 * np.stack(
-        [np.sin(0.3 * t), np.cos(0.2 * t) - 1, 0.05 * np.sin(1.5 * t)], -1
-    )[:, None, :]
+    p = (
+        rest[None]
+        + 0.5
+        * np.stack([np.sin(0.3 * t), np.cos(0.2 * t) - 1, 0.05 * np.sin(1.5 * t)], -1)[:, None, :]
+    )
     return rv, p
 
 
@@ -243,7 +287,9 @@ def forward(skel: Skeleton, local_rotvec: F64, root_pos: F64) -> Truth:
     mk = org[:, mb] + np.einsum("tmij,mj->tmi", world[:, mb], np.asarray(skel.marker_offsets))
     Qp = np.where((par < 0)[None, :, None, None], np.eye(3), Q[:, np.maximum(par, 0)])
     local = np.swapaxes(Qp, -1, -2) @ Q
-    return Truth(Q=Q, local=local, world=world, origins=org, joints=jpos, roots=org[:, roots], markers=mk)
+    return Truth(
+        Q=Q, local=local, world=world, origins=org, joints=jpos, roots=org[:, roots], markers=mk
+    )
 
 
 def make_take(
@@ -291,6 +337,4 @@ def corrupt(x: F64, frac: float, seed: int = 2) -> tuple[F64, NDArray[np.bool_]]
 def limb_markers(skel: Skeleton, bodies: tuple[str, ...]) -> NDArray[np.intp]:
     """Marker columns of the given bodies."""
     names = set(bodies)
-    return np.array(
-        [i for i, (_, m) in enumerate(skel.markers) if m.body in names], np.intp
-    )
+    return np.array([i for i, (_, m) in enumerate(skel.markers) if m.body in names], np.intp)
