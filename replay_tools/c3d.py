@@ -47,7 +47,14 @@ from numpy.typing import ArrayLike, NDArray
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 
-__all__ = ["length_unit_factor", "read_c3d", "resolve_length_scale", "write_c3d"]
+__all__ = [
+    "length_unit_factor",
+    "listing",
+    "read_c3d",
+    "resolve_length_scale",
+    "unique_labels",
+    "write_c3d",
+]
 
 # --------------------------------------------------------------------------------------------
 # Length units (shared with the TRC reader)
@@ -429,8 +436,8 @@ _UP_ROTATIONS: dict[str, NDArray[np.float64]] = {
 _MAX_LISTED = 8
 
 
-def _listing(names: Sequence[str]) -> str:
-    """A short, readable list of names for a note."""
+def listing(names: Sequence[str]) -> str:
+    """A short, readable list of names for a note (shared with the TRC reader)."""
     shown = ", ".join(names[:_MAX_LISTED])
     return shown + (f", ... ({len(names)} in all)" if len(names) > _MAX_LISTED else "")
 
@@ -475,23 +482,33 @@ def _unique_labels(raw: Sequence[str], n_points: int) -> tuple[list[str], list[s
         labels += [""] * (n_points - len(labels))
     for i in empty:
         labels[i] = f"*{i}"  # Vicon's own name for unlabelled trajectories
-    seen: dict[str, int] = {}
+    labels, unique_notes = unique_labels(labels)
+    return labels, notes + unique_notes
+
+
+def unique_labels(labels: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Labels made unique with ``#2``, ``#3`` ... suffixes, and a note if any changed.
+
+    The first of a repeated label keeps its name, so code looking a marker up by name finds
+    the one the file lists first. Shared with the TRC reader.
+    """
+    out = list(labels)
+    count: dict[str, int] = {}
     renamed: list[str] = []
-    taken = set(labels)
-    for i, s in enumerate(labels):
-        if s in seen:
-            k = seen[s] + 1
+    taken = set(out)
+    for i, s in enumerate(out):
+        if s in count:
+            k = count[s] + 1
             while f"{s}#{k}" in taken:
                 k += 1
-            seen[s] = k
-            labels[i] = f"{s}#{k}"
-            taken.add(labels[i])
-            renamed.append(f"{s!r} -> {labels[i]!r}")
+            count[s] = k
+            out[i] = f"{s}#{k}"
+            taken.add(out[i])
+            renamed.append(f"{s!r} -> {out[i]!r}")
         else:
-            seen[s] = 1
-    if renamed:
-        notes.append(f"labels: repeated labels made unique: {_listing(renamed)}")
-    return labels, notes
+            count[s] = 1
+    notes = [f"labels: repeated labels made unique: {listing(renamed)}"] if renamed else []
+    return out, notes
 
 
 def _duplicate_of(xyz: NDArray[np.float64]) -> NDArray[np.intp]:
@@ -537,7 +554,7 @@ def _load_ezc3d(path: Path) -> Any:
     """ezc3d's reading of the file, its exceptions converted to :class:`ReaderError`."""
     try:
         return ezc3d.c3d(str(path), extract_forceplat_data=False)
-    except (RuntimeError, OSError, ValueError, IndexError) as exc:
+    except Exception as exc:  # the library's boundary: whatever it raises, the file is bad
         raise ReaderError(f"{path}: ezc3d cannot parse this C3D: {exc}") from exc
 
 
@@ -607,13 +624,13 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         names = [labels[i] for i in np.flatnonzero(kinetic)]
         notes.append(
             f"model outputs: excluded {len(names)} non-positional points (angles, forces, "
-            f"moments, powers): {_listing(names)}"
+            f"moments, powers): {listing(names)}"
         )
     never = ~kinetic & missing.all(axis=0)
     if never.any():
         names = [labels[i] for i in np.flatnonzero(never)]
         notes.append(
-            f"never seen: dropped {len(names)} points with no valid sample: {_listing(names)}"
+            f"never seen: dropped {len(names)} points with no valid sample: {listing(names)}"
         )
     is_marker = (kinds == "marker") & ~never
     is_extra = (kinds == "positional") & ~never
@@ -656,7 +673,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     if extras:
         notes.append(
             f"model outputs: {len(extras)} positional points (segment points, joint centres) "
-            f"moved to extra_points: {_listing(list(extras))}"
+            f"moved to extra_points: {listing(list(extras))}"
         )
 
     markers, marker_labels, dup_notes = _merge_duplicates(markers, marker_labels)
@@ -795,8 +812,10 @@ def write_c3d(
     Notes
     -----
     ``read_c3d(path)`` gives back the same arrays within float32 precision (about 1e-7
-    relative), except that a seen sample at exactly (0, 0, 0) reads as missing and a marker
-    never seen is dropped: both are the C3D conventions the reader follows.
+    relative), and the same samples seen and missing, except that a marker never seen is
+    dropped (as the reader does for every file). A seen sample that would be stored as
+    exactly (0, 0, 0), the gap marker of many writers, is moved 1e-41 m along X so that it
+    still reads as seen.
 
     Raises
     ------
@@ -832,6 +851,8 @@ def write_c3d(
 
     missing: NDArray[np.bool_] = np.asarray(np.isnan(allxyz).any(axis=2))
     mm = np.where(missing[..., None], 0.0, allxyz * 1000.0)
+    at_origin = ~missing & (mm.astype(np.float32) == 0.0).all(axis=2)
+    mm[at_origin, 0] = np.finfo(np.float32).tiny  # seen at the origin: not a gap
     n_all = allxyz.shape[1]
     pts = np.ones((4, n_all, n_frames))
     pts[:3] = mm.transpose(2, 1, 0)

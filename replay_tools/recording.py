@@ -430,7 +430,9 @@ def read_take(path: str | os.PathLike[str], stage: str | None = None) -> Take:
     for i, m in enumerate(msgs):
         rows_of.setdefault(m.ids, []).append(i)
     for ids, rows in rows_of.items():  # one fancy-indexed copy per distinct id list
-        markers[np.ix_(rows, cols_of[ids])] = np.stack([msgs[i].xyz for i in rows])
+        markers[np.ix_(np.asarray(rows, np.intp), cols_of[ids])] = np.stack(
+            [msgs[i].xyz for i in rows]
+        )
     # A marker with any NaN coordinate was not seen: the take convention is all-NaN.
     markers[np.isnan(markers).any(axis=2)] = np.nan
     frames = np.fromiter((m.frame for m in msgs), np.int64, n_frames)

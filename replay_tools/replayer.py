@@ -103,7 +103,7 @@ class ZmqPubSender:
             left = deadline - time.monotonic()
             if left <= 0 or (stop is not None and stop.is_set()):
                 break
-            if self.socket.poll(min(left, 0.1) * 1000, zmq.POLLIN):
+            if self.socket.poll(int(min(left, 0.1) * 1000) + 1, zmq.POLLIN):
                 self._drain()
         return self.subscriptions
 

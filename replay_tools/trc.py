@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from replay_tools.c3d import resolve_length_scale
+from replay_tools.c3d import listing, resolve_length_scale, unique_labels
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 
@@ -184,14 +184,16 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     if zero.any():
         notes.append(f"gaps: {int(zero.sum())} samples stored as exact (0,0,0) set to NaN")
 
-    labels, label_notes = _unique(labels)
+    labels, label_notes = unique_labels(labels)
     notes += label_notes
     never = missing.all(axis=0)
     if never.all():
         raise ReaderError(f"{p}: no marker is ever seen (every cell is empty or zero)")
     if never.any():
         gone = [s for s, n in zip(labels, never, strict=True) if n]
-        notes.append(f"never seen: dropped {len(gone)} markers with no valid sample: {gone}")
+        notes.append(
+            f"never seen: dropped {len(gone)} markers with no valid sample: {listing(gone)}"
+        )
         xyz = xyz[:, ~never]
         labels = [s for s, n in zip(labels, never, strict=True) if not n]
 
@@ -209,28 +211,6 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         notes=tuple(notes),
         source=str(p),
     )
-
-
-def _unique(labels: list[str]) -> tuple[list[str], list[str]]:
-    """Labels made unique with ``#2``, ``#3`` ... suffixes, and a note if any changed."""
-    out: list[str] = []
-    renamed: list[str] = []
-    count: dict[str, int] = {}
-    taken = set(labels)
-    for s in labels:
-        if s in count:
-            k = count[s] + 1
-            while f"{s}#{k}" in taken:
-                k += 1
-            count[s] = k
-            taken.add(f"{s}#{k}")
-            renamed.append(f"{s}#{k}")
-            out.append(f"{s}#{k}")
-        else:
-            count[s] = 1
-            out.append(s)
-    notes = [f"labels: repeated labels made unique: {renamed}"] if renamed else []
-    return out, notes
 
 
 _SPACES_AROUND_TABS = re.compile(rb"[ ]*\t[ ]*")
@@ -316,9 +296,10 @@ def _locate_bad_cell(path: Path, block: bytes, width: int, first_line: int) -> R
                 float(cell)
             except ValueError:
                 column = ["Frame#", "Time"][j] if j < 2 else f"coordinate {j - 1}"
+                hint = " (cells must be separated by tabs)" if " " in cell.strip() else ""
                 return ReaderError(
                     f"{path}: line {i + first_line}, cell {j + 1} ({column}): "
-                    f"{cell[:30]!r} is not a number"
+                    f"{cell[:30]!r} is not a number{hint}"
                 )
     return ReaderError(f"{path}: the data rows (line {first_line} on) cannot be parsed")
 
@@ -342,8 +323,9 @@ def write_trc(
     first_frame : number of the first row (TRC counts from 1).
     units : "mm", "cm" or "m".
 
-    ``read_trc`` gives the same arrays back to about 10 nm, except that a marker never seen
-    is dropped and a seen sample at exactly (0, 0, 0) reads as missing.
+    ``read_trc`` gives the same arrays back to about 10 nm, and the same samples seen and
+    missing, except that a marker never seen is dropped. A seen sample that would print as
+    (0, 0, 0), which the reader takes for a gap, is written one last digit (10 nm) along X.
 
     Raises
     ------
@@ -371,11 +353,12 @@ def write_trc(
     if int(first_frame) != first_frame:
         raise ValueError(f"first_frame must be an integer, got {first_frame}")
 
-    steps = np.arange(n_frames)
-    table = np.column_stack(
-        [first_frame + steps, steps / rate, (xyz / _WRITE_UNITS[units]).reshape(n_frames, -1)]
-    )
     decimals = _WRITE_DECIMALS[units]
+    scaled = xyz / _WRITE_UNITS[units]
+    at_origin = (np.abs(scaled) < 0.5 * 10.0**-decimals).all(axis=2)  # NaN compares False
+    scaled[at_origin, 0] = 10.0**-decimals  # seen at the origin: not a gap
+    steps = np.arange(n_frames)
+    table = np.column_stack([first_frame + steps, steps / rate, scaled.reshape(n_frames, -1)])
     body = io.StringIO()
     np.savetxt(
         body, table, fmt=["%d", "%.8f"] + [f"%.{decimals}f"] * (3 * n_markers), delimiter="\t"

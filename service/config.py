@@ -164,7 +164,9 @@ def _coerce(key: str, v: Any) -> Any:
 _KEYS = frozenset(f.name for f in fields(ServeConfig)) - {"extra"}
 
 
-def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> ServeConfig:
+def load_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> ServeConfig:
     """Defaults, then the TOML file at ``path`` (if any), then ``overrides`` (flags given;
     ``None`` values mean "not given" and are skipped). Raises :class:`ConfigError`."""
     values: dict[str, Any] = {}

@@ -10,7 +10,7 @@ Out (bonestream -> consumers)
     per body ``/bonestream/body/{name}`` with ``x y z qx qy qz qw`` (world position and
     world rotation), then ``/bonestream/frame`` with ``frame (i)`` as the last message of
     the frame, so a consumer can apply the bodies when the frame message arrives.
-    :func:`encode_pose_packets` packs them into bundles of at most ``max_bytes`` (1400 by
+    :func:`encode_pose_packets` packs them into bundles smaller than ``max_bytes`` (1400 by
     default: under a typical 1500-byte MTU, so no IP fragmentation, where a lost fragment
     would lose the whole datagram).
 
@@ -174,7 +174,7 @@ def decode_markers_packet(
     skipped. Raises :class:`ProtocolError` if the datagram or any markers message in it is
     malformed (one bad message spoils the datagram: a half-read bundle is worse than none).
     """
-    out = []
+    out: list[Markers] = []
     for address, args in parse_packet(dgram):
         if address == MARKERS_ADDRESS:
             out.append(markers_from_osc_args(args, stage=stage, seq=seq + len(out), t_pub=t_pub))
@@ -262,7 +262,7 @@ def body_address(name: str) -> str:
 def encode_pose_packets(
     pose: Pose, body_names: Sequence[str], *, max_bytes: int = MAX_BUNDLE_BYTES
 ) -> list[bytes]:
-    """The OSC output of one pose: bundles of at most ``max_bytes`` each.
+    """The OSC output of one pose: bundles each smaller than ``max_bytes``.
 
     One ``/bonestream/body/{name}`` message per body (``x y z qx qy qz qw``: ``pos`` and
     ``wrot``), then ``/bonestream/frame`` last. Messages are never split across bundles; a
@@ -307,7 +307,7 @@ def _bundles(msgs: Iterable[OscMessage], max_bytes: int) -> list[bytes]:
     size = 0
     for msg in msgs:
         need = 4 + msg.size
-        if builder is not None and size + need > max_bytes:
+        if builder is not None and size + need >= max_bytes:
             out.append(bytes(builder.build().dgram))
             builder = None
         if builder is None:
@@ -344,7 +344,7 @@ def _bundles_fast(msgs: Iterable[bytes], max_bytes: int) -> list[bytes]:
     size = 0
     for msg in msgs:
         need = 4 + len(msg)
-        if parts and size + need > max_bytes:
+        if parts and size + need >= max_bytes:
             out.append(b"".join(parts))
             parts = []
         if not parts:

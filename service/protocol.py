@@ -33,6 +33,21 @@ copied, so a frozen message cannot change under a caller's feet.
 Times are integer nanoseconds (``t_src`` on the source clock, ``t_pub`` on the sender's wall
 clock). The encoders never read a clock: the caller stamps ``t_pub``/``seq`` (see
 :func:`encode`'s overrides and :class:`Sequencer`), which keeps this module deterministic.
+
+Where PROTOCOL.md leaves room, this module decides
+----------------------------------------------------
+* The envelope ``v k stage seq t_pub`` is required on every kind (the table says "on every
+  message"); ``frame``/``t_src`` on ``markers`` and ``pose``; ``rate``/``tc`` are carried
+  on ``markers`` and ``pose`` (on other kinds they are ordinary unknown/extra keys).
+* Integers must fit in int64; ``seq``, ``frame`` and times may be any int64 value.
+* A stage name is non-empty and has no ``/``, ``+``, ``#`` or NUL: it becomes a topic level.
+* Marker ids within one frame are unique; ``n`` must match ``ids`` and every ``bin``.
+* ``skeleton``: the document's keys sit at the top level beside the envelope.
+* ``event`` (no body in PROTOCOL.md): ``event`` (str), ``message`` (str), ``data`` (map).
+* ``reply``: ``ok=true`` with ``result`` (absent means nil), ``ok=false`` with ``error``;
+  both at once is malformed.
+* Free-form maps (args, result, documents, extras, event data) have str keys, carry no ext
+  types and nest at most 64 levels.
 """
 
 from __future__ import annotations
@@ -709,8 +724,11 @@ def _no_ext(code: int, data: bytes) -> Any:
 
 
 def _unpack(data: Any) -> dict[str, Any]:
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise ProtocolError(f"payload must be bytes, got {type(data).__name__}")
+    if type(data) is not bytes:
+        try:  # anything with the buffer protocol (bytearray, memoryview, zmq.Frame)
+            data = memoryview(data)
+        except TypeError:
+            raise ProtocolError(f"payload must be bytes, got {type(data).__name__}") from None
     try:
         # timestamp=3 would still build Timestamp objects for ext -1; ext_hook only sees
         # the other ext codes, so ext -1 is caught by the type checks further down.
@@ -749,7 +767,7 @@ def _fast(cls: type, values: dict[str, Any]) -> Any:
     Skipping ``__post_init__`` is what brings a 50-marker decode down to a few
     microseconds; the decoders below therefore check exactly what the constructor checks.
     """
-    obj = object.__new__(cls)
+    obj: Any = object.__new__(cls)
     obj.__dict__.update(values)
     return obj
 
@@ -763,12 +781,12 @@ _IDS_CACHE: tuple[list[str], tuple[str, ...]] = ([], ())
 
 
 def _wire_stage(s: Any) -> str:
-    if s in _STAGES_OK and type(s) is str:
-        return s  # type: ignore[no-any-return]
+    if type(s) is str and s in _STAGES_OK:
+        return s
     _stage(s)
     if len(_STAGES_OK) < 256:
         _STAGES_OK.add(s)
-    return s  # type: ignore[no-any-return]
+    return s
 
 
 def _wire_ids(ids: Any, n: int) -> tuple[str, ...]:
@@ -823,7 +841,7 @@ def _dec_markers(d: dict[str, Any]) -> Markers:
     res = d.get("res")
     seq, frame, t_src, t_pub = _wire_frame_ints(d)
     rate, tc = _wire_rate_tc(d)
-    return _fast(  # type: ignore[no-any-return]
+    return _fast(
         Markers,
         {
             "stage": _wire_stage(d["stage"]),
@@ -850,7 +868,7 @@ def _dec_pose(d: dict[str, Any]) -> Pose:
     skel = d["skel"]
     if type(skel) is not str:
         raise ProtocolError(f"'skel' must be a str, got {type(skel).__name__}")
-    return _fast(  # type: ignore[no-any-return]
+    return _fast(
         Pose,
         {
             "stage": _wire_stage(d["stage"]),
@@ -918,7 +936,7 @@ def _dec_reply(d: dict[str, Any]) -> Reply:
     if ok:
         if "error" in d:
             raise ProtocolError("a reply with ok=true must not carry 'error'")
-        result = d["result"]
+        result = d.get("result")  # absent and nil both mean "no result"
         error = None
     else:
         if "result" in d:
@@ -967,7 +985,7 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     k = d.get("k")
     if type(k) is not str or k not in _DECODERS:
         raise ProtocolError(f"unknown message kind {k!r}; expected one of {', '.join(KINDS)}")
-    return _run(k, d)  # type: ignore[no-any-return]
+    return _run(k, d)
 
 
 def _decode_kind(data: bytes | bytearray | memoryview, kind: str) -> Any:
@@ -980,37 +998,37 @@ def _decode_kind(data: bytes | bytearray | memoryview, kind: str) -> Any:
 
 def decode_markers(data: bytes | bytearray | memoryview) -> Markers:
     """A ``markers`` message; arrays are read-only views on ``data``."""
-    return _decode_kind(data, "markers")  # type: ignore[no-any-return]
+    return _decode_kind(data, "markers")
 
 
 def decode_pose(data: bytes | bytearray | memoryview) -> Pose:
     """A ``pose`` message; arrays are read-only views on ``data``."""
-    return _decode_kind(data, "pose")  # type: ignore[no-any-return]
+    return _decode_kind(data, "pose")
 
 
 def decode_skeleton(data: bytes | bytearray | memoryview) -> SkeletonMessage:
     """A ``skeleton`` message."""
-    return _decode_kind(data, "skeleton")  # type: ignore[no-any-return]
+    return _decode_kind(data, "skeleton")
 
 
 def decode_status(data: bytes | bytearray | memoryview) -> Status:
     """A ``status`` message."""
-    return _decode_kind(data, "status")  # type: ignore[no-any-return]
+    return _decode_kind(data, "status")
 
 
 def decode_event(data: bytes | bytearray | memoryview) -> Event:
     """An ``event`` message."""
-    return _decode_kind(data, "event")  # type: ignore[no-any-return]
+    return _decode_kind(data, "event")
 
 
 def decode_command(data: bytes | bytearray | memoryview) -> Command:
     """A ``command`` message."""
-    return _decode_kind(data, "command")  # type: ignore[no-any-return]
+    return _decode_kind(data, "command")
 
 
 def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
     """A ``reply`` message."""
-    return _decode_kind(data, "reply")  # type: ignore[no-any-return]
+    return _decode_kind(data, "reply")
 
 
 # --------------------------------------------------------------------------- topics

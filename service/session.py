@@ -279,7 +279,9 @@ class Session:
         out, self._outbox = self._outbox, []
         return out
 
-    def _event(self, name: str, message: str = "", data: Mapping[str, Any] | None = None) -> P.Event:
+    def _event(
+        self, name: str, message: str = "", data: Mapping[str, Any] | None = None
+    ) -> P.Event:
         return P.Event(stage=self.settings.stage, event=name, message=message, data=data or {})
 
     def skeleton_message(self) -> P.SkeletonMessage | None:
@@ -302,7 +304,9 @@ class Session:
             progress = 1.0
         elif self.state is State.CALIBRATING and st is not None:
             progress = float(min(max(st.progress, 0.0), 1.0))
-            missing = {j.name: float(j.coverage) for j in st.joints if not j.identified or j.coverage < 1.0}
+            missing = {
+                j.name: float(j.coverage) for j in st.joints if not j.identified or j.coverage < 1.0
+            }
             extra["seconds_seen"] = float(st.seconds_seen)
             extra["bodies_found"] = int(st.bodies_found)
             extra["joints_found"] = len(st.joints)
@@ -333,12 +337,20 @@ class Session:
         r = self._rates
         interval = int(self.settings.status_interval_s * 1e9)
         if r.last_ns is None:
-            r.last_ns, r.last_in, r.last_out = now_ns, self.counters["accepted"], self.counters["poses"]
+            r.last_ns, r.last_in, r.last_out = (
+                now_ns,
+                self.counters["accepted"],
+                self.counters["poses"],
+            )
         elif now_ns - r.last_ns >= interval // 2:
             dt = (now_ns - r.last_ns) / 1e9
             r.rate_in = (self.counters["accepted"] - r.last_in) / dt
             r.rate_out = (self.counters["poses"] - r.last_out) / dt
-            r.last_ns, r.last_in, r.last_out = now_ns, self.counters["accepted"], self.counters["poses"]
+            r.last_ns, r.last_in, r.last_out = (
+                now_ns,
+                self.counters["accepted"],
+                self.counters["poses"],
+            )
         if self._last_status_ns is None or now_ns - self._last_status_ns >= interval:
             if self.state is State.CALIBRATING and self._cal is not None:
                 self._cal_status = self._cal.status()
@@ -347,6 +359,11 @@ class Session:
         return self.take_outgoing()
 
     # ------------------------------------------------------------------ ingest
+    def count(self, name: str, n: int = 1) -> None:
+        """Add to a shell-side counter (``queue_dropped``, ``mqtt_dropped``...) so that it
+        travels in ``status.counters`` with the core's own."""
+        self.counters[name] = self.counters.get(name, 0) + n
+
     def count_malformed(self, reason: str) -> None:
         """A payload the shell could not even turn into a frame (e.g. a bad OSC datagram)."""
         self.counters["received"] += 1

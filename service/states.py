@@ -26,7 +26,7 @@ whole life cycle can be read in one place.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 __all__ = [
     "COMMANDS",
@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 
-class State(str, Enum):
+class State(StrEnum):
     """Session states; the value is what ``status.state`` carries on the wire."""
 
     WAITING = "waiting"

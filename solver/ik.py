@@ -59,7 +59,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from solver.errors import BadInputError
 from solver.pose import FROM_PRIOR, HELD, OUTLIER_REJECTED, SOLVED_FROM_MARKERS, PoseFrame, Poses
-from solver.rotations import EPS, exp_so3, matrix_from_quat, quat_from_matrix, vee_skew_part
+from solver.rotations import EPS, matrix_from_quat, quat_from_matrix, vee_skew_part
 from solver.skeleton import Skeleton
 
 F64 = NDArray[np.float64]
@@ -98,7 +98,10 @@ class IKSettings:
     kabsch_passes : closed-form passes (the first from markers, the next with joints).
     kabsch_min_ratio : a body's point set counts as non-collinear when the second singular
         value of its covariance exceeds this fraction of the first.
-    damping : relative Levenberg damping added to the normal matrix diagonal.
+    damping : Levenberg term added to the normal matrix diagonal (1/rad², 1/m², against
+        marker weights of 1/sd² ~ 1e5-1e6 per metre²): keeps directions no marker or prior
+        constrains (a body spinning about the line through its joint and single marker
+        without a prior) at rest instead of singular.
     chunk : frames per batched block in :meth:`PoseSolver.solve_take` (memory vs speed).
     """
 
@@ -113,7 +116,7 @@ class IKSettings:
     max_step: float = 0.8
     kabsch_passes: int = 3
     kabsch_min_ratio: float = 0.01
-    damping: float = 1e-9
+    damping: float = 1e-6
     chunk: int = 512
 
     def __post_init__(self) -> None:
@@ -410,10 +413,37 @@ class _Result:
     out: dict[str, NDArray[Any]] = field(default_factory=dict)
 
 
-def _fk(md: _Model, Q: F64) -> F64:
-    """All chain vectors, coordinate-major: (N, 3, B*Kb) for rotations Q (N, B, 3, 3)."""
+def _fk(md: _Model, Q: F64, p: F64) -> tuple[F64, F64]:
+    """Forward kinematics for rotations Q (n, B, 3, 3) and root origins p (n, 3, R).
+
+    Returns the chain vectors (n, 3, B*Kb) and every point (n, 3, M + B + J): markers,
+    body origins, joints. Products are per frame (broadcast ``matmul``), so a frame gives
+    the same bits whatever else is in the block.
+    """
     n = Q.shape[0]
-    return (Q @ md.off).transpose(0, 2, 1, 3).reshape(n, 3, md.B * md.Kb)
+    VT = (Q @ md.off).transpose(0, 2, 1, 3).reshape(n, 3, md.B * md.Kb)
+    return VT, VT @ md.pts + np.take(p, md.pts_tree, axis=2)
+
+
+def _cayley(v: F64) -> F64:
+    """Rotation matrices ``(I - [v/2]x)⁻¹ (I + [v/2]x)`` for steps v (..., 3), radians.
+
+    A retraction (equal to ``exp_so3`` to second order), exactly orthonormal to rounding for
+    any step, and cheaper than Rodrigues (no trigonometry): the quaternion ``(v/2, 1)``.
+    """
+    h = 0.5 * v
+    n2 = (h * h).sum(-1)
+    k = 2.0 / (1.0 + n2)
+    kh = h * k[..., None]
+    out = kh[..., :, None] * h[..., None, :]
+    out += (kh @ _SKEW9).reshape(out.shape)
+    out += (1.0 - k * n2)[..., None, None] * _EYE
+    return out
+
+
+_EYE = np.eye(3)
+_EYE.setflags(write=False)
+_SKEW9 = -_NEG_SKEW  # v @ _SKEW9 = skew(v) row-major
 
 
 def _kabsch(a: F64, y: F64, w: F64, min_ratio: float) -> tuple[F64, F64, Bool]:
@@ -424,19 +454,16 @@ def _kabsch(a: F64, y: F64, w: F64, min_ratio: float) -> tuple[F64, F64, Bool]:
     point set determined the rotation (three or more points, not collinear).
     """
     sw = w.sum(-1)
-    ok = (np.count_nonzero(w, axis=-1) >= 3) & (sw > 0)
+    ok = (w > 0).sum(-1) >= 3
     wn = w / np.where(sw > 0, sw, 1.0)[..., None]
-    abar = (wn[..., None, :] @ a)[..., 0, :]
-    ybar = (wn[..., None, :] @ y)[..., 0, :]
-    ac = a - abar[..., None, :]
-    yc = y - ybar[..., None, :]
-    H = np.swapaxes(ac * wn[..., None], -1, -2) @ yc
+    abar = wn[..., None, :] @ a  # (..., 1, 3)
+    ybar = wn[..., None, :] @ y
+    H = np.swapaxes(a * wn[..., None], -1, -2) @ y - np.swapaxes(abar, -1, -2) * ybar
     U, s, Vt = np.linalg.svd(H)
-    d = np.linalg.det(U) * np.linalg.det(Vt)
-    Vt[..., 2, :] *= np.where(d < 0, -1.0, 1.0)[..., None]
-    R = np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)
+    U[..., :, 2] *= np.sign(np.linalg.det(U @ Vt))[..., None]
+    R = np.swapaxes(U @ Vt, -1, -2)
     ok &= s[..., 1] > min_ratio * s[..., 0]
-    origin = ybar - (R @ abar[..., None])[..., 0]
+    origin = ybar[..., 0, :] - (abar @ np.swapaxes(R, -1, -2))[..., 0, :]
     return R, origin, ok
 
 
@@ -444,9 +471,9 @@ def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tupl
     """Closed-form start (rotations only): Kabsch passes, then the previous pose's local
     rotations for what is left. Returns Q (N, B, 3, 3) and which frames used ``ref``."""
     N, B = x0.shape[0], md.B
-    ys = x0[:, md.slot_marker]  # (N, B, S, 3) marker slots
-    wm = (usable[:, md.slot_marker] & md.slot_is_marker).astype(np.float64)
-    Q, org, solved = _kabsch(md.slot_model, ys, wm, st.kabsch_min_ratio)
+    ys = np.take(x0, md.slot_marker, axis=1)  # (N, B, S, 3) marker slots
+    wm = np.take(usable, md.slot_marker, axis=1) & md.slot_is_marker
+    Q, org, solved = _kabsch(md.slot_model, ys, wm.astype(np.float64), st.kabsch_min_ratio)
     for _ in range(st.kabsch_passes - 1):
         n_i, b_i = np.nonzero(~solved)
         if n_i.size == 0:
@@ -456,9 +483,9 @@ def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tupl
         nbs = solved[n_col, nb] & md.slot_is_joint[b_i]
         if not nbs.any():
             break
-        jw = (Q[n_col, nb] @ md.slot_nb_off[b_i][..., None])[..., 0] + org[n_col, nb]
-        y = np.where(nbs[..., None], jw, ys[n_i, b_i])
-        Rk, ok_org, ok = _kabsch(md.slot_model[b_i], y, wm[n_i, b_i] + nbs, st.kabsch_min_ratio)
+        jw = (md.slot_nb_off[b_i][:, :, None, :] @ np.swapaxes(Q[n_col, nb], -1, -2))[..., 0, :]
+        y = np.where(nbs[..., None], jw + org[n_col, nb], ys[n_i, b_i])
+        Rk, ok_org, ok = _kabsch(md.slot_model[b_i], y, (wm[n_i, b_i] | nbs) * 1.0, st.kabsch_min_ratio)
         n_ok, b_ok = n_i[ok], b_i[ok]
         Q[n_ok, b_ok] = Rk[ok]
         org[n_ok, b_ok] = ok_org[ok]
@@ -482,114 +509,146 @@ def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tupl
 def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
     """Solve N frames (x: (N, M, 3), NaN = missing) given each frame's previous pose."""
     N = x.shape[0]
-    B, M, R, P = md.B, md.M, md.R, md.P
+    B, M, R = md.B, md.M, md.R
     with np.errstate(invalid="ignore"):
         vis = (np.abs(x) < _MAX_ABS).all(-1)  # NaN compares False
     x0 = np.where(vis[..., None], x, 0.0)
-    xT = np.ascontiguousarray(x0.transpose(0, 2, 1))  # (N, 3, M)
+    xT = x0.transpose(0, 2, 1)  # (N, 3, M)
 
     # 1. rigidity screen: pairwise distances within a body do not depend on the pose.
     usable = vis
     if md.scr_i.size:
-        dv = x0[:, md.scr_i] - x0[:, md.scr_k]
+        dv = np.take(x0, md.scr_i, axis=1) - np.take(x0, md.scr_k, axis=1)
         dev = np.abs(np.sqrt((dv * dv).sum(-1)) - md.scr_d0)
-        both = vis[:, md.scr_i] & vis[:, md.scr_k]
+        both = np.take(vis, md.scr_i, axis=1) & np.take(vis, md.scr_k, axis=1)
         good = both & (dev <= md.scr_tol)
-        bad = both & ~good
-        usable = vis & ((bad @ md.scr_inc) <= (good @ md.scr_inc))
+        usable = vis & ((both & ~good) @ md.scr_inc <= good @ md.scr_inc)
 
-    # 2. closed-form start.
+    # 2. closed-form start; root origins by linear least squares given the rotations.
     Q, uses_ref = _start(md, st, x0, usable, ref)
-    VT = _fk(md, Q)
-    rel = (VT.reshape(3 * N, -1) @ md.pm).reshape(N, 3, M)  # marker minus its root origin
+    VT, pts = _fk(md, Q, np.zeros((N, 3, R)))
     wst = np.where(usable, md.w0, 0.0)
-    fallback = ((wst @ md.tree_inc) <= 0)[:, md.mtree]  # screen left the tree nothing
-    wst = np.where(fallback & vis, md.w0, wst)
-    sw = wst @ md.tree_inc  # (N, R)
-    p = (((xT - rel) * wst[:, None, :]).reshape(3 * N, M) @ md.tree_inc).reshape(N, 3, R)
-    p /= np.where(sw > 0, sw, 1.0)[:, None, :]
+    sw = (wst @ md.tree_inc)  # (N, R)
+    if not (sw > 0).all():  # the screen left a tree nothing: start from all it has seen
+        wst = np.where((sw <= 0)[:, md.mtree] & vis, md.w0, wst)
+        sw = (wst @ md.tree_inc)
+    p = ((xT - pts[:, :, :M]) * wst[:, None, :]) @ md.tree_inc / np.where(sw > 0, sw, 1.0)[
+        :, None, :
+    ]
     held = sw <= 0  # (N, R): the tree has no marker at all this frame
     if held.any():
         uses_ref |= held.any(-1)
         p = np.where(held[:, None, :], ref.p, p)
     held_b = held[:, md.tree]
 
-    # 3. Gauss-Newton.
-    inl = usable.copy()
-    prior_body = np.zeros((N, B), bool)
+    # 3. Gauss-Newton on the frames still going (``a``; None = all, in order).
+    pts = pts + np.take(p, md.pts_tree, axis=2)
+    r = xT - pts[:, :, :M]
+    inl = usable
     iters = np.zeros(N, np.int64)
-    a = np.arange(N)  # frames still iterating
-    conv = np.zeros(N, bool)
+    prior_body = np.zeros((N, B), bool)
+    a: NDArray[np.intp] | None = None
+    Qa, pa, va, xa, hb, ia, ita = Q, p, vis, xT, held_b, inl, iters
+    refa = ref
     lam_p = 1.0 / st.prior_sd**2
-    for it in range(st.max_iter + 1):
-        Qa, pa = Q[a], p[a]
-        VT = _fk(md, Qa)
-        n = a.size
-        r = xT[a] - (VT.reshape(3 * n, -1) @ md.pm).reshape(n, 3, M) - pa[:, :, md.mtree]
-        if it > 0:
-            new_inl = vis[a] & ((r * r).sum(1) < md.tau2)
-            changed = (new_inl != inl[a]).any(-1)
-            inl[a] = new_inl
-            go = ~(conv[a] & ~changed) if it < st.max_iter else np.zeros(n, bool)
-            if not go.all():
-                a, Qa, pa, VT, r = a[go], Qa[go], pa[go], VT[go], r[go]
-                n = a.size
-                if n == 0:
-                    break
-        ia = inl[a]
+    for it in range(st.max_iter):
+        n = Qa.shape[0]
         w = np.where(ia, md.w0, 0.0)
-        pb = ((ia @ md.body_inc) <= st.prior_max_markers) & ~held_b[a]
-        prior_body[a] = pb
-        any_prior = pb.any(-1)
-        uses_ref[a] |= any_prior
-        lam = np.where(pb, lam_p, 0.0) if any_prior.any() else None
-        step = _gn_step(md, Qa, VT, r, w, lam, ref, a)
+        pb = (ia @ md.body_inc <= st.prior_max_markers) & ~hb
+        lam = None
+        if pb.any():
+            anyp = pb.any(-1)
+            if a is None:
+                uses_ref |= anyp
+            else:
+                uses_ref[a] |= anyp
+            lam = np.where(pb, lam_p, 0.0)
+        step = _gn_step(md, Qa, VT, r, w, lam, refa, st.damping)
         dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
         dr = step[:, 3 * R :].reshape(n, B, 3)
         ang = np.sqrt((dr * dr).sum(-1))
         big = ang > st.max_step
         if big.any():
             dr = dr * np.where(big, st.max_step / np.where(big, ang, 1.0), 1.0)[..., None]
-        Q[a] = exp_so3(dr) @ Qa
-        p[a] = pa + dp
-        iters[a] += 1
-        conv[a] = (ang.max(-1) < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
+        Qa = _cayley(dr) @ Qa
+        pa = pa + dp
+        ita = ita + 1
+        VT, pts = _fk(md, Qa, pa)
+        r = xa - pts[:, :, :M]
+        new = va & ((r * r).sum(1) < md.tau2)
+        done = (ang.max(-1) < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
+        done &= ~(new != ia).any(-1)
+        ia = new
+        if it == st.max_iter - 1:
+            done[:] = True
+        if done.all() and a is None:
+            Q, p, inl, iters, prior_body, pts_f = Qa, pa, ia, ita, pb, pts
+            break
+        if a is None:  # first split: materialise the per-frame results
+            a = np.arange(N)
+            inl = inl.copy()
+            Q = Q.copy()
+            p = p.copy()
+            pts_f = np.empty_like(pts)
+        if done.any():
+            d = a[done]
+            Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d] = (
+                Qa[done],
+                pa[done],
+                ia[done],
+                ita[done],
+                pb[done],
+                pts[done],
+            )
+            keep = ~done
+            if not keep.any():
+                break
+            a = a[keep]
+            Qa, pa, va, xa, hb, ia, ita = (
+                Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep]
+            )  # fmt: skip
+            VT, r = VT[keep], r[keep]
+            refa = _Ref(Q=ref.Q[a], p=ref.p[a], valid=ref.valid[a])
+    else:  # max_iter == 0 is refused by IKSettings; keeps type checkers content
+        pts_f = pts
 
     # 4. outputs.
-    VT = _fk(md, Q)
-    pts = (VT.reshape(3 * N, -1) @ md.pts).reshape(N, 3, -1) + p[:, :, md.pts_tree]
-    pts = pts.transpose(0, 2, 1)
-    r = xT - pts[:, :M].transpose(0, 2, 1)
-    e2 = (r * r).sum(1)
+    pts = pts_f.transpose(0, 2, 1)  # (N, M + B + J, 3)
+    d3 = x0 - pts[:, :M]
+    e2 = (d3 * d3).sum(-1)
     rejected = vis & ~inl
     ninl = inl @ md.body_inc
     err = np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.where(ninl > 0, ninl, 1.0))
     err[ninl <= 0] = np.nan
-    flags = np.where(ninl >= 2, SOLVED_FROM_MARKERS, 0).astype(np.uint8)
-    flags |= np.where(prior_body, FROM_PRIOR, 0).astype(np.uint8)
-    flags |= np.where((rejected @ md.body_inc) > 0, OUTLIER_REJECTED, 0).astype(np.uint8)
-    flags |= np.where(held_b, HELD | FROM_PRIOR, 0).astype(np.uint8)
+    flags = (
+        (ninl >= 2) * SOLVED_FROM_MARKERS
+        | prior_body * FROM_PRIOR
+        | (rejected @ md.body_inc > 0) * OUTLIER_REJECTED
+        | held_b * (HELD | FROM_PRIOR)
+    ).astype(np.uint8)
     valid = ~held | ref.valid
-    Qx = np.concatenate([Q, np.broadcast_to(np.eye(3), (N, 1, 3, 3))], axis=1)
-    Lloc = np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q
-    Wrot = Q if md.rest_identity else Q @ md.rest
-    quats = quat_from_matrix(np.concatenate([Wrot, Lloc], axis=1))
+    Qx = np.concatenate([Q, np.broadcast_to(_EYE, (N, 1, 3, 3))], axis=1)
+    rot = np.concatenate(
+        [Q if md.rest_identity else Q @ md.rest, np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q],
+        axis=1,
+    )
+    quats = quat_from_matrix(rot)
     out: dict[str, NDArray[Any]] = {
         "body_positions": pts[:, M : M + B],
         "body_rotations": quats[:, :B],
         "local_rotations": quats[:, B:],
         "joint_positions": pts[:, M + B :],
-        "root_positions": p.transpose(0, 2, 1).copy(),
+        "root_positions": p.transpose(0, 2, 1),
         "err": err,
         "flags": flags,
         "rejected": rejected,
-        "n_used": inl.sum(-1).astype(np.int64),
+        "n_used": inl.sum(-1),
         "iterations": iters,
     }
     if not valid.all():  # a held tree with no pose ever solved: nothing to say
         bad = ~valid[:, md.tree]
-        for k, ax in (("body_positions", bad), ("body_rotations", bad), ("local_rotations", bad)):
-            out[k] = np.where(ax[..., None], np.nan, out[k])
+        for k in ("body_positions", "body_rotations", "local_rotations"):
+            out[k] = np.where(bad[..., None], np.nan, out[k])
         out["joint_positions"] = np.where(
             bad[:, md.joint_child][..., None], np.nan, out["joint_positions"]
         )
@@ -605,7 +664,7 @@ def _gn_step(
     w: F64,
     lam: F64 | None,
     ref: _Ref,
-    a: NDArray[np.intp],
+    damping: float,
 ) -> F64:
     """One Gauss-Newton step for n frames: returns (n, P) = [root origins (R, 3), δ (B, 3)].
 
@@ -620,62 +679,63 @@ def _gn_step(
     """
     n = Q.shape[0]
     B, M, R, P = md.B, md.M, md.R, md.P
-    Wsub = w @ md.sub  # (n, B)
-    pts = VT[:, :, md.col_pts]  # (n, 3, M + B): marker vectors, then segment vectors
-    om = np.concatenate([w, Wsub], axis=-1)
-    wp = pts * om[:, None, :]
-    inc2 = md.inc2
-    S = (wp.reshape(3 * n, -1) @ inc2).reshape(n, 3, B)
-    T = ((wp[:, :, None, :] * pts[:, None, :, :]).reshape(9 * n, -1) @ inc2).reshape(n, 3, 3, B)
+    Wsub = (w @ md.sub)  # (n, B)
+    pts = np.take(VT, md.col_pts, axis=2)  # (n, 3, M + B): marker vectors, then segment vectors
+    wp = pts * np.concatenate([w, Wsub], axis=-1)[:, None, :]
     wr = r * w[:, None, :]
-    Rsub = (wr.reshape(3 * n, M) @ md.sub).reshape(n, 3, B)
+    Rsub = wr @ md.sub  # (n, 3, B) weighted residual sums over subtrees
     y = np.concatenate([wr, Rsub], axis=-1)
-    cr = pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)]
-    g_rot = (cr.reshape(3 * n, -1) @ inc2).reshape(n, 3, B).transpose(0, 2, 1)
-    g_p = Rsub[:, :, md.roots].transpose(0, 2, 1)
-    eye = np.eye(3)
-    # Blocks in the order of md.h_index.
-    tr = T[:, 0, 0] + T[:, 1, 1] + T[:, 2, 2]  # (n, B)
-    diag_s = tr
+    # One product gives S (3), T (9) and the gradient (3) per body.
+    z = np.concatenate(
+        [
+            wp,
+            (wp[:, :, None, :] * pts[:, None, :, :]).reshape(n, 9, -1),
+            pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)],
+        ],
+        axis=1,
+    ) @ md.inc2  # (n, 15, B)
+    S = z[:, :3]
+    Tt = z[:, 3:12].transpose(0, 2, 1).reshape(n, B, 3, 3)
+    dsum = Tt[..., 0, 0] + Tt[..., 1, 1] + (Tt[..., 2, 2] + damping)  # (n, B)
     if lam is not None:
-        diag_s = tr + lam + lam @ md.c2p
-    diag = diag_s[..., None, None] * eye - T.transpose(0, 3, 1, 2)
-    sc = VT[:, :, md.pair_c_col]  # (n, 3, L)
-    Sb = S[:, :, md.pair_b]
+        dsum = dsum + lam + lam @ md.c2p
+    sc = np.take(VT, md.pair_c_col, axis=2)  # (n, 3, L)
+    Sb = np.take(S, md.pair_b, axis=2)
     pdot = (sc * Sb).sum(1)
     if lam is not None:
         pdot = pdot - lam[:, md.pair_b] * md.pair_is_parent
-    pair = pdot[..., None, None] * eye - (Sb[:, :, None, :] * sc[:, None, :, :]).transpose(
+    pair = pdot[..., None, None] * _EYE - (Sb[:, :, None, :] * sc[:, None, :, :]).transpose(
         0, 3, 1, 2
     )
     rr = (S.transpose(0, 2, 1) @ _NEG_SKEW).reshape(n, B, 3, 3)  # -skew(S_a)
-    pp = Wsub[:, md.roots][..., None, None] * eye
     blk = np.concatenate(
-        [diag, pair, np.swapaxes(pair, -1, -2), rr, np.swapaxes(rr, -1, -2), pp], axis=1
+        [
+            dsum[..., None, None] * _EYE - Tt,
+            pair,
+            np.swapaxes(pair, -1, -2),
+            rr,
+            np.swapaxes(rr, -1, -2),
+            ((w @ md.tree_inc) + damping)[..., None, None] * _EYE,
+        ],
+        axis=1,
     )
-    H = np.zeros((n, P * P))
-    H[:, md.h_index] = blk.reshape(n, -1)
-    g = np.concatenate([g_p.reshape(n, 3 * R), g_rot.reshape(n, 3 * B)], axis=-1)
+    H = np.zeros((P * P, n))
+    H[md.h_index] = blk.reshape(n, -1).T
+    H = H.T
+    g = np.concatenate([Rsub[:, :, md.roots].transpose(0, 2, 1).reshape(n, 3 * R), z[:, 12:].transpose(0, 2, 1).reshape(n, 3 * B)], axis=-1)
     if lam is not None:
-        # Prior residual e_b = Q_b vee(L_ref⁻¹ L_b); its Jacobian is +I at b, -I at b's
+        # Prior residual e_b = Q_b vee(L_ref⁻¹ L_b); its Jacobian is +I at b and -I at b's
         # parent, so the gradient gets -λe at b and +λe at the parent.
-        refQ = np.broadcast_to(ref.Q, (ref.Q.shape[0] if ref.Q.shape[0] > 1 else 1, B, 3, 3))
-        rq = refQ[a] if refQ.shape[0] > 1 else np.broadcast_to(refQ, (n, B, 3, 3))
-        Qx = np.concatenate([Q, np.broadcast_to(eye, (n, 1, 3, 3))], axis=1)
-        Rx = np.concatenate([rq, np.broadcast_to(eye, (n, 1, 3, 3))], axis=1)
+        rq = ref.Q
+        ex = np.broadcast_to(_EYE, (n, 1, 3, 3))
+        Qx = np.concatenate([Q, ex], axis=1)
+        Rx = np.concatenate([np.broadcast_to(rq, (n, B, 3, 3)), ex], axis=1)
         L = np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q
         Lr = np.swapaxes(Rx[:, md.par_or_self], -1, -2) @ rq
         e = (Q @ vee_skew_part(np.swapaxes(Lr, -1, -2) @ L)[..., None])[..., 0]
         le = e * lam[..., None]
-        g[:, 3 * R :] -= (le - np.swapaxes(md.c2p.T @ le, 0, 0)).reshape(n, 3 * B) * 0 + (
-            le - (md.c2p.T @ le)
-        ).reshape(n, 3 * B)
-    dg = H[:, md.h_diag]
-    H[:, md.h_diag] = dg * (1.0 + _DAMP) + (_DAMP * dg.mean(-1) + 1e-12)[:, None]
+        g[:, 3 * R :] -= (le - md.c2p.T @ le).reshape(n, 3 * B)
     return np.linalg.solve(H.reshape(n, P, P), g[..., None])[..., 0]
-
-
-_DAMP = 1e-9
 
 
 # ---------------------------------------------------------------------- public API
@@ -711,7 +771,7 @@ class PoseSolver:
         """Forget the previous pose (the next frame starts from the rest pose as its prior)."""
         md = self._md
         self._Q = np.broadcast_to(np.eye(3), (md.B, 3, 3)).copy()
-        self._p = np.zeros((md.R, 3))
+        self._p = np.zeros((3, md.R))
         self._valid = np.zeros(md.R, bool)
 
     @property
@@ -846,7 +906,7 @@ class PoseSolver:
         n = x.shape[0]
         placeholder = _Ref(
             Q=np.broadcast_to(self._Q, (n, md.B, 3, 3)),
-            p=np.broadcast_to(self._p, (n, md.R, 3)),
+            p=np.broadcast_to(self._p, (n, 3, md.R)),
             valid=np.broadcast_to(self._valid, (n, md.R)),
         )
         # Frame 0 of the chunk sees the true previous pose; the others a stand-in that is

@@ -2,7 +2,7 @@
 
 ``make_case("human", seed=0)`` is what tests and benchmarks call; :func:`generate` is the
 general entry (any bodies, any settings). The pipeline, per subject: range-of-motion
-angles -> forward kinematics -> lift off the floor -> markers on skin (wobble, blend,
+angles -> forward kinematics -> stand on the floor -> markers on skin (wobble, blend,
 noise); then occlusion over all markers together (an occluder does not care whose markers
 it hides), and the truth is assembled from the same kinematics.
 

@@ -3,13 +3,14 @@
 Real skin markers are not rigidly attached to bone. What a solver meets on real full-body
 takes, and what this module imitates:
 
-* **Wobble** (soft-tissue artefact): each marker moves in its segment frame by a smooth
-  displacement made of three parts: a slow drift (low-pass filtered noise: skin sliding,
-  clothing), an inertial part (a damped spring of about 10 Hz driven by the segment's
-  acceleration and by gravity, so the tissue lags, jiggles and sags as the limb turns), and
-  a part coupled to the angles of the joints the marker is near (skin stretching over a
-  flexing knee). ``amplitude`` is the nominal RMS length of the displacement over a
-  range-of-motion take, per marker.
+* **Wobble** (soft-tissue artefact): each marker moves in its segment frame by a smooth,
+  zero-mean displacement made of four parts: a slow drift (low-pass filtered noise: skin
+  sliding, clothing), an inertial part (a damped spring of about 10 Hz driven by the
+  segment's acceleration and by gravity, so the tissue lags, jiggles and sags as the limb
+  turns), a part coupled to the angles of the joints the marker is near, and skin stretch
+  along the bone (proximal and distal markers of a segment slide apart as nearby joints
+  bend). ``amplitude`` is the achieved RMS length of the displacement over the take, per
+  marker, exactly; the declared offset is the mean position on the segment.
 * **Joint-line blending**: epicondyle, malleolus and acromion markers sit on the skin over a
   joint and ride partly on the neighbouring segment: their position is a weighted mean of
   where the declared segment and the neighbour would carry them.
@@ -18,11 +19,12 @@ takes, and what this module imitates:
   covers the chest), some hiding every marker of a segment at once; optional per-sample
   dropout and a forced window for whole limbs.
 
-With ``realskin`` amplitudes (bony landmarks 1-3 mm, soft tissue up to 8 mm) and 20-30%
-blending, the s.d. over time of the distance between two markers of one segment is a few
-millimetres typically and above 10 mm for some thigh and upper-arm pairs, while markers on
-each side of a knee can stay within about 5 mm of each other: no single rigidity threshold
-separates the segments, as on real data.
+With ``realskin`` amplitudes (bony landmarks 1-3.5 mm, soft tissue 3.5-8 mm) and 20-30%
+blending, the s.d. over time of the distance between two markers of one segment is about
+3 mm typically (90th percentile about 7 mm) and 11-13 mm for the worst thigh and upper-arm
+pairs, while markers on each side of a knee or ankle (epicondyle and fibular head,
+malleolus and toe) stay within 2-5 mm of each other: no single rigidity threshold separates
+the segments, as on real data (see ``test_realskin_distance_sd_is_like_real_skin``).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ class SkinSettings:
     noise : per-axis s.d. of white noise, metres.
     wobble : RMS soft-tissue displacement, metres: one value for every marker, or a
         ``(lo, hi)`` range to draw per-marker amplitudes from (log-uniform; bony landmarks
-        in the lower half of the range, soft tissue in the upper half: ``realskin``).
+        in the lower 60% of the log range, soft tissue in the upper 40%: ``realskin``).
     blend : weight of the neighbouring segment for joint-line markers: one value or a
         ``(lo, hi)`` range drawn per marker. 0 keeps every marker on its own segment.
     mix : relative weights of the (drift, inertial, joint-coupled, stretch) wobble parts.
@@ -73,7 +75,7 @@ class SkinnedMarkers:
 
     markers : (T, M, 3) metres, noise and wobble included, no gaps yet.
     rigid : (T, M, 3) where the declared segment alone would carry each marker.
-    amplitude : (M,) nominal wobble RMS, metres.
+    amplitude : (M,) RMS length of each marker's wobble over the take, metres (exact).
     blend_weight : (M,) weight of the neighbour segment (0 for most markers).
     blend_segment : M names of the neighbour segment ("" when not blended).
     """

@@ -86,10 +86,13 @@ class Truth:
     Rest pose (all local rotations identity)
         rest_segment_positions (S, 3); rest_joint_centres (J, 3); rest_markers (M, 3).
     Constants
-        marker_offsets (M, 3) in the declared segment's frame; marker_wobble (M,) nominal
-        wobble RMS, metres; marker_blend_weight (M,); joint_offsets (J, 3) joint in the
+        marker_offsets (M, 3) in the declared segment's frame (the marker's mean place on
+        it); marker_wobble (M,) RMS length of the soft-tissue displacement over the take,
+        metres (exact; noise and joint-line blending come on top); marker_blend_weight
+        (M,) share carried by ``marker_blend_segment``; joint_offsets (J, 3) joint in the
         parent frame; hinge_axes (J, 3) unit main axis in the parent frame (NaN unless
-        hinge); end_sites (S, 3) distal end in the segment frame (NaN if none); bones.
+        hinge); end_sites (S, 3) distal end in the segment frame (NaN if none); bones:
+        proximal-to-distal joint pairs per segment (for a root, pairs of its child joints).
     settings : how the take was generated (case, seed, noise, ...), JSON-able.
     """
 

@@ -107,7 +107,15 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     tty = sys.stderr.isatty()
 
+    seen_malformed = 0
+
     def progress(st: RecorderStats) -> None:
+        nonlocal seen_malformed
+        if st.malformed > seen_malformed:
+            # At most one line a second, however fast a broken sender is: the reason is
+            # what a person needs, the count is in the progress line and the summary.
+            seen_malformed = st.malformed
+            print(f"record: malformed input skipped: {st.last_error}", file=sys.stderr)
         if args.quiet:
             return
         line = (

@@ -9,8 +9,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import ezc3d
+import hypothesis.extra.numpy as hnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from replay_tools.c3d import read_c3d, write_c3d
 from replay_tools.errors import ReaderError
@@ -279,7 +282,7 @@ def test_never_seen_points_dropped_but_seen_once_kept(tmp_path: Path) -> None:
     take = read_c3d(_raw_c3d(tmp_path / "n.c3d", xyz, ["A", "Z", "N", "*113"]))
     assert take.labels == ("A", "*113")
     assert np.isnan(take.markers[1:, 1]).all() and not np.isnan(take.markers[0, 1]).any()
-    assert any("never seen" in n and "'Z'" not in n and "Z" in n for n in take.notes)
+    assert any(n.startswith("never seen: dropped 2 points") and "Z, N" in n for n in take.notes)
 
 
 def test_duplicated_trajectory_is_merged_into_the_first(tmp_path: Path) -> None:
@@ -337,6 +340,35 @@ def test_write_read_round_trip(tmp_path: Path) -> None:
     for name, xyz in extras.items():
         np.testing.assert_allclose(take.extra_points[name], xyz, atol=1e-6, rtol=0)
     assert [p.name for p in tmp_path.iterdir()] == ["take.c3d"]  # no temporary left behind
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    data=hnp.arrays(
+        np.float64,
+        st.tuples(st.integers(1, 12), st.integers(1, 5), st.just(3)),
+        elements=st.floats(-3.0, 3.0) | st.just(np.nan),
+    ),
+    first_frame=st.integers(0, 65534),
+    rate=st.floats(1.0, 2000.0),
+)
+def test_write_read_round_trip_property(
+    tmp_path_factory: pytest.TempPathFactory, data: np.ndarray, first_frame: int, rate: float
+) -> None:
+    """Any gaps, any frame numbering: what read_c3d gives back is what was written."""
+    data[0] = np.nan_to_num(data[0], nan=0.5)  # every marker seen once: none dropped
+    data[:, :, 0] += np.arange(data.shape[1])  # spread the markers: a human-sized volume
+    data[np.isnan(data).any(axis=2)] = np.nan
+    path = tmp_path_factory.mktemp("rt") / "p.c3d"
+    labels = [f"M{i}" for i in range(data.shape[1])]
+    write_c3d(path, data, labels, rate, first_frame=first_frame)
+    take = read_c3d(path)
+    assert take.labels == tuple(labels)
+    assert take.rate == pytest.approx(rate, rel=1e-6)
+    assert take.frames[0] == first_frame
+    expected = data  # seen at the origin stays seen: the writers nudge it off (0,0,0)
+    np.testing.assert_array_equal(np.isnan(take.markers), np.isnan(expected))
+    np.testing.assert_allclose(take.markers, expected, atol=1e-6, rtol=0)
 
 
 def test_write_replaces_an_existing_file(tmp_path: Path) -> None:
@@ -459,6 +491,26 @@ def test_header_with_no_frames_or_no_points(tmp_path: Path) -> None:
     (tmp_path / "p.c3d").write_bytes(bytes(points))
     with pytest.raises(ReaderError, match="no 3D points"):
         read_c3d(tmp_path / "p.c3d")
+
+
+def test_parameter_of_the_wrong_kind(tmp_path: Path) -> None:
+    """A number stored as text made ezc3d crash (segfault) in fuzzing: refused before."""
+    data = bytearray(_good_file(tmp_path).read_bytes())
+    at = data.find(b"RATIO")  # ROTATION:RATIO, an int16
+    assert at > 0
+    data[at + len(b"RATIO") + 2] = 0xFF  # its type byte: -1, text
+    (tmp_path / "kind.c3d").write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"ROTATION:RATIO should be a number"):
+        read_c3d(tmp_path / "kind.c3d")
+
+
+def test_parameter_with_too_many_dimensions(tmp_path: Path) -> None:
+    data = bytearray(_good_file(tmp_path).read_bytes())
+    at = data.find(b"GEN_SCALE")
+    data[at + len(b"GEN_SCALE") + 3] = 200  # its dimension count
+    (tmp_path / "dims.c3d").write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"corrupt C3D parameter section.*200 dimensions"):
+        read_c3d(tmp_path / "dims.c3d")
 
 
 def test_good_file_survives_the_checks(tmp_path: Path) -> None:

@@ -65,6 +65,25 @@ def test_write_take_read_take_round_trip(tmp_path) -> None:
     assert "bonestream.summary" in info.metadata
 
 
+def test_finished_files_are_standard_mcap(tmp_path) -> None:
+    """Other MCAP tools (Foxglove, the mcap CLI) read a finished file through its summary."""
+    from mcap.reader import make_reader
+
+    take = random_walk_take(2.0)
+    path = tmp_path / "take.mcap"
+    R.write_take(path, take)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == take.n_frames
+        (channel,) = summary.channels.values()
+        assert channel.topic == "mocap/v1/default/markers"
+        assert channel.message_encoding == "msgpack" and channel.metadata["kind"] == "markers"
+        msgs = [m for _, _, m in reader.iter_messages()]
+    assert len(msgs) == take.n_frames
+    assert P.decode_markers(msgs[5].data).frame == take.frames[5]
+
+
 def test_payloads_are_protocol_messages_and_log_times_are_kept(tmp_path) -> None:
     take = random_walk_take(1.0)
     path = tmp_path / "take.mcap"

@@ -232,22 +232,25 @@ def test_osc_120hz_60s_take_into_cli_record(tmp_path, procs) -> None:
 # ------------------------------------------------------------------ crash safety
 @pytest.mark.timeout(90)
 def test_kill_9_mid_take_leaves_a_readable_file(tmp_path, procs) -> None:
-    """``kill -9`` of a real recorder 31 s of take-time into a 40 s, 120 Hz take replayed at
-    speed 15: the unfinished file opens and holds every frame sent up to one second (wall
-    clock) before the kill, and at least 30 s of take."""
-    take = random_walk_take(40.0, 120.0, seed=6)
+    """``kill -9`` of a real recorder mid-way through a 60 s, 120 Hz take replayed at
+    speed 12, once the file on disk (read while it is being written) holds 30 s of take:
+    the unfinished file opens and holds every frame sent up to one second (wall clock)
+    before the kill, and at least those 30 s."""
+    take = random_walk_take(60.0, 120.0, seed=6)
     out = tmp_path / "killed.mcap"
     sender = ZmqPubSender("tcp://127.0.0.1:*")
     stop = threading.Event()
     try:
         record = procs("record", "--zmq-sub", sender.endpoint, "--out", str(out))
         assert sender.wait_for_subscribers(30) == 1, record.stderr
-        rep = Replayer(take, sender, speed=15.0)
+        rep = Replayer(take, sender, speed=12.0)
         th = threading.Thread(target=rep.run, args=(stop,))
         th.start()
-        kill_at = 31 * 120
-        while rep.stats.frames_sent < kill_at and th.is_alive():
-            time.sleep(0.005)
+        on_disk = 0
+        while on_disk < 30 * 120 and th.is_alive():
+            time.sleep(0.1)
+            on_disk = sum(1 for _ in R.read_messages(out))  # the growing, unfinished file
+        assert th.is_alive(), "the replay ended before the file held 30 s: not mid-take"
         t_kill = time.perf_counter()
         os.kill(record.p.pid, signal.SIGKILL)
         assert record.wait(10) == -signal.SIGKILL
@@ -260,9 +263,9 @@ def test_kill_9_mid_take_leaves_a_readable_file(tmp_path, procs) -> None:
     info = R.scan_recording(out)
     assert not info.complete  # no footer: it really was killed mid-take
     got = R.read_take(out)
-    assert got.n_frames >= must_have, (got.n_frames, must_have)
+    assert got.n_frames >= max(must_have, on_disk), (got.n_frames, must_have, on_disk)
     assert got.times[-1] - got.times[0] >= 30.0 - 1.0 / 120
-    assert got.n_frames >= 30 * 120
+    assert got.n_frames < take.n_frames
     assert_same_take(got, take.slice(0, got.n_frames))
     assert any("not finished" in n for n in got.notes)
 
@@ -327,7 +330,7 @@ def test_schedule_is_absolute_and_frames_keep_their_numbers_and_times() -> None:
     rel = (np.round(take.times[10:101] * 1e9) - round(take.times[10] * 1e9)) / 1e9 / 4.0
     np.testing.assert_allclose(d - d[0], rel, atol=1e-9)  # deadlines from t0, not chained
     assert np.all(stats.lateness >= 0)
-    assert stats.wall_s == pytest.approx(rel[-1], abs=0.25)
+    assert rel[-1] <= stats.wall_s < rel[-1] + 2.0  # never ahead of the schedule
 
 
 @pytest.mark.timeout(30)

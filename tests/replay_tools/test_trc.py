@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import hypothesis.extra.numpy as hnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from replay_tools.errors import ReaderError
 from replay_tools.take import load_take
@@ -56,6 +59,34 @@ def test_write_read_round_trip(tmp_path: Path, units: str) -> None:
     np.testing.assert_allclose(take.markers, markers, atol=1e-7, rtol=0)
     assert take.markers.dtype == np.float64
     assert [p.name for p in tmp_path.iterdir()] == ["take.trc"]
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    data=hnp.arrays(
+        np.float64,
+        st.tuples(st.integers(1, 15), st.integers(1, 6), st.just(3)),
+        elements=st.floats(-3.0, 3.0) | st.just(np.nan),
+    ),
+    units=st.sampled_from(["mm", "cm", "m"]),
+    first_frame=st.integers(-5, 10**6),
+)
+def test_write_read_round_trip_property(
+    tmp_path_factory: pytest.TempPathFactory, data: np.ndarray, units: str, first_frame: int
+) -> None:
+    """Any pattern of empty cells (runs, trailing, whole rows) reads back as written."""
+    data[0] = np.nan_to_num(data[0], nan=0.5)  # every marker seen once: none dropped
+    data[:, :, 0] += np.arange(data.shape[1])  # spread the markers: a human-sized volume
+    data[np.isnan(data).any(axis=2)] = np.nan
+    path = tmp_path_factory.mktemp("rt") / "p.trc"
+    labels = [f"M{i}" for i in range(data.shape[1])]
+    write_trc(path, data, labels, 100.0, first_frame=first_frame, units=units)
+    take = read_trc(path)
+    expected = data  # seen at the origin stays seen: the writers nudge it off (0,0,0)
+    assert take.labels == tuple(labels)
+    np.testing.assert_array_equal(take.frames, first_frame + np.arange(len(data)))
+    np.testing.assert_array_equal(np.isnan(take.markers), np.isnan(expected))
+    np.testing.assert_allclose(take.markers, expected, atol=1e-7, rtol=0)
 
 
 def test_written_file_is_standard_trc(tmp_path: Path) -> None:
@@ -150,6 +181,17 @@ def test_never_seen_marker_is_dropped(tmp_path: Path) -> None:
     assert any("never seen" in n for n in take.notes)
 
 
+def test_repeated_labels_are_made_unique(tmp_path: Path) -> None:
+    path = tmp_path / "r.trc"
+    path.write_text(
+        HEADER.format(rate=100, frames=1, units="mm").replace("RASI", "LASI")
+        + "1\t0\t1\t2\t3\t4\t5\t6\n"
+    )
+    take = read_trc(path)
+    assert take.labels == ("LASI", "LASI#2")
+    assert any("unique" in n for n in take.notes)
+
+
 def test_cm_units(tmp_path: Path) -> None:
     take = read_trc(_trc(tmp_path / "c.trc", "1\t0\t10\t20\t30\t40\t50\t60\n", units="cm"))
     np.testing.assert_allclose(take.markers[0], [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
@@ -164,6 +206,11 @@ def test_non_numeric_cell_names_the_line(tmp_path: Path) -> None:
     rows = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.01\t1\tabc\t3\t4\t5\t6\n"
     with pytest.raises(ReaderError, match=r"b\.trc: line 8, cell 4 .*'abc' is not a number"):
         read_trc(_trc(tmp_path / "b.trc", rows))
+
+
+def test_space_separated_rows_get_a_hint(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match=r"line 7, cell 1 .*separated by tabs"):
+        read_trc(_trc(tmp_path / "s.trc", "1 0 1 2 3 4 5 6\n"))
 
 
 def test_too_many_cells_names_the_line(tmp_path: Path) -> None:

@@ -19,7 +19,10 @@ from service import osc_codec as O
 from service.protocol import Markers, Pose, ProtocolError
 
 pytestmark = pytest.mark.timeout(120)
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# No example database: runs stay reproducible from the seed and leave no files behind.
+SETTINGS = settings(
+    max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+)
 
 ids_text = st.text(
     st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12
@@ -190,7 +193,7 @@ def test_pose_bundles_are_split_under_1400_bytes_and_read_back(n: int) -> None:
     pose = _pose(n)
     names = [f"body_{i:02d}" for i in range(n)]
     packets = O.encode_pose_packets(pose, names)
-    assert all(len(p) <= 1400 for p in packets)
+    assert all(len(p) < 1400 for p in packets)  # "split under 1400 bytes"
     assert packets == O.encode_pose_packets_reference(pose, names)  # fast path == builders
     frame, bodies = O.decode_pose_packets(packets)
     assert frame == 77 and list(bodies) == names

@@ -27,7 +27,10 @@ from service.protocol import (
 
 pytestmark = pytest.mark.timeout(120)
 
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# No example database: runs stay reproducible from the seed and leave no files behind.
+SETTINGS = settings(
+    max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+)
 
 # ------------------------------------------------------------------ strategies
 i64 = st.integers(-(2**63), 2**63 - 1)
@@ -332,7 +335,9 @@ def test_mutated_messages_decode_or_raise_protocol_error(
         except ProtocolError:
             continue
         assert out.kind in P.KINDS
-        assert decode(encode(out)) == out  # whatever decodes is a valid message
+        # Whatever decodes is a valid message and re-encodes stably (compared as bytes:
+        # a mutation may put NaN in a free-form map, and NaN != NaN).
+        assert encode(decode(encode(out))) == encode(out)
 
 
 @pytest.mark.parametrize(
@@ -445,3 +450,19 @@ def test_hot_path_stays_in_microseconds() -> None:
         t2 = time.perf_counter()
         best_dec, best_enc = min(best_dec, (t1 - t0) / 2000), min(best_enc, (t2 - t1) / 2000)
     assert best_dec < 60e-6 and best_enc < 60e-6, (best_dec, best_enc)
+
+
+def test_buffers_other_than_bytes_are_accepted() -> None:
+    """zmq frames, bytearrays and memoryviews all carry the buffer protocol."""
+    m = _markers50()
+    data = encode(m)
+    assert P.decode_markers(bytearray(data)) == m
+    assert P.decode_markers(memoryview(data)) == m
+    with pytest.raises(ProtocolError, match="bytes"):
+        decode("not bytes")  # type: ignore[arg-type]
+
+
+def test_reply_without_result_key_means_no_result() -> None:
+    raw = msgpack.unpackb(encode(Reply(id="7", ok=True, result=None)))
+    del raw["result"]
+    assert P.decode_reply(msgpack.packb(raw)) == Reply(id="7", ok=True)

@@ -1,0 +1,235 @@
+"""``bonestream demo``: the service and a synthetic subject, live, on this machine.
+
+Starts the service in-process (ZeroMQ on loopback, OS-chosen ports), replays
+``make_case("human")`` into its PULL socket from a thread, and watches its output like any
+consumer would: calibration progress first, then live figures once per second (frames in
+and out per second, latency inside the service and end to end, marker residual).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["register", "run"]
+
+ANY = "tcp://127.0.0.1:*"
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run the service on a synthetic subject and show calibration, then live figures",
+        description=(
+            "Start the live service in-process, replay a synthetic human subject into it "
+            "over ZeroMQ on loopback, and show calibration progress and then live figures "
+            "(frames in/out per second, latency, residual)."
+        ),
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=90.0,
+        metavar="SECONDS",
+        help="seconds of take to replay (default 90)",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="replay speed factor, e.g. 4 for four times real time (default 1)",
+    )
+    p.add_argument(
+        "--window",
+        type=float,
+        default=30.0,
+        metavar="SECONDS",
+        help="calibration window of the service (default 30)",
+    )
+    p.add_argument(
+        "--refit-every",
+        type=float,
+        default=3.0,
+        metavar="SECONDS",
+        help="seconds of new motion between refits (default 3)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="synthetic subject seed (default 0)")
+    p.set_defaults(func=run)
+
+
+class _TimedSender:
+    """Wrap a sender to remember when each frame number was sent (for end-to-end latency)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.sent: dict[int, int] = {}
+
+    def send(self, m: Any, t_pub: int) -> None:
+        self.inner.send(m, t_pub)
+        self.sent[m.frame] = time.time_ns()
+        if len(self.sent) > 100_000:
+            self.sent.clear()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.cli import CliError
+
+    if not (args.speed > 0 and args.duration > 0):
+        raise CliError("--speed and --duration must be positive")
+    return asyncio.run(_demo(args))
+
+
+async def _demo(args: argparse.Namespace) -> int:
+    import zmq
+    import zmq.asyncio
+
+    from replay_tools.replayer import Replayer, ZmqPushSender
+    from replay_tools.synth import make_case
+    from service import protocol as P
+    from service.config import load_config
+    from service.server import Server
+
+    # The replayer spins in a thread for its deadlines; a shorter GIL switch interval keeps
+    # that from adding milliseconds to the service's latency in this single process.
+    sys.setswitchinterval(0.0005)
+    out = sys.stdout
+    print(f"generating {args.duration:g} s of a synthetic human subject ...", file=out, flush=True)
+    take = make_case("human", seed=args.seed, duration=args.duration).take
+    cfg = load_config(
+        None,
+        {
+            "zmq_pull": ANY,
+            "zmq_pub": ANY,
+            "zmq_cmd": ANY,
+            "window": args.window,
+            "refit_every": args.refit_every,
+        },
+    )
+    server = Server(cfg)
+    ep = await server.start()
+    stop = asyncio.Event()
+    serve_task = asyncio.create_task(server.run(stop))
+    ctx = zmq.asyncio.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt_string(zmq.SUBSCRIBE, P.topic_prefix(cfg.stage))
+    sub.connect(ep["zmq_pub"])
+    await asyncio.sleep(0.2)
+    sender = _TimedSender(ZmqPushSender(ep["zmq_pull"], linger_s=0))
+    replayer = Replayer(take, sender, speed=args.speed)
+    rstop = threading.Event()
+    print(
+        f"service: pub {ep['zmq_pub']}  cmd {ep['zmq_cmd']}  pull {ep['zmq_pull']}\n"
+        f"replaying {take.n_frames} frames, {take.n_markers} markers at {take.rate:g} Hz, "
+        f"speed {args.speed:g} ({replayer.duration_s:.0f} s wall)",
+        file=out,
+        flush=True,
+    )
+    t0 = time.monotonic()
+    replay = asyncio.create_task(asyncio.to_thread(replayer.run, rstop))
+    e2e: collections.deque[int] = collections.deque(maxlen=2000)
+    core: collections.deque[int] = collections.deque(maxlen=2000)
+    errs: collections.deque[float] = collections.deque(maxlen=500)
+    t_skel: float | None = None
+    take_skel: float | None = None
+    n_pose = 0
+    last_print = 0.0
+    status: Any = None
+    all_e2e: list[int] = []
+    try:
+        while not replay.done() or time.monotonic() - t0 < 0.5:
+            try:
+                topic, payload = await asyncio.wait_for(sub.recv_multipart(), 0.25)
+            except TimeoutError:
+                if replay.done():
+                    break
+                continue
+            now = time.time_ns()
+            kind = P.parse_topic(topic)[1]
+            if kind == "pose":
+                p = P.decode_pose(payload)
+                n_pose += 1
+                sent = sender.sent.get(p.frame)
+                if sent is not None:
+                    e2e.append(now - sent)
+                    all_e2e.append(now - sent)
+                core.append(p.lat_ns)
+                if np.isfinite(p.err).any():
+                    errs.append(float(np.nanmean(p.err)))
+            elif kind == "status":
+                status = P.decode_status(payload)
+                if status.state == "tracking" and t_skel is None:
+                    t_skel = time.monotonic() - t0
+                    take_skel = t_skel * args.speed
+                    print(
+                        f"\n>>> skeleton locked after {take_skel:.1f} s of motion "
+                        f"({t_skel:.1f} s wall)",
+                        file=out,
+                        flush=True,
+                    )
+            elif kind == "event":
+                ev = P.decode_event(payload)
+                if ev.event in ("fit", "fit_failed", "calibrated"):
+                    print(f"  [{ev.event}] {ev.message}", file=out, flush=True)
+            tnow = time.monotonic()
+            if status is not None and tnow - last_print >= 1.0:
+                last_print = tnow
+                print(_line(status, e2e, core, errs, tnow - t0), file=out, flush=True)
+    finally:
+        rstop.set()
+        await asyncio.gather(replay, return_exceptions=True)
+        sender.close()
+        sub.close(0)
+        ctx.term()
+        stop.set()
+        await serve_task
+    print("\nsummary", file=out)
+    if t_skel is not None:
+        print(f"  time to skeleton: {take_skel:.1f} s of motion, {t_skel:.1f} s wall", file=out)
+    else:
+        print("  no skeleton locked: replay a longer take (--duration) or move more", file=out)
+    if all_e2e:
+        a = np.array(all_e2e) / 1e6
+        print(
+            f"  poses: {n_pose}; end-to-end latency p50 {np.percentile(a, 50):.2f} ms, "
+            f"p99 {np.percentile(a, 99):.2f} ms (replay send -> pose received)",
+            file=out,
+        )
+    if status is not None:
+        print(f"  counters: {dict(status.counters)}", file=out)
+    return 0 if t_skel is not None else 1
+
+
+def _pct(d: collections.deque[int], q: float) -> float:
+    return float(np.percentile(np.fromiter(d, np.float64), q)) / 1e6 if d else float("nan")
+
+
+def _line(st: Any, e2e: Any, core: Any, errs: Any, t: float) -> str:
+    rates = st.rates
+    head = f"{t:6.1f} s  {st.state:<11}"
+    if st.state == "calibrating":
+        extra = st.extra
+        missing = len(st.missing)
+        return (
+            f"{head} progress {100 * st.progress:5.1f}%  motion {extra.get('seconds_seen', 0):5.1f} s"
+            f"  bodies {extra.get('bodies_found', 0):2d}  joints not yet covered {missing:2d}"
+            f"  in {rates.get('in', 0):6.1f}/s  | {extra.get('message', '')[:60]}"
+        )
+    if st.state == "tracking":
+        res = 1000 * float(np.median(errs)) if errs else float("nan")
+        return (
+            f"{head} in {rates.get('in', 0):6.1f}/s  out {rates.get('out', 0):6.1f}/s  "
+            f"latency service p50 {_pct(core, 50):5.2f} ms, end-to-end p50 {_pct(e2e, 50):5.2f}"
+            f" p99 {_pct(e2e, 99):6.2f} ms  residual {res:4.1f} mm"
+        )
+    return f"{head} {st.extra.get('message', '')}"

@@ -1,0 +1,508 @@
+"""The asyncio shell of ``bonestream serve``: sockets around the sans-IO :class:`Session`.
+
+The shell only reads, decodes, calls the core, encodes and writes; every decision is in
+:mod:`service.session`. One event loop, one thread, plus one worker thread for refits.
+
+Inputs
+    ZeroMQ SUB (connect, topic ``mocap/v1/{stage}/markers``), ZeroMQ PULL (bind), OSC UDP
+    (``asyncio.DatagramProtocol`` + :mod:`service.osc_codec`), ZeroMQ REP commands, MQTT
+    commands.
+Outputs
+    One ZeroMQ XPUB (bind) for ``pose``/``skeleton``/``status``/``event``; OSC datagrams to
+    each target; MQTT (retained status and skeleton, replies, optionally decimated poses).
+
+Queues and drop policies (all bounded)
+    * ingest: one deque of ``ingest_queue`` frames between the socket readers and the core.
+      When full the *oldest* frame is dropped (counted as ``queue_dropped``): for live
+      tracking the newest frame is the one worth solving, and calibration loses nothing
+      by missing a frame. Below that, each socket has ZeroMQ's own RCVHWM.
+    * ZeroMQ out: XPUB with ``SNDHWM`` per subscriber; a subscriber that stops reading
+      loses messages once its queue is full (PUB semantics: never blocks), so it cannot
+      stall ingest or other subscribers.
+    * MQTT out: an ``asyncio.Queue`` of 256; when full the oldest item is dropped.
+      Status and skeleton are re-published (retained) on every (re)connect, so a dropped
+      one is repaired.
+    * OSC out: UDP ``sendto`` never blocks; the kernel drops when its buffer is full.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import logging
+import os
+import random
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zmq
+import zmq.asyncio
+
+from service import osc_codec
+from service import protocol as P
+from service.config import ServeConfig
+from service.session import Outgoing, RefitRequest, Session
+
+__all__ = ["Server", "run_server"]
+
+log = logging.getLogger("bonestream.serve")
+
+_MQTT_BACKOFF_START_S = 0.5
+_MQTT_BACKOFF_CAP_S = 10.0
+_TICK_S = 0.2
+
+
+class _RateLimitedLog:
+    """Log a recurring problem at most once per ``every_s``, with how many were skipped."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self.every_s = every_s
+        self._last = -1e18
+        self._skipped = 0
+
+    def __call__(self, msg: str) -> None:
+        now = time.monotonic()
+        if now - self._last >= self.every_s:
+            extra = f" ({self._skipped} more since the last report)" if self._skipped else ""
+            log.warning("%s%s", msg, extra)
+            self._last, self._skipped = now, 0
+        else:
+            self._skipped += 1
+
+
+class _OscIn(asyncio.DatagramProtocol):
+    """OSC markers in: decode each datagram and hand the frames to the ingest queue."""
+
+    def __init__(self, server: Server) -> None:
+        self.server = server
+        self._seq = 0
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        now = time.monotonic_ns()
+        try:
+            frames = osc_codec.decode_markers_packet(
+                data, stage=self.server.config.stage, seq=self._seq, t_pub=time.time_ns()
+            )
+        except P.ProtocolError as exc:
+            self.server.session.count_malformed(f"malformed OSC datagram from {addr}: {exc}")
+            self.server.bad_input(f"malformed OSC datagram from {addr}: {exc}")
+            return
+        self._seq += len(frames)
+        for m in frames:
+            self.server.enqueue(m, now)
+
+
+class Server:
+    """Bind/connect everything in :meth:`start`, run until ``stop`` in :meth:`run`.
+
+    ``endpoints`` holds the actually bound addresses after :meth:`start` (ports chosen
+    by the OS when the config asked for ``*``/``0``).
+    """
+
+    def __init__(self, config: ServeConfig, session: Session | None = None) -> None:
+        self.config = config
+        self.session = session or Session(config.session_settings())
+        self.endpoints: dict[str, Any] = {}
+        self._ctx = zmq.asyncio.Context()
+        self._sockets: list[zmq.asyncio.Socket] = []
+        self._pub: zmq.asyncio.Socket | None = None
+        self._inputs: list[zmq.asyncio.Socket] = []
+        self._cmd: zmq.asyncio.Socket | None = None
+        self._queue: collections.deque[tuple[P.Markers | bytes, int]] = collections.deque(
+            maxlen=config.ingest_queue
+        )
+        self._wake = asyncio.Event()
+        self._seq = P.Sequencer()
+        self._transports: list[asyncio.DatagramTransport] = []
+        self._osc_out: asyncio.DatagramTransport | None = None
+        self._mqtt_q: asyncio.Queue[tuple[str, bytes, int, bool]] = asyncio.Queue(256)
+        self._mqtt_connected = False
+        self._last_mqtt_pose = 0.0
+        self._tasks: list[asyncio.Task[Any]] = []
+        # Refits run in one worker thread, never on the event loop: a refit takes seconds
+        # and would freeze ingest, commands and status meanwhile. A thread (not a process)
+        # because the refit updates the calibrator object the session reads afterwards
+        # (latest fit, convergence history); a process would have to pickle the whole
+        # calibration window and that state both ways on every refit. numpy/scipy release
+        # the GIL in their heavy kernels, so the loop stays responsive. One worker: refits
+        # of one calibrator must not overlap (the session only ever asks for one at a time).
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="refit")
+        self.bad_input = _RateLimitedLog()
+        self.closed = False
+
+    # ------------------------------------------------------------------ setup
+    def _socket(self, kind: int) -> zmq.asyncio.Socket:
+        s = self._ctx.socket(kind)
+        s.setsockopt(zmq.LINGER, 0)
+        self._sockets.append(s)
+        return s
+
+    @staticmethod
+    def _bind(sock: zmq.asyncio.Socket, addr: str, what: str) -> str:
+        try:
+            sock.bind(addr)
+        except zmq.ZMQError as exc:
+            raise OSError(f"cannot bind {what} to {addr}: {exc}") from exc
+        return sock.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    async def start(self) -> dict[str, Any]:
+        """Open every socket; returns :attr:`endpoints`. Raises ``OSError`` on a bad address."""
+        cfg = self.config
+        loop = asyncio.get_running_loop()
+        try:
+            pub = self._pub = self._socket(zmq.XPUB)
+            pub.setsockopt(zmq.SNDHWM, cfg.sndhwm)
+            # Every subscribe reaches us (even a repeated one), so each late joiner
+            # triggers a fresh skeleton + status.
+            pub.setsockopt(zmq.XPUB_VERBOSE, 1)
+            self.endpoints["zmq_pub"] = self._bind(pub, cfg.zmq_pub, "zmq_pub")
+            cmd = self._cmd = self._socket(zmq.REP)
+            self.endpoints["zmq_cmd"] = self._bind(cmd, cfg.zmq_cmd, "zmq_cmd")
+            if cfg.zmq_pull:
+                pull = self._socket(zmq.PULL)
+                pull.setsockopt(zmq.RCVHWM, cfg.ingest_queue)
+                self.endpoints["zmq_pull"] = self._bind(pull, cfg.zmq_pull, "zmq_pull")
+                self._inputs.append(pull)
+            subs = []
+            for addr in cfg.zmq_sub:
+                sub = self._socket(zmq.SUB)
+                sub.setsockopt(zmq.RCVHWM, cfg.ingest_queue)
+                sub.setsockopt_string(zmq.SUBSCRIBE, P.topic(cfg.stage, "markers"))
+                try:
+                    sub.connect(addr)
+                except zmq.ZMQError as exc:
+                    raise OSError(f"cannot connect zmq_sub to {addr}: {exc}") from exc
+                subs.append(addr)
+                self._inputs.append(sub)
+            self.endpoints["zmq_sub"] = subs
+            if cfg.osc_in is not None:
+                tr, _ = await loop.create_datagram_endpoint(
+                    lambda: _OscIn(self), local_addr=(cfg.osc_in_host, cfg.osc_in)
+                )
+                self._transports.append(tr)
+                self.endpoints["osc_in"] = tr.get_extra_info("sockname")[1]
+            if cfg.osc_out:
+                tr, _ = await loop.create_datagram_endpoint(
+                    asyncio.DatagramProtocol, local_addr=("0.0.0.0", 0)
+                )
+                self._transports.append(tr)
+                self._osc_out = tr
+                self.endpoints["osc_out"] = [f"{h}:{p}" for h, p in cfg.osc_out]
+            if cfg.mqtt:
+                self.endpoints["mqtt"] = f"mqtt://{cfg.mqtt.host}:{cfg.mqtt.port}"
+        except BaseException:
+            await self.close()
+            raise
+        self.endpoints["state"] = self.session.state.value
+        return self.endpoints
+
+    # ------------------------------------------------------------------ run
+    async def run(self, stop: asyncio.Event) -> None:
+        """Serve until ``stop`` is set, then shut down cleanly."""
+        t = self._tasks
+        t.append(asyncio.create_task(self._ingest(), name="ingest"))
+        for s in self._inputs:
+            t.append(asyncio.create_task(self._reader(s), name="reader"))
+        t.append(asyncio.create_task(self._xpub_watch(), name="xpub"))
+        t.append(asyncio.create_task(self._commands(), name="commands"))
+        t.append(asyncio.create_task(self._ticker(), name="tick"))
+        if self.config.mqtt:
+            t.append(asyncio.create_task(self._mqtt_loop(), name="mqtt"))
+        self.dispatch(self.session.take_outgoing())  # e.g. 'resumed' from the state dir
+        self.dispatch(self.session.tick(time.monotonic_ns()))
+        try:
+            waiter = asyncio.create_task(stop.wait())
+            done, _ = await asyncio.wait([waiter, *t], return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            for task in done:
+                if task is not waiter and task.exception() is not None:
+                    raise task.exception()  # type: ignore[misc]
+        finally:
+            await self._shutdown()
+
+    async def _shutdown(self) -> None:
+        log.info("shutting down")
+        if self._mqtt_connected:
+            # A clean disconnect does not fire the last will: say goodbye ourselves.
+            self._mqtt_put(
+                P.topic(self.config.stage, "status"), self._offline_payload("stopped"), 1, True
+            )
+            try:
+                await asyncio.wait_for(self._mqtt_q.join(), 2.0)
+            except TimeoutError:
+                pass
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        await self.close()
+
+    async def close(self) -> None:
+        """Close sockets and the context; does not wait for a running refit to finish
+        (its result is discarded; the thread ends with the refit)."""
+        if self.closed:
+            return
+        self.closed = True
+        for tr in self._transports:
+            tr.close()
+        for s in self._sockets:
+            s.close(0)
+        self._ctx.term()
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    # ------------------------------------------------------------------ ingest
+    def enqueue(self, payload: P.Markers | bytes, now_ns: int) -> None:
+        """Queue one frame for the core; drops the oldest when full (module docstring)."""
+        if len(self._queue) == self._queue.maxlen:
+            self.session.count("queue_dropped")
+        self._queue.append((payload, now_ns))
+        self._wake.set()
+
+    async def _reader(self, sock: zmq.asyncio.Socket) -> None:
+        while True:
+            parts = await sock.recv_multipart()
+            now = time.monotonic_ns()
+            if len(parts) != 2:
+                self.session.count_malformed(f"expected [topic, payload], got {len(parts)} parts")
+                self.bad_input(f"markers message with {len(parts)} parts (expected 2)")
+                continue
+            self.enqueue(parts[1], now)
+
+    async def _ingest(self) -> None:
+        q = self._queue
+        session = self.session
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            n = 0
+            while q:
+                payload, now = q.popleft()
+                before = session.counters["malformed"]
+                out = session.receive_frame(payload, now)
+                if session.counters["malformed"] != before:
+                    self.bad_input(session.last_error)
+                self.dispatch(out)
+                n += 1
+                if n % 64 == 0:
+                    await asyncio.sleep(0)  # let commands and status through under load
+
+    # ------------------------------------------------------------------ outputs
+    def dispatch(self, items: list[Outgoing]) -> None:
+        """Publish what the core produced; start refits it asked for."""
+        for item in items:
+            if isinstance(item, RefitRequest):
+                self._start_refit(item)
+            elif isinstance(item, P.Pose):
+                self._publish_pose(item)
+            else:
+                self._publish(item)
+
+    def _send_zmq(self, msg: P.Message, kind: str) -> bytes:
+        payload = P.encode(msg, seq=self._seq.next(kind), t_pub=time.time_ns())
+        if self._pub is not None and not self.closed:
+            try:
+                self._pub.send_multipart(
+                    (P.topic_bytes(self.config.stage, kind), payload), flags=zmq.NOBLOCK
+                )
+            except zmq.Again:
+                pass  # XPUB drops at SNDHWM rather than blocking; Again only if it cannot
+        return payload
+
+    def _publish(self, msg: P.SkeletonMessage | P.Status | P.Event) -> None:
+        kind = msg.kind
+        payload = self._send_zmq(msg, kind)
+        if self.config.mqtt and kind in ("status", "skeleton"):
+            self._mqtt_put(P.topic(self.config.stage, kind), payload, 1, True)
+        elif self.config.mqtt and kind == "event":
+            self._mqtt_put(P.topic(self.config.stage, kind), payload, 1, False)
+
+    def _publish_pose(self, pose: P.Pose) -> None:
+        payload = self._send_zmq(pose, "pose")
+        skel = self.session.skeleton
+        if self._osc_out is not None and skel is not None:
+            try:
+                packets = osc_codec.encode_pose_packets(pose, skel.body_names)
+            except ValueError as exc:  # frame beyond int32 etc.
+                self.bad_input(f"cannot send pose over OSC: {exc}")
+                packets = []
+            for host, port in self.config.osc_out:
+                for pkt in packets:
+                    self._osc_out.sendto(pkt, (host, port))
+        hz = self.config.mqtt_pose_hz
+        if self.config.mqtt and hz > 0:
+            now = time.monotonic()
+            if now - self._last_mqtt_pose >= 1.0 / hz:
+                self._last_mqtt_pose = now
+                self._mqtt_put(P.topic(self.config.stage, "pose"), payload, 0, False)
+
+    async def _xpub_watch(self) -> None:
+        """A new subscriber gets the current skeleton and status at once (sent to all
+        subscribers: PUB cannot address one; a consumer must accept repeats anyway)."""
+        assert self._pub is not None
+        while True:
+            msg = await self._pub.recv()
+            if msg[:1] == b"\x01":
+                sk = self.session.skeleton_message()
+                if sk is not None:
+                    self._send_zmq(sk, "skeleton")
+                self._send_zmq(self.session.status_message(), "status")
+
+    async def _ticker(self) -> None:
+        while True:
+            self.dispatch(self.session.tick(time.monotonic_ns()))
+            await asyncio.sleep(_TICK_S)
+
+    # ------------------------------------------------------------------ refits
+    def _start_refit(self, req: RefitRequest) -> None:
+        loop = asyncio.get_running_loop()
+        t0 = time.monotonic()
+        fut = loop.run_in_executor(self._executor, req.run)
+
+        def done(f: asyncio.Future[Any]) -> None:
+            if self.closed or f.cancelled():
+                return
+            exc = f.exception()
+            log.info(
+                "refit %d took %.1f s%s",
+                req.token,
+                time.monotonic() - t0,
+                f" ({exc})" if exc else "",
+            )
+            self.dispatch(self.session.refit_done(exc if exc is not None else f.result(), req))
+
+        fut.add_done_callback(done)
+
+    # ------------------------------------------------------------------ commands
+    async def _commands(self) -> None:
+        assert self._cmd is not None
+        while True:
+            data = await self._cmd.recv()
+            reply = self.session.receive_command(data)
+            await self._cmd.send(P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns()))
+            self.dispatch(self.session.take_outgoing())
+
+    # ------------------------------------------------------------------ MQTT
+    def _offline_payload(self, why: str) -> bytes:
+        st = P.Status(
+            stage=self.config.stage,
+            state="offline",
+            extra={"message": f"bonestream service {why}", "pid": os.getpid()},
+        )
+        return P.encode(st, t_pub=time.time_ns())
+
+    def _mqtt_put(self, topic: str, payload: bytes, qos: int, retain: bool) -> None:
+        if not self._mqtt_connected:
+            return  # re-published on connect (status, skeleton); poses/events are live only
+        q = self._mqtt_q
+        if q.full():
+            q.get_nowait()
+            q.task_done()
+            self.session.count("mqtt_dropped")
+        q.put_nowait((topic, payload, qos, retain))
+
+    async def _mqtt_loop(self) -> None:
+        """Connect, serve, and on any failure reconnect with capped, jittered back-off
+        (aiomqtt 2.x does not reconnect by itself)."""
+        import aiomqtt
+
+        cfg = self.config
+        assert cfg.mqtt is not None
+        stage = cfg.stage
+        backoff = _MQTT_BACKOFF_START_S
+        while True:
+            will = aiomqtt.Will(
+                P.topic(stage, "status"), self._offline_payload("went away"), qos=1, retain=True
+            )
+            try:
+                async with aiomqtt.Client(
+                    cfg.mqtt.host,
+                    cfg.mqtt.port,
+                    identifier=f"bonestream-{stage}-{os.getpid()}",
+                    will=will,
+                    keepalive=5,
+                ) as client:
+                    log.info("MQTT connected to %s:%d", cfg.mqtt.host, cfg.mqtt.port)
+                    backoff = _MQTT_BACKOFF_START_S
+                    await client.subscribe(P.topic(stage, "command"), qos=1)
+                    self._mqtt_connected = True
+                    sk = self.session.skeleton_message()
+                    if sk is not None:
+                        self._mqtt_put(
+                            P.topic(stage, "skeleton"), P.encode(sk, t_pub=time.time_ns()), 1, True
+                        )
+                    st = self.session.status_message()
+                    self._mqtt_put(
+                        P.topic(stage, "status"), P.encode(st, t_pub=time.time_ns()), 1, True
+                    )
+                    writer = asyncio.create_task(self._mqtt_writer(client))
+                    try:
+                        async for message in client.messages:
+                            payload = message.payload
+                            if not isinstance(payload, bytes | bytearray):
+                                payload = str(payload).encode()
+                            reply = self.session.receive_command(bytes(payload))
+                            await client.publish(
+                                P.topic(stage, "reply"),
+                                P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns()),
+                                qos=1,
+                            )
+                            self.dispatch(self.session.take_outgoing())
+                    finally:
+                        self._mqtt_connected = False
+                        writer.cancel()
+                        await asyncio.gather(writer, return_exceptions=True)
+            except aiomqtt.MqttError as exc:
+                self._mqtt_connected = False
+                log.warning(
+                    "MQTT %s:%d: %s; retrying in about %.1f s",
+                    cfg.mqtt.host,
+                    cfg.mqtt.port,
+                    exc,
+                    backoff,
+                )
+            # drop what was queued for the old connection
+            while not self._mqtt_q.empty():
+                self._mqtt_q.get_nowait()
+                self._mqtt_q.task_done()
+            await asyncio.sleep(backoff * random.uniform(0.5, 1.0))
+            backoff = min(backoff * 2, _MQTT_BACKOFF_CAP_S)
+
+    async def _mqtt_writer(self, client: Any) -> None:
+        q = self._mqtt_q
+        while True:
+            topic, payload, qos, retain = await q.get()
+            try:
+                await client.publish(topic, payload, qos=qos, retain=retain)
+            finally:
+                q.task_done()
+
+
+async def run_server(
+    config: ServeConfig,
+    stop: asyncio.Event | None = None,
+    ready: Callable[[dict[str, Any]], None] | None = None,
+    session: Session | None = None,
+) -> None:
+    """Start a :class:`Server`, report its endpoints to ``ready``, serve until ``stop``
+    (or SIGINT/SIGTERM when running in the main thread)."""
+    import signal
+    import threading
+
+    stop = stop or asyncio.Event()
+    server = Server(config, session)
+    endpoints = await server.start()
+    loop = asyncio.get_running_loop()
+    installed = []
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+            installed.append(sig)
+    try:
+        if ready is not None:
+            ready(endpoints)
+        await server.run(stop)
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)

@@ -1,0 +1,310 @@
+"""The asyncio shell over real ZeroMQ sockets on loopback (ports chosen by the OS)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zmq
+import zmq.asyncio
+
+from replay_tools.replayer import Replayer, ZmqPushSender
+from replay_tools.synth import make_case
+from service import protocol as P
+from service.config import load_config
+from service.server import Server
+from solver.calibrate import fit_skeleton
+
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore:Mean of empty slice:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning"),
+]
+
+ANY = "tcp://127.0.0.1:*"
+
+
+@pytest.fixture(scope="module")
+def take():  # type: ignore[no-untyped-def]
+    return make_case("human", seed=0, duration=20).take
+
+
+@pytest.fixture(scope="module")
+def skeleton_file(take, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
+    path = tmp_path_factory.mktemp("skel") / "fitted.json"
+    fit_skeleton(take.markers, take.rate, take.labels).save(path)
+    return path
+
+
+def config(**kw: Any):  # type: ignore[no-untyped-def]
+    base = {"zmq_pull": ANY, "zmq_pub": ANY, "zmq_cmd": ANY}
+    return load_config(None, base | kw)
+
+
+@asynccontextmanager
+async def running(cfg) -> AsyncIterator[Server]:  # type: ignore[no-untyped-def]
+    server = Server(cfg)
+    await server.start()
+    stop = asyncio.Event()
+    task = asyncio.create_task(server.run(stop))
+    try:
+        yield server
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 10)
+    assert server.closed
+
+
+class Client:
+    """A consumer: SUB on the service's output, REQ on its commands."""
+
+    def __init__(self, server: Server) -> None:
+        self.ctx = zmq.asyncio.Context()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.setsockopt_string(zmq.SUBSCRIBE, P.topic_prefix(server.config.stage))
+        self.sub.connect(server.endpoints["zmq_pub"])
+        self.req = self.ctx.socket(zmq.REQ)
+        self.req.setsockopt(zmq.LINGER, 0)
+        self.req.connect(server.endpoints["zmq_cmd"])
+        self.n = 0
+
+    async def command(self, name: str, **args: Any) -> P.Reply:
+        self.n += 1
+        await self.req.send(P.encode(P.Command(cmd=name, args=args, id=str(self.n))))
+        reply = P.decode_reply(await asyncio.wait_for(self.req.recv(), 10))
+        assert reply.id == str(self.n)
+        return reply
+
+    async def next(self, kind: str, timeout: float = 10) -> P.Message:
+        async def get() -> P.Message:
+            while True:
+                topic, payload = await self.sub.recv_multipart()
+                if P.parse_topic(topic)[1] == kind:
+                    return P.decode(payload)
+
+        return await asyncio.wait_for(get(), timeout)
+
+    def close(self) -> None:
+        self.sub.close(0)
+        self.req.close(0)
+        self.ctx.term()
+
+
+def replay_thread(take, address: str, speed: float, loop: bool = True):  # type: ignore[no-untyped-def]
+    stop = threading.Event()
+    sender = ZmqPushSender(address, linger_s=0)
+    rep = Replayer(take, sender, speed=speed, loop=loop)
+
+    def run() -> None:
+        try:
+            rep.run(stop)
+        finally:
+            sender.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return stop, t
+
+
+def test_commands_late_joiner_poses_and_a_stalled_subscriber(take, skeleton_file: Path) -> None:  # type: ignore[no-untyped-def]
+    async def main() -> None:
+        async with running(config()) as server:
+            c = Client(server)
+            # a subscriber that connects and never reads, with a tiny queue
+            stalled = c.ctx.socket(zmq.SUB)
+            stalled.setsockopt(zmq.LINGER, 0)
+            stalled.setsockopt(zmq.RCVHWM, 5)
+            stalled.setsockopt_string(zmq.SUBSCRIBE, "")
+            stalled.connect(server.endpoints["zmq_pub"])
+            try:
+                st = await c.next("status")  # sent at once on subscribe
+                assert st.state == "waiting"
+                r = await c.command("lock")
+                assert not r.ok and "no frames" in (r.error or "")
+                r = await c.command("load", path=str(skeleton_file))
+                assert r.ok, r.error
+                sk = await c.next("skeleton")
+                assert sk.sver == r.result["sver"]
+
+                # a late joiner gets the skeleton and status without waiting
+                late = Client(server)
+                try:
+                    assert (await late.next("skeleton", 5)).sver == sk.sver
+                finally:
+                    late.close()
+
+                stop, t = replay_thread(take, server.endpoints["zmq_pull"], speed=2.0)
+                try:
+                    poses = []
+                    lat = []
+                    while len(poses) < 400:
+                        p = await c.next("pose")
+                        poses.append(p)
+                        lat.append(p.lat_ns)
+                finally:
+                    stop.set()
+                    await asyncio.to_thread(t.join, 10)
+                frames = [p.frame for p in poses]
+                assert frames == sorted(frames)
+                assert np.nanmedian(np.stack([p.err for p in poses])) < 0.01
+                r = await c.command("status")
+                assert r.ok and r.result["state"] == "tracking"
+                counters = r.result["counters"]
+                # ingest kept up although one subscriber never read anything
+                assert counters["accepted"] >= 400
+                assert counters["poses"] == counters["accepted"]
+                assert counters["queue_dropped"] == 0 if "queue_dropped" in counters else True
+                print(
+                    f"pose lat_ns p50 {np.percentile(lat, 50) / 1e6:.2f} ms, "
+                    f"p99 {np.percentile(lat, 99) / 1e6:.2f} ms"
+                )
+            finally:
+                stalled.close(0)
+                c.close()
+
+    asyncio.run(main())
+
+
+def test_malformed_input_is_counted_not_fatal() -> None:
+    async def main() -> None:
+        async with running(config()) as server:
+            ctx = zmq.asyncio.Context()
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 0)
+            push.connect(server.endpoints["zmq_pull"])
+            c = Client(server)
+            try:
+                await push.send_multipart([b"mocap/v1/default/markers", b"\xc1junk"])
+                await push.send(b"one part only")
+                for _ in range(50):
+                    r = await c.command("status")
+                    if r.result["counters"]["malformed"] == 2:
+                        break
+                    await asyncio.sleep(0.05)
+                assert r.result["counters"]["malformed"] == 2
+                assert r.result["state"] == "waiting"
+            finally:
+                push.close(0)
+                ctx.term()
+                c.close()
+
+    asyncio.run(main())
+
+
+@pytest.mark.timeout(500)
+def test_live_replay_calibrates_then_publishes_poses(take) -> None:  # type: ignore[no-untyped-def]
+    """The whole service: a synthetic subject replayed at 4x calibrates and tracks."""
+
+    async def main() -> None:
+        cfg = config(window=20.0, min_seconds=19.0, refit_every=3.0)
+        async with running(cfg) as server:
+            c = Client(server)
+            t0 = time.monotonic()
+            stop, t = replay_thread(take, server.endpoints["zmq_pull"], speed=4.0)
+            try:
+                st = await c.next("status")
+                while True:
+                    msg = await c.next("status", timeout=120)
+                    if msg.state == "tracking":
+                        break
+                t_skel = time.monotonic() - t0
+                p = await c.next("pose", timeout=10)
+                assert p.sver >= 1 and p.n > 10
+                print(f"time to skeleton {t_skel:.1f} s wall")
+            finally:
+                stop.set()
+                await asyncio.to_thread(t.join, 10)
+                c.close()
+            assert st is not None
+
+    asyncio.run(main())
+
+
+def _start_serve(state_dir: Path) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--state-dir",
+            str(state_dir),
+            "--zmq-pull",
+            ANY,
+            "--zmq-pub",
+            ANY,
+            "--zmq-cmd",
+            ANY,
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line, "serve exited before it was ready"
+    return proc, json.loads(line)["ready"]
+
+
+@pytest.mark.timeout(120)
+def test_kill_9_while_tracking_then_restart_resumes(
+    take, skeleton_file: Path, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    state = tmp_path / "state"
+    proc, ep = _start_serve(state)
+    try:
+        ctx = zmq.Context()
+        req = ctx.socket(zmq.REQ)
+        req.setsockopt(zmq.LINGER, 0)
+        req.setsockopt(zmq.RCVTIMEO, 10_000)
+        req.connect(ep["zmq_cmd"])
+        req.send(P.encode(P.Command(cmd="load", args={"path": str(skeleton_file)}, id="1")))
+        assert P.decode_reply(req.recv()).ok
+        req.close(0)
+        ctx.term()
+        assert (state / "skeleton.json").exists()
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()  # type: ignore[union-attr]
+
+    proc, ep = _start_serve(state)
+    try:
+        assert ep["state"] == "tracking"
+        ctx = zmq.Context()
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.RCVTIMEO, 10_000)
+        sub.setsockopt_string(zmq.SUBSCRIBE, "mocap/v1/default/pose")
+        sub.connect(ep["zmq_pub"])
+        time.sleep(0.3)
+        sender = ZmqPushSender(ep["zmq_pull"], context=ctx, linger_s=0)
+        xyz = take.markers.astype(np.float32)
+        for k in range(30):
+            m = P.Markers(frame=k, t_src=k, ids=take.labels, xyz=xyz[k], rate=take.rate)
+            sender.send(m, time.time_ns())
+        _topic, payload = sub.recv_multipart()
+        assert P.decode_pose(payload).n > 10
+        sender.close()
+        sub.close(0)
+        ctx.term()
+        proc.send_signal(signal.SIGTERM)  # graceful shutdown
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()  # type: ignore[union-attr]

@@ -1,0 +1,312 @@
+"""The sans-IO session core, without sockets: states, ingest rules, commands, persistence,
+and a synthetic take fed frame by frame until it tracks."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay_tools.synth import make_case
+from service import protocol as P
+from service.session import RefitRequest, Session, SessionSettings
+from service.states import TRANSITIONS, IllegalCommandError, State, next_state
+from solver.calibrate import fit_skeleton
+from solver.errors import TooFewFramesError
+from solver.skeleton import Skeleton
+
+# The solver's clustering/joint fit take NaN medians over occluded markers and numpy warns
+# "All-NaN slice" / "Mean of empty slice"; NaN is the documented "not seen", so these are
+# expected here (reported to the solver's owner).
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore:Mean of empty slice:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning"),
+]
+
+NOW = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def take():  # type: ignore[no-untyped-def]
+    return make_case("human", seed=0, duration=20).take
+
+
+@pytest.fixture(scope="module")
+def skeleton(take) -> Skeleton:  # type: ignore[no-untyped-def]
+    """A real fit of the whole take (the batch solver), to test tracking without waiting
+    for the incremental calibration in every test."""
+    return fit_skeleton(take.markers, take.rate, take.labels)
+
+
+def frames(
+    take, start: int = 0, n: int | None = None, first_number: int = 0
+) -> Iterator[P.Markers]:  # type: ignore[no-untyped-def]
+    xyz = take.markers.astype(np.float32)
+    n = take.n_frames if n is None else n
+    for k in range(n):
+        i = (start + k) % take.n_frames
+        yield P.Markers(
+            frame=first_number + k,
+            t_src=round((first_number + k) / take.rate * 1e9),
+            ids=take.labels,
+            xyz=xyz[i],
+            rate=take.rate,
+        )
+
+
+def cmd(name: str, **args: object) -> P.Command:
+    return P.Command(cmd=name, args=args, id=f"id-{name}")
+
+
+def of(kind: type, items: list) -> list:  # type: ignore[type-arg]
+    return [x for x in items if isinstance(x, kind)]
+
+
+# ---------------------------------------------------------------------- states
+
+
+def test_transition_table_rules() -> None:
+    assert next_state(State.WAITING, "frame") is State.CALIBRATING
+    assert next_state(State.CALIBRATING, "converged") is State.TRACKING
+    assert next_state(State.CALIBRATING, "lock") is State.TRACKING
+    for s in State:
+        assert next_state(s, "recalibrate") is State.WAITING
+        assert next_state(s, "load") is State.TRACKING
+        assert next_state(s, "status") is s
+    with pytest.raises(IllegalCommandError, match="already tracking"):
+        next_state(State.TRACKING, "lock")
+    with pytest.raises(IllegalCommandError, match="unknown command 'dance'"):
+        next_state(State.WAITING, "dance")
+    assert all(isinstance(v, State) for v in TRANSITIONS.values())
+
+
+def test_illegal_commands_change_nothing() -> None:
+    s = Session()
+    before = s.status_message().to_dict()
+    for name in ("lock", "save", "dance"):
+        r = s.receive_command(cmd(name))
+        assert r.ok is False and r.id == f"id-{name}"
+        assert r.error
+    assert "no frames have arrived" in (s.receive_command(cmd("lock")).error or "")
+    assert s.state is State.WAITING
+    after = s.status_message().to_dict()
+    assert after["state"] == before["state"] == "waiting"
+    assert s.counters["commands_failed"] == 4
+    assert s.take_outgoing() == []
+
+
+def test_malformed_command_bytes_get_an_error_reply() -> None:
+    s = Session()
+    r = s.receive_command(b"\x93garbage")
+    assert not r.ok and "malformed command" in (r.error or "")
+    r = s.receive_command(P.encode(cmd("status")))
+    assert r.ok and r.result["state"] == "waiting"
+
+
+# ---------------------------------------------------------------------- ingest
+
+
+def test_first_frame_starts_calibrating_and_says_so(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session()
+    out = s.receive_frame(next(frames(take)), NOW)
+    assert s.state is State.CALIBRATING
+    st = of(P.Status, out)
+    assert st and st[-1].state == "calibrating"
+
+
+def test_late_and_duplicate_frames_are_dropped_and_counted(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session()
+    fs = list(frames(take, n=10))
+    for m in fs[:5]:
+        s.receive_frame(m, NOW)
+    s.receive_frame(fs[4], NOW)  # duplicate
+    s.receive_frame(fs[2], NOW)  # late
+    s.receive_frame(fs[5], NOW)  # newer again: fine
+    assert s.counters["received"] == 8
+    assert s.counters["dropped"] == 2
+    assert s.counters["accepted"] == 6
+    assert s.status_message().counters["dropped"] == 2
+
+
+def test_restarted_source_numbering_is_accepted_after_a_while(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session(SessionSettings(stale_restart_s=0.1))  # 12 frames at 120 Hz
+    for m in frames(take, n=100, first_number=1000):
+        s.receive_frame(m, NOW)
+    events = []
+    for m in frames(take, n=30, first_number=0):
+        events += of(P.Event, s.receive_frame(m, NOW))
+    assert [e.event for e in events] == ["source_restarted"]
+    assert s.counters["dropped"] == 11
+    assert s.counters["accepted"] == 100 + 19
+
+
+def test_malformed_and_foreign_frames_are_counted(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session()
+    s.receive_frame(b"not msgpack at all", NOW)
+    s.receive_frame(P.encode(P.Status(state="x")), NOW)  # valid message, wrong kind
+    m = next(frames(take))
+    s.receive_frame(P.Markers(stage="other", frame=1, t_src=0, ids=m.ids, xyz=m.xyz), NOW)
+    s.count_malformed("bad OSC")
+    c = s.counters
+    assert (c["received"], c["malformed"], c["wrong_stage"], c["accepted"]) == (4, 3, 1, 0)
+    assert s.state is State.WAITING
+    s.receive_frame(P.encode(m), NOW)  # bytes are decoded by the core
+    assert s.state is State.CALIBRATING
+
+
+def test_labels_in_another_order_are_matched(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session()
+    fs = list(frames(take, n=2))
+    s.receive_frame(fs[0], NOW)
+    m = fs[1]
+    perm = np.arange(m.n)[::-1]
+    shuffled = P.Markers(
+        frame=m.frame,
+        t_src=m.t_src,
+        ids=tuple(m.ids[i] for i in perm) + ("EXTRA",),
+        xyz=np.vstack([m.xyz[perm], [[0, 0, 0]]]),
+    )
+    got = s._to_cal_order(shuffled)
+    np.testing.assert_array_equal(got, m.xyz.astype(np.float64))
+
+
+# ---------------------------------------------------------------------- refits, lock
+
+
+def feed_until_refit(s: Session, take, n: int) -> RefitRequest:  # type: ignore[no-untyped-def]
+    reqs: list[RefitRequest] = []
+    for m in frames(take, n=n):
+        reqs += of(RefitRequest, s.receive_frame(m, NOW))
+    assert len(reqs) == 1, "exactly one refit is asked for while none is done"
+    return reqs[0]
+
+
+def test_refit_is_requested_once_and_failure_keeps_calibrating(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session(SessionSettings(min_seconds=1.0, refit_every_s=0.5))
+    req = feed_until_refit(s, take, 240)
+    out = s.refit_done(TooFewFramesError("need more"), req)
+    assert s.state is State.CALIBRATING
+    assert [e.event for e in of(P.Event, out)] == ["fit_failed"]
+    assert s.counters["refit_failures"] == 1
+    # frames held back during the refit were flushed, and the next one is requested at once
+    assert len(of(RefitRequest, out)) == 1
+    assert s.status_message().extra["refit_running"] is True
+
+
+def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    s = Session(SessionSettings(min_seconds=1.0, state_dir=tmp_path))
+    req = feed_until_refit(s, take, 200)
+    assert not s.receive_command(cmd("lock")).ok  # no fit yet
+    s.refit_done(skeleton, req)  # a real fit of this subject stands in for the worker's
+    assert s.state is State.CALIBRATING  # not converged: keep calibrating
+    r = s.receive_command(cmd("lock"))
+    assert r.ok, r.error
+    assert s.state is State.TRACKING
+    out = s.take_outgoing()
+    sk = of(P.SkeletonMessage, out)
+    assert sk and sk[0].sver == 1 and sk[0].skel == "default"
+    assert (tmp_path / "skeleton.json").exists()
+    assert not s.receive_command(cmd("lock")).ok  # already tracking
+
+
+def test_result_of_a_replaced_calibrator_is_ignored(take, skeleton) -> None:  # type: ignore[no-untyped-def]
+    s = Session(SessionSettings(min_seconds=1.0))
+    req = feed_until_refit(s, take, 200)
+    assert s.receive_command(cmd("recalibrate")).ok
+    assert s.state is State.WAITING
+    s.refit_done(skeleton, req)
+    assert s.state is State.WAITING and s.counters["refits"] == 0
+
+
+# ---------------------------------------------------------------------- tracking, files
+
+
+def test_load_tracks_save_round_trips_and_state_dir_resumes(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    state = tmp_path / "state"
+    s = Session(SessionSettings(state_dir=state))
+    r = s.receive_command(cmd("load", path=str(src)))
+    assert r.ok, r.error
+    assert s.state is State.TRACKING
+    sk = of(P.SkeletonMessage, s.take_outgoing())
+    assert len(sk) == 1
+    assert Skeleton.from_dict(sk[0].doc).bodies == skeleton.bodies
+
+    poses = []
+    for m in frames(take, start=600, n=60, first_number=600):
+        poses += of(P.Pose, s.receive_frame(m, NOW))
+    assert len(poses) == 60
+    p = poses[-1]
+    assert (p.frame, p.n, p.joints.shape) == (659, len(skeleton.bodies), (len(skeleton.joints), 3))
+    assert np.nanmedian(p.err) < 0.01  # metres: the solver fits the markers
+    assert p.sver == s.skeleton.skeleton_version  # type: ignore[union-attr]
+
+    out = tmp_path / "saved.json"
+    r = s.receive_command(cmd("save", path=str(out)))
+    assert r.ok and r.result["path"] == str(out)
+    assert Skeleton.load(out) == s.skeleton
+    assert not list(tmp_path.glob("*.tmp"))  # atomic: no temp file left behind
+
+    bad = s.receive_command(cmd("load", path=str(tmp_path / "missing.json")))
+    assert not bad.ok and "cannot load" in (bad.error or "")
+    assert s.state is State.TRACKING  # a failed load changed nothing
+
+    # A new session on the same state dir tracks at once, with the same skeleton.
+    s2 = Session(SessionSettings(state_dir=state))
+    assert s2.state is State.TRACKING
+    assert s2.skeleton == s.skeleton
+    assert of(P.Pose, s2.receive_frame(next(frames(take, start=700)), NOW))
+
+    # recalibrate, then load again: the version bumps so consumers see a new skeleton
+    v = s.skeleton.skeleton_version  # type: ignore[union-attr]
+    assert s.receive_command(cmd("recalibrate")).ok
+    assert s.receive_command(cmd("load", path=str(out))).ok
+    assert s.skeleton.skeleton_version == v + 1  # type: ignore[union-attr]
+
+
+def test_tick_sends_status_every_interval() -> None:
+    s = Session(SessionSettings(status_interval_s=1.0))
+    t = NOW
+    sent = 0
+    for _ in range(50):  # 5 s in 0.1 s ticks
+        sent += len(of(P.Status, s.tick(t)))
+        t += 100_000_000
+    assert 5 <= sent <= 6
+
+
+@pytest.mark.timeout(400)
+def test_calibration_fed_frame_by_frame_reaches_tracking(take) -> None:  # type: ignore[no-untyped-def]
+    """The whole live path without sockets: frames one at a time, refits run as a worker
+    would (the request is served a little later while frames keep coming), until the fit
+    converges and poses come out."""
+    s = Session(SessionSettings(window_s=20, min_seconds=19.9, refit_every_s=3))
+    pending: RefitRequest | None = None
+    due = 0
+    poses: list[P.Pose] = []
+    events: list[str] = []
+    for k, m in enumerate(frames(take, n=4 * take.n_frames)):
+        out = s.receive_frame(m, NOW)
+        if pending is not None and k >= due:
+            req, pending = pending, None
+            try:
+                result: Skeleton | BaseException = req.run()
+            except Exception as exc:  # noqa: BLE001 - handed back like the shell does
+                result = exc
+            out += s.refit_done(result, req)
+        for o in out:
+            if isinstance(o, RefitRequest):
+                pending, due = o, k + 60
+            elif isinstance(o, P.Event):
+                events.append(o.event)
+            elif isinstance(o, P.Pose):
+                poses.append(o)
+        if len(poses) >= 50:
+            break
+    assert s.state is State.TRACKING, (events, s.status_message().extra)
+    assert "calibrated" in events
+    assert s.counters["refits"] >= 2
+    assert np.nanmedian(np.stack([p.err for p in poses])) < 0.01
