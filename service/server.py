@@ -1,7 +1,7 @@
 """The asyncio shell of ``bonestream serve``: sockets around the sans-IO :class:`Session`.
 
 The shell only reads, decodes, calls the core, encodes and writes; every decision is in
-:mod:`service.session`. One event loop, one thread, plus one worker thread for refits.
+:mod:`service.session`. One event loop, one thread, plus one worker process for refits.
 
 Inputs
     ZeroMQ SUB (connect, topic ``mocap/v1/{stage}/markers``), ZeroMQ PULL (bind), OSC UDP
@@ -15,7 +15,9 @@ Queues and drop policies (all bounded)
     * ingest: one deque of ``ingest_queue`` frames between the socket readers and the core.
       When full the *oldest* frame is dropped (counted as ``queue_dropped``): for live
       tracking the newest frame is the one worth solving, and calibration loses nothing
-      by missing a frame. Below that, each socket has ZeroMQ's own RCVHWM.
+      by missing a frame. While tracking, a backlog beyond ``max_backlog`` frames is
+      skipped too (oldest first, counted): a pose that is a second late is worth less
+      than none. Below that, each socket has ZeroMQ's own RCVHWM.
     * ZeroMQ out: XPUB with ``SNDHWM`` per subscriber; a subscriber that stops reading
       loses messages once its queue is full (PUB semantics: never blocks), so it cannot
       stall ingest or other subscribers.
@@ -31,6 +33,7 @@ import asyncio
 import collections
 import concurrent.futures
 import logging
+import multiprocessing
 import os
 import random
 import time
@@ -43,7 +46,8 @@ import zmq.asyncio
 from service import osc_codec
 from service import protocol as P
 from service.config import ServeConfig
-from service.session import Outgoing, RefitRequest, Session
+from service.session import Outgoing, RefitRequest, Session, refit_job
+from service.states import State
 
 __all__ = ["Server", "run_server"]
 
@@ -121,14 +125,17 @@ class Server:
         self._mqtt_connected = False
         self._last_mqtt_pose = 0.0
         self._tasks: list[asyncio.Task[Any]] = []
-        # Refits run in one worker thread, never on the event loop: a refit takes seconds
-        # and would freeze ingest, commands and status meanwhile. A thread (not a process)
-        # because the refit updates the calibrator object the session reads afterwards
-        # (latest fit, convergence history); a process would have to pickle the whole
-        # calibration window and that state both ways on every refit. numpy/scipy release
-        # the GIL in their heavy kernels, so the loop stays responsive. One worker: refits
-        # of one calibrator must not overlap (the session only ever asks for one at a time).
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="refit")
+        self._refits: set[asyncio.Future[Any]] = set()
+        # Refits run in one worker *process*, never on the event loop: a refit takes
+        # seconds and would freeze ingest, commands and status. Not a thread either: the
+        # fit is mostly short numpy calls and Python, so a refit thread holds the GIL for
+        # stretches of 100+ ms and live latency went from milliseconds to seconds (measured
+        # in `bonestream demo`). A process costs one pickle of the calibration window
+        # (~5 MB, a few ms) per refit; the session holds frames back meanwhile so the
+        # calibrator it sent is the one the result is written into (RefitRequest.apply).
+        # "spawn": forking a process that holds a ZeroMQ context and threads is unsafe.
+        # One worker: the session never asks for two refits at once.
+        self._executor: concurrent.futures.ProcessPoolExecutor | None = None
         self.bad_input = _RateLimitedLog()
         self.closed = False
 
@@ -233,6 +240,7 @@ class Server:
                 await asyncio.wait_for(self._mqtt_q.join(), 2.0)
             except TimeoutError:
                 pass
+        self._stop_refits()
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -240,8 +248,8 @@ class Server:
         await self.close()
 
     async def close(self) -> None:
-        """Close sockets and the context; does not wait for a running refit to finish
-        (its result is discarded; the thread ends with the refit)."""
+        """Close sockets and the context, and end the refit worker (a running refit's
+        result would be discarded anyway)."""
         if self.closed:
             return
         self.closed = True
@@ -250,7 +258,7 @@ class Server:
         for s in self._sockets:
             s.close(0)
         self._ctx.term()
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._stop_refits()
 
     # ------------------------------------------------------------------ ingest
     def enqueue(self, payload: P.Markers | bytes, now_ns: int) -> None:
@@ -278,6 +286,13 @@ class Server:
             self._wake.clear()
             n = 0
             while q:
+                if session.state is State.TRACKING and len(q) > self.config.max_backlog:
+                    # Tracking: only fresh frames are worth solving. Skip to the newest
+                    # ``max_backlog`` rather than fall further and further behind.
+                    skip = len(q) - self.config.max_backlog
+                    for _ in range(skip):
+                        q.popleft()
+                    session.count("queue_dropped", skip)
                 payload, now = q.popleft()
                 before = session.counters["malformed"]
                 out = session.receive_frame(payload, now)
@@ -285,12 +300,14 @@ class Server:
                     self.bad_input(session.last_error)
                 self.dispatch(out)
                 n += 1
-                if n % 64 == 0:
+                if n % 8 == 0:
                     await asyncio.sleep(0)  # let commands and status through under load
 
     # ------------------------------------------------------------------ outputs
     def dispatch(self, items: list[Outgoing]) -> None:
         """Publish what the core produced; start refits it asked for."""
+        if self._refits and self.session.state is not State.CALIBRATING:
+            self._stop_refits()
         for item in items:
             if isinstance(item, RefitRequest):
                 self._start_refit(item)
@@ -355,12 +372,40 @@ class Server:
             await asyncio.sleep(_TICK_S)
 
     # ------------------------------------------------------------------ refits
+    def _pool(self) -> concurrent.futures.ProcessPoolExecutor:
+        if self._executor is None:
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("spawn")
+            )
+        return self._executor
+
+    def _stop_refits(self) -> None:
+        """End the refit worker (a running refit cannot be cancelled otherwise); a new
+        one is started for the next refit. Used on shutdown and when the session stops
+        calibrating (lock, load, recalibrate) so a stale refit does not keep a core busy
+        while tracking. (``_processes`` is private; ``terminate_workers`` only arrives in
+        Python 3.14.)"""
+        for fut in self._refits:
+            # Cancelling the asyncio wrapper makes the result be dropped quietly.
+            fut.cancel()
+        self._refits.clear()
+        pool, self._executor = self._executor, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+
     def _start_refit(self, req: RefitRequest) -> None:
         loop = asyncio.get_running_loop()
         t0 = time.monotonic()
-        fut = loop.run_in_executor(self._executor, req.run)
+        fut = loop.run_in_executor(self._pool(), refit_job, req.calibrator)
+        self._refits.add(fut)
 
         def done(f: asyncio.Future[Any]) -> None:
+            self._refits.discard(f)
             if self.closed or f.cancelled():
                 return
             exc = f.exception()
@@ -370,7 +415,8 @@ class Server:
                 time.monotonic() - t0,
                 f" ({exc})" if exc else "",
             )
-            self.dispatch(self.session.refit_done(exc if exc is not None else f.result(), req))
+            result = exc if exc is not None else req.apply(f.result())
+            self.dispatch(self.session.refit_done(result, req))
 
         fut.add_done_callback(done)
 

@@ -69,10 +69,12 @@ __all__ = [
     "CommandError",
     "Outgoing",
     "PoseSolverLike",
+    "RefitOutcome",
     "RefitRequest",
     "Session",
     "SessionSettings",
     "make_pose_solver",
+    "refit_job",
 ]
 
 #: Name of the locked skeleton inside the state directory.
@@ -107,16 +109,52 @@ class CommandError(Exception):
 
 
 @dataclass(frozen=True, eq=False)
+class RefitOutcome:
+    """What a refit produced, in a form that crosses a process boundary (picklable)."""
+
+    skeleton: Skeleton
+    converged: bool
+    report: Any
+    status: CalibrationStatus
+
+
+def refit_job(calibrator: IncrementalCalibrator) -> RefitOutcome:
+    """The heavy part of calibration, for a worker thread or process: steps 1-4 of the fit
+    on the buffered window, then the calibrator's status (it re-clusters the sampled
+    statistics: seconds of work, which must not run on the event loop either).
+
+    In a process ``calibrator`` is a pickled copy; :meth:`RefitRequest.apply` writes the
+    results back into the session's calibrator."""
+    skel = calibrator.refit()
+    return RefitOutcome(skel, bool(calibrator.converged_), calibrator.report_, calibrator.status())
+
+
+@dataclass(eq=False)
 class RefitRequest:
-    """Ask the shell to run :meth:`run` in a worker and pass the result to
-    :meth:`Session.refit_done` together with this request."""
+    """Ask the shell to run a refit and hand the result to :meth:`Session.refit_done`.
+
+    Either ``request.run()`` (same process: a thread, or inline in tests) or
+    ``refit_job(request.calibrator)`` in a process followed by ``request.apply(outcome)``.
+    The calibrator is not touched by the session until ``refit_done``, so both are safe.
+    """
 
     token: int
     calibrator: IncrementalCalibrator
+    status: CalibrationStatus | None = None
 
     def run(self) -> Skeleton:
-        """The heavy part: steps 1-4 of the fit on the buffered window (seconds)."""
-        return self.calibrator.refit()
+        """Refit in this process (blocking: seconds)."""
+        return self.apply(refit_job(self.calibrator))
+
+    def apply(self, outcome: RefitOutcome) -> Skeleton:
+        """Write a (possibly remote) outcome back into the calibrator: the next refit's
+        convergence test compares with ``skeleton_``."""
+        cal = self.calibrator
+        cal.skeleton_ = outcome.skeleton
+        cal.converged_ = outcome.converged
+        cal.report_ = outcome.report
+        self.status = outcome.status
+        return outcome.skeleton
 
 
 Outgoing = P.Pose | P.SkeletonMessage | P.Status | P.Event | RefitRequest
@@ -300,6 +338,11 @@ class Session:
             "allowed": list(allowed(self.state)),
             "refit_running": self._running is not None,
         }
+        if self.state is State.CALIBRATING and self._cal is not None:
+            seen = (self._cal.frames_seen_ + len(self._pending)) / self._rate
+            extra["seconds_seen"] = float(seen)
+            # before the first fit: time towards the first refit, capped at 20 %
+            progress = 0.2 * min(1.0, seen / max(self.settings.min_seconds, 1e-9))
         if self.state is State.TRACKING:
             progress = 1.0
         elif self.state is State.CALIBRATING and st is not None:
@@ -307,7 +350,6 @@ class Session:
             missing = {
                 j.name: float(j.coverage) for j in st.joints if not j.identified or j.coverage < 1.0
             }
-            extra["seconds_seen"] = float(st.seconds_seen)
             extra["bodies_found"] = int(st.bodies_found)
             extra["joints_found"] = len(st.joints)
         if self.skeleton is not None:
@@ -352,9 +394,8 @@ class Session:
                 self.counters["poses"],
             )
         if self._last_status_ns is None or now_ns - self._last_status_ns >= interval:
-            if self.state is State.CALIBRATING and self._cal is not None:
-                self._cal_status = self._cal.status()
-                self._message = self._cal_status.message
+            # Never IncrementalCalibrator.status() here: it is seconds of work (see
+            # RefitRequest.run); the figures of the last refit are shown instead.
             self._queue_status(now_ns)
         return self.take_outgoing()
 
@@ -505,7 +546,7 @@ class Session:
         else:
             self.counters["refits"] += 1
             self._fit = result
-            self._cal_status = request.calibrator.status()
+            self._cal_status = request.status or request.calibrator.status()
             self._message = self._cal_status.message
             self._outbox.append(
                 self._event(

@@ -206,11 +206,14 @@ def _refit_joints(Y: Array, bodies: list[IntArray], tree: Tree) -> dict[tuple[in
     if not tree.edges:
         return {}
     pairs = list(tree.edges)
-    centres, _, _, _, _ = best_start_fit(Y, bodies, pairs, smooth=0.3)
+    centres, _, _, _, _ = best_start_fit(
+        Y, bodies, pairs, smooth=0.3, distance_weight=REFIT_DISTANCE_WEIGHT
+    )
     return {e: centres[k] for k, e in enumerate(pairs)}
 
 
-HINGE_RATIO = 0.35
+HINGE_RATIO = 0.4
+REFIT_DISTANCE_WEIGHT = 0.0
 
 
 def slide_hinges(
@@ -233,6 +236,8 @@ def slide_hinges(
     edges = list(tree.edges)
     frames = {}
     for b in range(len(bodies)):
+        # markers alone where they define a frame: a misplaced hinge centre must not
+        # distort the very rotations used to find the hinge
         mine = [joint_traj[e] for e in edges if b in e]
         pts = np.concatenate([Y[:, bodies[b]], *(j[:, None] for j in mine)], axis=1)
         R, _, ok, shape = body_frames(pts)
@@ -246,18 +251,20 @@ def slide_hinges(
         ok = okp & okc
         if ok.sum() < 20:
             continue
-        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", Rp[ok], Rc[ok]))
-        rv = (rel * rel.mean().inv()).as_rotvec()
-        w, v = np.linalg.eigh(np.cov(rv.T))
-        # only a hinge that really swung (> ~17 deg) and sits mid-chain has a bone line
-        if w[2] <= 0.09 or np.sqrt(max(w[1], 0) / w[2]) > HINGE_RATIO:
-            continue
         kids = [joint_traj[e] for e in edges if e[0] == c]
         if not kids:
             continue
-        axis_p = v[:, 2]
-        a = np.einsum("tij,j->ti", Rp, axis_p)
         J = joint_traj[(p, c)]
+        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", Rp[ok], Rc[ok]))
+        rv = (rel * rel.mean().inv()).as_rotvec()
+        w, vecs = np.linalg.eigh(np.cov(rv.T))
+        # A hinge turns about one axis: its second rotation spread is a small fraction of
+        # the first (ball joints >= 0.45 on synthetic takes, estimated hinges 0.3-0.36
+        # because skin wobble blurs the body frames).
+        if w[2] <= 0 or np.sqrt(max(w[1], 0.0) / w[2]) > HINGE_RATIO:
+            continue
+        axis_p = vecs[:, 2]
+        a = np.einsum("tij,j->ti", Rp, axis_p)
         gp = int(tree.parent[p])
         A = joint_traj[(gp, p)] if gp >= 0 else nan_centroid_points(Y[:, bodies[p]])
         B = np.mean(kids, axis=0)
@@ -278,6 +285,13 @@ def slide_hinges(
         shift = float(np.clip(np.median(sv[good]), -0.15, 0.15))
         out[(p, c)] = J + shift * a
     return out
+
+
+def _distance_rms(centre: Array, markers: Array) -> float:
+    """RMS over markers and frames of |c_t - m_i(t)| about each marker's mean distance."""
+    d = np.linalg.norm(markers - centre[:, None], axis=2)
+    dev = d - np.nanmean(d, axis=0)
+    return float(np.sqrt(np.nanmean(dev**2)))
 
 
 def nan_centroid_points(points: Array) -> Array:

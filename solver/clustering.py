@@ -110,51 +110,58 @@ an articulation shows in the pairs far from the joint, which a median can outvot
 
 
 def rigid_agglomerate(sd: Array, merge_factor: float = 2.5) -> IntArray:
-    """Cluster markers by rigidity-tested average-linkage agglomeration (see module doc)."""
+    """Cluster markers by rigidity-tested average-linkage agglomeration (see module doc).
+
+    The average linkage between groups is kept in a matrix updated by the Lance-Williams
+    rule, so each merge costs one masked ``argmin`` over the groups; the rigidity test's
+    quantile is computed only for the pair about to merge.
+    """
     M = sd.shape[0]
     floor = max(noise_floor(sd), 2e-4)
     big = 1e3
     s = np.where(np.isfinite(sd), sd, big)
-    groups: list[list[int]] = [[i] for i in range(M)]
-    internal = [floor] * M
-    forbidden: set[tuple[int, int]] = set()
-    while len(groups) > 1:
-        G = len(groups)
-        # average linkage between all group pairs (tiny G: the loop is over groups)
-        best = None
-        for a in range(G):
-            for b in range(a + 1, G):
-                key = (min(groups[a][0], groups[b][0]), max(groups[a][0], groups[b][0]))
-                if key in forbidden:
-                    continue
-                cross = s[np.ix_(groups[a], groups[b])]
-                link = float(cross.mean())
-                if best is None or link < best[0]:
-                    best = (link, a, b, key, float(np.quantile(cross, QUANTILE)))
-        if best is None:
+    members: list[list[int]] = [[i] for i in range(M)]
+    size = np.ones(M)
+    internal = np.full(M, floor)
+    link = s.copy()
+    np.fill_diagonal(link, np.inf)
+    active = np.ones(M, bool)
+    blocked = np.zeros((M, M), bool)  # pairs that failed the test (until either merges)
+    while active.sum() > 1:
+        cand = np.where(blocked | ~active[:, None] | ~active[None, :], np.inf, link)
+        flat = int(np.argmin(cand))
+        a, b = divmod(flat, M)
+        if not np.isfinite(cand[a, b]) or cand[a, b] >= big / 2:
             break
-        link, a, b, key, med = best
+        cross = s[np.ix_(members[a], members[b])]
+        q = float(np.quantile(cross, QUANTILE))
         tau = merge_factor * max(internal[a], internal[b], floor)
-        if med <= tau and link < big / 2:
-            merged = groups[a] + groups[b]
-            sub = s[np.ix_(merged, merged)]
-            iu = np.triu_indices(len(merged), 1)
-            # bounded growth: a merged group may not widen its own tolerance by more than
-            # half, or a wobbly trunk snowballs into every neighbour
-            cap = 1.5 * max(internal[a], internal[b], floor)
-            if len(groups[a]) > 1 and len(groups[b]) > 1:
-                internal_val = max(internal[a], internal[b])
-            else:
-                internal_val = min(float(np.quantile(sub[iu], QUANTILE)), cap)
-            groups = [g for k, g in enumerate(groups) if k not in (a, b)] + [merged]
-            internal = [v for k, v in enumerate(internal) if k not in (a, b)] + [
-                max(internal_val, floor)
-            ]
-            forbidden = {f for f in forbidden if f[0] not in (key[0], key[1]) and f[1] not in key}
+        if q > tau:
+            blocked[a, b] = blocked[b, a] = True
+            continue
+        merged = members[a] + members[b]
+        if len(members[a]) > 1 and len(members[b]) > 1:
+            new_internal = max(internal[a], internal[b])
         else:
-            forbidden.add(key)
+            # bounded growth: a wobbly marker may widen its group's tolerance by at most
+            # half, or a wobbly trunk snowballs into every neighbour
+            sub = s[np.ix_(merged, merged)][np.triu_indices(len(merged), 1)]
+            cap = 1.5 * max(internal[a], internal[b], floor)
+            new_internal = min(float(np.quantile(sub, QUANTILE)), cap)
+        # Lance-Williams update for average linkage; slot ``a`` becomes the merged group
+        row = (size[a] * link[a] + size[b] * link[b]) / (size[a] + size[b])
+        link[a, :] = row
+        link[:, a] = row
+        link[a, a] = np.inf
+        active[b] = False
+        size[a] += size[b]
+        members[a] = merged
+        members[b] = []
+        internal[a] = max(new_internal, floor)
+        blocked[a, :] = False
+        blocked[:, a] = False
     labels = np.empty(M, np.intp)
-    for k, g in enumerate(groups):
+    for k, g in enumerate(m for m in members if m):
         labels[g] = k
     return labels
 

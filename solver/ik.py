@@ -92,10 +92,20 @@ class IKSettings:
     prior_max_markers : bodies with this many usable markers or fewer get the prior.
     max_iter : Gauss-Newton steps at most per frame.
     tol_rot, tol_pos : a frame stops when its last step was below both (rad, m) and the
-        kept markers did not change; GN converges quadratically here, so the remaining
-        error is of the order of the square of the last step.
+        kept markers did not change. Measured on the human fixture, the error left after a
+        step is about ``0.1 * step²`` (a step of 0.03 rad leaves ~1e-4 rad, ~0.05 mm at the
+        hand), far below the marker noise; most frames take two steps.
     max_step : cap (rad) on one body's rotation step, a trust region against bad starts.
-    kabsch_passes : closed-form passes (the first from markers, the next with joints).
+    huber_k : markers whose residual exceeds ``huber_k * sd`` are down-weighted (Huber
+        IRLS) until the retest decides whether to reject them: a wrong marker's pull is
+        bounded from the first step, while good markers keep their full weight.
+    backtrack : step halvings at most when a step raises the robust cost.
+    retest_step : markers are re-tested (rejected or taken back) only after a step whose
+        largest rotation was below this (rad): far from the solution a good marker's
+        residual is large and rejecting it would lock in the wrong pose.
+    kabsch_passes : closed-form passes at most (the first from markers, each next one adds
+        the joints to neighbours solved so far); passes stop as soon as one solves nothing
+        new, so a chain of two-marker bodies is solved link by link.
     kabsch_min_ratio : a body's point set counts as non-collinear when the second singular
         value of its covariance exceeds this fraction of the first.
     damping : Levenberg term added to the normal matrix diagonal (1/rad², 1/m², against
@@ -111,16 +121,27 @@ class IKSettings:
     prior_sd: float = 0.15
     prior_max_markers: int = 1
     max_iter: int = 6
-    tol_rot: float = 2e-3
-    tol_pos: float = 2e-4
+    tol_rot: float = 0.03
+    tol_pos: float = 1e-3
     max_step: float = 0.8
-    kabsch_passes: int = 3
+    retest_step: float = 0.15
+    huber_k: float = 3.0
+    backtrack: int = 4
+    kabsch_passes: int = 32
     kabsch_min_ratio: float = 0.01
     damping: float = 1e-6
     chunk: int = 512
 
     def __post_init__(self) -> None:
-        for name in ("sd_floor", "reject_k", "reject_min", "prior_sd", "max_step"):
+        for name in (
+            "sd_floor",
+            "reject_k",
+            "reject_min",
+            "prior_sd",
+            "max_step",
+            "retest_step",
+            "huber_k",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
                 raise BadInputError(f"IKSettings.{name} must be a positive number, got {v!r}")
@@ -321,7 +342,7 @@ class _Model:
         blocks += [(rot0 + 3 * b, 3 * tree[b]) for b in range(B)]
         blocks += [(3 * r, 3 * r) for r in range(R)]
         self.h_index = _block_index(blocks, self.P)
-        self.h_diag = np.arange(self.P) * (self.P + 1)
+        self._h_flat: dict[int, NDArray[np.intp]] = {}
         c2p = np.zeros((B, B))
         for c in range(B):
             if par[c] >= 0:
@@ -335,6 +356,7 @@ class _Model:
         sd = np.maximum(np.asarray(skel.marker_sd, np.float64), st.sd_floor)
         self.w0 = 1.0 / sd**2
         tau = np.maximum(st.reject_k * sd, st.reject_min)
+        self.hub2 = (st.huber_k * sd) ** 2
         self.tau2 = tau**2
 
         # Rigidity screen: marker pairs of one body, rest distance, tolerance, incidence.
@@ -388,6 +410,16 @@ class _Model:
         self.slot_model_T = np.ascontiguousarray(np.swapaxes(self.slot_model, -1, -2))
         # Nearest solved ancestor: score ancestors by depth so argmax picks the deepest.
         self.anc_score = anc * (depth[None, :] + 1.0)
+
+    def h_flat(self, n: int) -> NDArray[np.intp]:
+        """Flat indices of the normal-matrix blocks in an (n, P, P) stack (cached for the
+        live size and the chunk size: one scatter per step instead of a strided one)."""
+        idx = self._h_flat.get(n)
+        if idx is None:
+            idx = (np.arange(n)[:, None] * (self.P * self.P) + self.h_index[None]).reshape(-1)
+            if len(self._h_flat) < 4:
+                self._h_flat[n] = idx
+        return idx
 
 
 # Linear map from a vector (3,) to the 9 entries of -skew(v) (row-major).
@@ -474,7 +506,7 @@ def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tupl
     ys = np.take(x0, md.slot_marker, axis=1)  # (N, B, S, 3) marker slots
     wm = np.take(usable, md.slot_marker, axis=1) & md.slot_is_marker
     Q, org, solved = _kabsch(md.slot_model, ys, wm.astype(np.float64), st.kabsch_min_ratio)
-    for _ in range(st.kabsch_passes - 1):
+    for _ in range(min(st.kabsch_passes, md.B) - 1):
         n_i, b_i = np.nonzero(~solved)
         if n_i.size == 0:
             break
@@ -485,7 +517,9 @@ def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tupl
             break
         jw = (md.slot_nb_off[b_i][:, :, None, :] @ np.swapaxes(Q[n_col, nb], -1, -2))[..., 0, :]
         y = np.where(nbs[..., None], jw + org[n_col, nb], ys[n_i, b_i])
-        Rk, ok_org, ok = _kabsch(md.slot_model[b_i], y, (wm[n_i, b_i] | nbs) * 1.0, st.kabsch_min_ratio)
+        Rk, ok_org, ok = _kabsch(
+            md.slot_model[b_i], y, (wm[n_i, b_i] | nbs) * 1.0, st.kabsch_min_ratio
+        )
         n_ok, b_ok = n_i[ok], b_i[ok]
         Q[n_ok, b_ok] = Rk[ok]
         org[n_ok, b_ok] = ok_org[ok]
@@ -522,40 +556,47 @@ def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
         dev = np.abs(np.sqrt((dv * dv).sum(-1)) - md.scr_d0)
         both = np.take(vis, md.scr_i, axis=1) & np.take(vis, md.scr_k, axis=1)
         good = both & (dev <= md.scr_tol)
-        usable = vis & ((both & ~good) @ md.scr_inc <= good @ md.scr_inc)
+        nbad = (both & ~good) @ md.scr_inc
+        usable = vis & ~((nbad > 0) & (nbad >= good @ md.scr_inc))
 
     # 2. closed-form start; root origins by linear least squares given the rotations.
     Q, uses_ref = _start(md, st, x0, usable, ref)
     VT, pts = _fk(md, Q, np.zeros((N, 3, R)))
     wst = np.where(usable, md.w0, 0.0)
-    sw = (wst @ md.tree_inc)  # (N, R)
+    sw = wst @ md.tree_inc  # (N, R)
     if not (sw > 0).all():  # the screen left a tree nothing: start from all it has seen
         wst = np.where((sw <= 0)[:, md.mtree] & vis, md.w0, wst)
-        sw = (wst @ md.tree_inc)
-    p = ((xT - pts[:, :, :M]) * wst[:, None, :]) @ md.tree_inc / np.where(sw > 0, sw, 1.0)[
-        :, None, :
-    ]
+        sw = wst @ md.tree_inc
+    p = (
+        ((xT - pts[:, :, :M]) * wst[:, None, :])
+        @ md.tree_inc
+        / np.where(sw > 0, sw, 1.0)[:, None, :]
+    )
     held = sw <= 0  # (N, R): the tree has no marker at all this frame
     if held.any():
         uses_ref |= held.any(-1)
         p = np.where(held[:, None, :], ref.p, p)
     held_b = held[:, md.tree]
 
-    # 3. Gauss-Newton on the frames still going (``a``; None = all, in order).
+    # 3. Gauss-Newton (IRLS with Huber weights, backtracking on the robust cost) on the
+    # frames still going (``a``; None = all of them, in order).
     pts = pts + np.take(p, md.pts_tree, axis=2)
     r = xT - pts[:, :, :M]
+    e2 = (r * r).sum(1)
     inl = usable
     iters = np.zeros(N, np.int64)
     prior_body = np.zeros((N, B), bool)
     a: NDArray[np.intp] | None = None
     Qa, pa, va, xa, hb, ia, ita = Q, p, vis, xT, held_b, inl, iters
-    refa = ref
+    refQ = ref.Q
     lam_p = 1.0 / st.prior_sd**2
+    pts_f = pts
     for it in range(st.max_iter):
         n = Qa.shape[0]
-        w = np.where(ia, md.w0, 0.0)
+        f = np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300)))
+        w = np.where(ia, md.w0 * f, 0.0)
         pb = (ia @ md.body_inc <= st.prior_max_markers) & ~hb
-        lam = None
+        lam = e_pr = None
         if pb.any():
             anyp = pb.any(-1)
             if a is None:
@@ -563,20 +604,66 @@ def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
             else:
                 uses_ref[a] |= anyp
             lam = np.where(pb, lam_p, 0.0)
-        step = _gn_step(md, Qa, VT, r, w, lam, refa, st.damping)
+            e_pr = _prior_err(md, Qa, refQ)
+        step = _gn_step(md, Qa, VT, r, w, lam, e_pr, st.damping)
         dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
         dr = step[:, 3 * R :].reshape(n, B, 3)
         ang = np.sqrt((dr * dr).sum(-1))
         big = ang > st.max_step
         if big.any():
-            dr = dr * np.where(big, st.max_step / np.where(big, ang, 1.0), 1.0)[..., None]
-        Qa = _cayley(dr) @ Qa
-        pa = pa + dp
+            sc = np.where(big, st.max_step / np.where(big, ang, 1.0), 1.0)
+            dr = dr * sc[..., None]
+            ang = ang * sc
+        Qn = _cayley(dr) @ Qa
+        pn = pa + dp
+        VTn, ptsn = _fk(md, Qn, pn)
+        rn = xa - ptsn[:, :, :M]
+        e2n = (rn * rn).sum(1)
+        e_n = None if lam is None else _prior_err(md, Qn, refQ)
+        # Large steps (far from the solution, or pulled by a wrong marker) are checked
+        # against the robust cost; small ones are in Gauss-Newton's quadratic regime.
+        check = ang.max(-1) > st.retest_step
+        worse = check
+        if check.any():
+            cost0 = _cost(md, e2, f, ia, lam, e_pr)
+            worse = check & (_cost(md, e2n, None, ia, lam, e_n) > cost0)
+        if worse.any():
+            # Backtrack: halve the step of the frames whose robust cost rose (a large
+            # residual makes plain Gauss-Newton overshoot); no descent at all = done.
+            scale = np.ones(n)
+            for _ in range(st.backtrack):
+                wi = np.flatnonzero(worse)
+                scale[wi] *= 0.5
+                s_ = scale[wi]
+                Qn[wi] = _cayley(dr[wi] * s_[:, None, None]) @ Qa[wi]
+                pn[wi] = pa[wi] + dp[wi] * s_[:, None, None]
+                VTn[wi], ptsn[wi] = _fk(md, Qn[wi], pn[wi])
+                rn[wi] = xa[wi] - ptsn[wi][:, :, :M]
+                e2n[wi] = (rn[wi] * rn[wi]).sum(1)
+                ew = None
+                if lam is not None:
+                    ew = _prior_err(md, Qn[wi], refQ if refQ.shape[0] == 1 else refQ[wi])
+                    e_n[wi] = ew
+                still = _cost(md, e2n[wi], None, ia[wi], None if lam is None else lam[wi], ew)
+                worse[wi] = still > cost0[wi]
+                if not worse.any():
+                    break
+            if worse.any():  # keep the old pose of frames that found no descent
+                wi = np.flatnonzero(worse)
+                Qn[wi], pn[wi], VTn[wi], ptsn[wi], rn[wi], e2n[wi] = (
+                    Qa[wi], pa[wi], VT[wi], pts[wi], r[wi], e2[wi]
+                )  # fmt: skip
+                scale[wi] = 0.0
+            ang = ang * scale[:, None]
+            dp = dp * scale[:, None, None]
+        Qa, pa, VT, pts, r, e2 = Qn, pn, VTn, ptsn, rn, e2n
         ita = ita + 1
-        VT, pts = _fk(md, Qa, pa)
-        r = xa - pts[:, :, :M]
-        new = va & ((r * r).sum(1) < md.tau2)
-        done = (ang.max(-1) < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
+        amax = ang.max(-1)
+        # Re-test the markers only once the pose has settled: far from the solution good
+        # markers have large residuals, and rejecting them would lock in the wrong pose.
+        settled = amax < st.retest_step
+        new = np.where(settled[:, None], va & (e2 < md.tau2), ia)
+        done = (amax < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
         done &= ~(new != ia).any(-1)
         ia = new
         if it == st.max_iter - 1:
@@ -593,13 +680,8 @@ def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
         if done.any():
             d = a[done]
             Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d] = (
-                Qa[done],
-                pa[done],
-                ia[done],
-                ita[done],
-                pb[done],
-                pts[done],
-            )
+                Qa[done], pa[done], ia[done], ita[done], pb[done], pts[done]
+            )  # fmt: skip
             keep = ~done
             if not keep.any():
                 break
@@ -607,10 +689,8 @@ def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
             Qa, pa, va, xa, hb, ia, ita = (
                 Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep]
             )  # fmt: skip
-            VT, r = VT[keep], r[keep]
-            refa = _Ref(Q=ref.Q[a], p=ref.p[a], valid=ref.valid[a])
-    else:  # max_iter == 0 is refused by IKSettings; keeps type checkers content
-        pts_f = pts
+            VT, pts, r, e2 = VT[keep], pts[keep], r[keep], e2[keep]
+            refQ = ref.Q[a]
 
     # 4. outputs.
     pts = pts_f.transpose(0, 2, 1)  # (N, M + B + J, 3)
@@ -656,6 +736,31 @@ def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
     return _Result(Q=Q, p=p, valid=valid, uses_ref=uses_ref, out=out)
 
 
+def _prior_err(md: _Model, Q: F64, refQ: F64) -> F64:
+    """Prior residuals (n, B, 3): ``Q_b vee(L_ref⁻¹ L_b)``, the local rotation's departure
+    from the previous frame's, in world axes (its norm is that of ``vee(L_ref⁻¹ L_b)``)."""
+    n = Q.shape[0]
+    ex = np.broadcast_to(_EYE, (n, 1, 3, 3))
+    rq = np.broadcast_to(refQ, Q.shape)
+    Qx = np.concatenate([Q, ex], axis=1)
+    Rx = np.concatenate([rq, ex], axis=1)
+    L = np.swapaxes(np.take(Qx, md.par_or_self, axis=1), -1, -2) @ Q
+    Lr = np.swapaxes(np.take(Rx, md.par_or_self, axis=1), -1, -2) @ rq
+    return (Q @ vee_skew_part(np.swapaxes(Lr, -1, -2) @ L)[..., None])[..., 0]
+
+
+def _cost(md: _Model, e2: F64, f: F64 | None, ia: Bool, lam: F64 | None, e_pr: F64 | None) -> F64:
+    """Robust cost per frame: Huber on the kept markers' residuals (in units of sd²) plus
+    the prior. ``f`` (the Huber weight factor of ``e2``) is recomputed when omitted."""
+    if f is None:
+        f = np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300)))
+    rho = np.where(f < 1.0, 2.0 * e2 * f - md.hub2, e2)
+    c = np.where(ia, rho, 0.0) @ md.w0
+    if lam is not None and e_pr is not None:
+        c = c + ((e_pr * e_pr).sum(-1) * lam).sum(-1)
+    return c
+
+
 def _gn_step(
     md: _Model,
     Q: F64,
@@ -663,7 +768,7 @@ def _gn_step(
     r: F64,
     w: F64,
     lam: F64 | None,
-    ref: _Ref,
+    e_pr: F64 | None,
     damping: float,
 ) -> F64:
     """One Gauss-Newton step for n frames: returns (n, P) = [root origins (R, 3), δ (B, 3)].
@@ -679,21 +784,24 @@ def _gn_step(
     """
     n = Q.shape[0]
     B, M, R, P = md.B, md.M, md.R, md.P
-    Wsub = (w @ md.sub)  # (n, B)
+    Wsub = w @ md.sub  # (n, B)
     pts = np.take(VT, md.col_pts, axis=2)  # (n, 3, M + B): marker vectors, then segment vectors
     wp = pts * np.concatenate([w, Wsub], axis=-1)[:, None, :]
     wr = r * w[:, None, :]
     Rsub = wr @ md.sub  # (n, 3, B) weighted residual sums over subtrees
     y = np.concatenate([wr, Rsub], axis=-1)
     # One product gives S (3), T (9) and the gradient (3) per body.
-    z = np.concatenate(
-        [
-            wp,
-            (wp[:, :, None, :] * pts[:, None, :, :]).reshape(n, 9, -1),
-            pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)],
-        ],
-        axis=1,
-    ) @ md.inc2  # (n, 15, B)
+    z = (
+        np.concatenate(
+            [
+                wp,
+                (wp[:, :, None, :] * pts[:, None, :, :]).reshape(n, 9, -1),
+                pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)],
+            ],
+            axis=1,
+        )
+        @ md.inc2
+    )  # (n, 15, B)
     S = z[:, :3]
     Tt = z[:, 3:12].transpose(0, 2, 1).reshape(n, B, 3, 3)
     dsum = Tt[..., 0, 0] + Tt[..., 1, 1] + (Tt[..., 2, 2] + damping)  # (n, B)
@@ -719,23 +827,22 @@ def _gn_step(
         ],
         axis=1,
     )
-    H = np.zeros((P * P, n))
-    H[md.h_index] = blk.reshape(n, -1).T
-    H = H.T
-    g = np.concatenate([Rsub[:, :, md.roots].transpose(0, 2, 1).reshape(n, 3 * R), z[:, 12:].transpose(0, 2, 1).reshape(n, 3 * B)], axis=-1)
-    if lam is not None:
-        # Prior residual e_b = Q_b vee(L_ref⁻¹ L_b); its Jacobian is +I at b and -I at b's
-        # parent, so the gradient gets -λe at b and +λe at the parent.
-        rq = ref.Q
-        ex = np.broadcast_to(_EYE, (n, 1, 3, 3))
-        Qx = np.concatenate([Q, ex], axis=1)
-        Rx = np.concatenate([np.broadcast_to(rq, (n, B, 3, 3)), ex], axis=1)
-        L = np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q
-        Lr = np.swapaxes(Rx[:, md.par_or_self], -1, -2) @ rq
-        e = (Q @ vee_skew_part(np.swapaxes(Lr, -1, -2) @ L)[..., None])[..., 0]
-        le = e * lam[..., None]
+    H = np.zeros(n * P * P)
+    H[md.h_flat(n)] = blk.reshape(-1)
+    H = H.reshape(n, P, P)
+    g = np.concatenate(
+        [
+            Rsub[:, :, md.roots].transpose(0, 2, 1).reshape(n, 3 * R),
+            z[:, 12:].transpose(0, 2, 1).reshape(n, 3 * B),
+        ],
+        axis=-1,
+    )
+    if lam is not None and e_pr is not None:
+        # The prior residual e_b has Jacobian +I at b and -I at b's parent: the gradient
+        # gets -λe at b and +λe at the parent.
+        le = e_pr * lam[..., None]
         g[:, 3 * R :] -= (le - md.c2p.T @ le).reshape(n, 3 * B)
-    return np.linalg.solve(H.reshape(n, P, P), g[..., None])[..., 0]
+    return np.linalg.solve(H, g[..., None])[..., 0]
 
 
 # ---------------------------------------------------------------------- public API

@@ -60,6 +60,14 @@ def register(subparsers: Any) -> None:
         metavar="SECONDS",
         help="seconds of new motion between refits (default 3)",
     )
+    p.add_argument(
+        "--lock-after",
+        type=float,
+        default=45.0,
+        metavar="SECONDS",
+        help="if the fit has not converged after this much motion, send 'lock' as an "
+        "operator would (default 45; 0 = never)",
+    )
     p.add_argument("--seed", type=int, default=0, help="synthetic subject seed (default 0)")
     p.set_defaults(func=run)
 
@@ -124,6 +132,10 @@ async def _demo(args: argparse.Namespace) -> int:
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt_string(zmq.SUBSCRIBE, P.topic_prefix(cfg.stage))
     sub.connect(ep["zmq_pub"])
+    req = ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(ep["zmq_cmd"])
+    locked_by_us = False
     await asyncio.sleep(0.2)
     sender = _TimedSender(ZmqPushSender(ep["zmq_pull"], linger_s=0))
     replayer = Replayer(take, sender, speed=args.speed)
@@ -149,38 +161,67 @@ async def _demo(args: argparse.Namespace) -> int:
     try:
         while not replay.done() or time.monotonic() - t0 < 0.5:
             try:
-                topic, payload = await asyncio.wait_for(sub.recv_multipart(), 0.25)
+                first = await asyncio.wait_for(sub.recv_multipart(), 0.25)
             except TimeoutError:
                 if replay.done():
                     break
                 continue
+            # Drain to the newest message (a consumer that reads one message per wake-up
+            # falls behind a fast publisher): count every pose, measure the newest one.
+            batch = [first]
+            while len(batch) < 5000:
+                try:
+                    batch.append(await sub.recv_multipart(zmq.NOBLOCK))
+                except zmq.Again:
+                    break
             now = time.time_ns()
-            kind = P.parse_topic(topic)[1]
-            if kind == "pose":
-                p = P.decode_pose(payload)
-                n_pose += 1
-                sent = sender.sent.get(p.frame)
-                if sent is not None:
-                    e2e.append(now - sent)
-                    all_e2e.append(now - sent)
-                core.append(p.lat_ns)
-                if np.isfinite(p.err).any():
-                    errs.append(float(np.nanmean(p.err)))
-            elif kind == "status":
-                status = P.decode_status(payload)
-                if status.state == "tracking" and t_skel is None:
-                    t_skel = time.monotonic() - t0
-                    take_skel = t_skel * args.speed
-                    print(
-                        f"\n>>> skeleton locked after {take_skel:.1f} s of motion "
-                        f"({t_skel:.1f} s wall)",
-                        file=out,
-                        flush=True,
-                    )
-            elif kind == "event":
-                ev = P.decode_event(payload)
-                if ev.event in ("fit", "fit_failed", "calibrated"):
-                    print(f"  [{ev.event}] {ev.message}", file=out, flush=True)
+            kinds = [P.parse_topic(t)[1] for t, _ in batch]
+            n_pose += kinds.count("pose")
+            newest = max((i for i, k in enumerate(kinds) if k == "pose"), default=-1)
+            for i, ((_topic, payload), kind) in enumerate(zip(batch, kinds, strict=True)):
+                if kind == "pose":
+                    if i != newest:
+                        continue
+                    p = P.decode_pose(payload)
+                    sent = sender.sent.get(p.frame)
+                    if sent is not None:
+                        e2e.append(now - sent)
+                        all_e2e.append(now - sent)
+                    core.append(p.lat_ns)
+                    if np.isfinite(p.err).any():
+                        errs.append(float(np.nanmean(p.err)))
+                elif kind == "status":
+                    status = P.decode_status(payload)
+                    seen = float(status.extra.get("seconds_seen", 0.0))
+                    if (
+                        status.state == "calibrating"
+                        and args.lock_after > 0
+                        and seen >= args.lock_after
+                        and status.counters.get("refits", 0) > 0
+                        and not locked_by_us
+                    ):
+                        locked_by_us = True
+                        await req.send(P.encode(P.Command(cmd="lock", id="demo-lock")))
+                        reply = P.decode_reply(await asyncio.wait_for(req.recv(), 10))
+                        print(
+                            f"\n>>> not converged after {seen:.0f} s of motion: sent 'lock' -> "
+                            f"{'ok' if reply.ok else reply.error}",
+                            file=out,
+                            flush=True,
+                        )
+                    if status.state == "tracking" and t_skel is None:
+                        t_skel = time.monotonic() - t0
+                        take_skel = t_skel * args.speed
+                        print(
+                            f"\n>>> skeleton locked after {take_skel:.1f} s of motion "
+                            f"({t_skel:.1f} s wall)",
+                            file=out,
+                            flush=True,
+                        )
+                elif kind == "event":
+                    ev = P.decode_event(payload)
+                    if ev.event in ("fit", "fit_failed", "calibrated"):
+                        print(f"  [{ev.event}] {ev.message}", file=out, flush=True)
             tnow = time.monotonic()
             if status is not None and tnow - last_print >= 1.0:
                 last_print = tnow
@@ -190,12 +231,17 @@ async def _demo(args: argparse.Namespace) -> int:
         await asyncio.gather(replay, return_exceptions=True)
         sender.close()
         sub.close(0)
+        req.close(0)
         ctx.term()
         stop.set()
         await serve_task
     print("\nsummary", file=out)
     if t_skel is not None:
-        print(f"  time to skeleton: {take_skel:.1f} s of motion, {t_skel:.1f} s wall", file=out)
+        how = "locked by the demo's 'lock'" if locked_by_us else "converged"
+        print(
+            f"  time to skeleton: {take_skel:.1f} s of motion, {t_skel:.1f} s wall ({how})",
+            file=out,
+        )
     else:
         print("  no skeleton locked: replay a longer take (--duration) or move more", file=out)
     if all_e2e:
@@ -220,8 +266,9 @@ def _line(st: Any, e2e: Any, core: Any, errs: Any, t: float) -> str:
     if st.state == "calibrating":
         extra = st.extra
         missing = len(st.missing)
+        seen = extra.get("seconds_seen", 0.0)
         return (
-            f"{head} progress {100 * st.progress:5.1f}%  motion {extra.get('seconds_seen', 0):5.1f} s"
+            f"{head} progress {100 * st.progress:5.1f}%  motion {seen:5.1f} s"
             f"  bodies {extra.get('bodies_found', 0):2d}  joints not yet covered {missing:2d}"
             f"  in {rates.get('in', 0):6.1f}/s  | {extra.get('message', '')[:60]}"
         )

@@ -6,6 +6,7 @@ import asyncio
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -308,3 +309,52 @@ def test_kill_9_while_tracking_then_restart_resumes(
             proc.kill()
             proc.wait(10)
         proc.stdout.close()  # type: ignore[union-attr]
+
+
+def test_osc_in_and_out(take, skeleton_file: Path) -> None:  # type: ignore[no-untyped-def]
+    """Markers over OSC in, per-body bundles (each under 1400 bytes) over OSC out."""
+    from service import osc_codec
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(10)
+    target = f"127.0.0.1:{rx.getsockname()[1]}"
+
+    async def main() -> None:
+        async with running(config(osc_in=0, osc_out=[target])) as server:
+            c = Client(server)
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                assert (await c.command("load", path=str(skeleton_file))).ok
+                xyz = take.markers.astype(np.float32)
+                for k in range(5):
+                    m = P.Markers(frame=k, t_src=k * 8_333_333, ids=take.labels, xyz=xyz[k])
+                    tx.sendto(
+                        osc_codec.encode_markers_message(m),
+                        ("127.0.0.1", server.endpoints["osc_in"]),
+                    )
+                p = await c.next("pose")
+                assert p.frame == 0
+                tx.sendto(b"/junk\0\0\0", ("127.0.0.1", server.endpoints["osc_in"]))
+                dgrams = []
+                frame = None
+                while frame != 4:
+                    d = await asyncio.to_thread(rx.recv, 65536)
+                    assert len(d) <= osc_codec.MAX_BUNDLE_BYTES
+                    dgrams.append(d)
+                    f, bodies = osc_codec.decode_pose_packets([d])
+                    frame = f if f is not None else frame
+                _f, bodies = osc_codec.decode_pose_packets(dgrams[-4:])
+                names = {
+                    osc_codec.body_address(n)[len(osc_codec.BODY_PREFIX) :]
+                    for n in server.session.skeleton.body_names
+                }  # type: ignore[union-attr]
+                assert set(bodies) <= names and bodies
+            finally:
+                tx.close()
+                c.close()
+
+    try:
+        asyncio.run(main())
+    finally:
+        rx.close()

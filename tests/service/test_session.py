@@ -166,7 +166,7 @@ def test_labels_in_another_order_are_matched(take) -> None:  # type: ignore[no-u
     shuffled = P.Markers(
         frame=m.frame,
         t_src=m.t_src,
-        ids=tuple(m.ids[i] for i in perm) + ("EXTRA",),
+        ids=(*(m.ids[i] for i in perm), "EXTRA"),
         xyz=np.vstack([m.xyz[perm], [[0, 0, 0]]]),
     )
     got = s._to_cal_order(shuffled)
@@ -294,7 +294,7 @@ def test_calibration_fed_frame_by_frame_reaches_tracking(take) -> None:  # type:
             req, pending = pending, None
             try:
                 result: Skeleton | BaseException = req.run()
-            except Exception as exc:  # noqa: BLE001 - handed back like the shell does
+            except Exception as exc:
                 result = exc
             out += s.refit_done(result, req)
         for o in out:
