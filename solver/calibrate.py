@@ -40,7 +40,7 @@ class FitSettings:
     n_samplings: int = 5
     sample_interval_s: float = 0.5
     topology_frames: int = 300
-    refit_max_frames: int = 3600
+    refit_max_frames: int = 2400
     trim_frames: int = 2
     min_run_s: float = 0.5
     merge_factor: float = 2.5
@@ -190,7 +190,7 @@ def _fit_from_stats(
     step = max(1, int(np.ceil(T / settings.refit_max_frames)))
     ref_idx = np.arange(0, T, step)
     Yr = Y[ref_idx]
-    joint_traj = _refit_joints(Yr, bodies, tree)
+    joint_traj = _refit_joints(Yr, bodies, tree, step)
     joint_traj = slide_hinges(Yr, bodies, tree, joint_traj)
     report.stage_seconds["joints"] = time.perf_counter() - t
     progress("rigid skeleton", 0.8)
@@ -201,13 +201,20 @@ def _fit_from_stats(
     return skel
 
 
-def _refit_joints(Y: Array, bodies: list[IntArray], tree: Tree) -> dict[tuple[int, int], Array]:
-    """Step 3: refit every tree joint on (nearly) all frames; returns (F, 3) per edge."""
+def _refit_joints(
+    Y: Array, bodies: list[IntArray], tree: Tree, step: int = 1
+) -> dict[tuple[int, int], Array]:
+    """Step 3: refit every tree joint on (nearly) all frames; returns (F, 3) per edge.
+
+    ``Y`` holds every ``step``-th frame. The smoothness pull towards neighbouring frames
+    is a second difference, whose bias grows with the square of the frame spacing, so
+    its weight shrinks as ``1 / step**2``.
+    """
     if not tree.edges:
         return {}
     pairs = list(tree.edges)
     centres, _, _, _, _ = best_start_fit(
-        Y, bodies, pairs, smooth=0.3, distance_weight=REFIT_DISTANCE_WEIGHT
+        Y, bodies, pairs, starts="both", smooth=0.3 / step**2, distance_weight=REFIT_DISTANCE_WEIGHT
     )
     return {e: centres[k] for k, e in enumerate(pairs)}
 
@@ -240,14 +247,14 @@ def slide_hinges(
         # distort the very rotations used to find the hinge
         mine = [joint_traj[e] for e in edges if b in e]
         pts = np.concatenate([Y[:, bodies[b]], *(j[:, None] for j in mine)], axis=1)
-        R, _, ok, shape = body_frames(pts)
-        frames[b] = (R, ok) if shape is not None and ok.sum() >= 20 else None
+        R, t, ok, shape = body_frames(pts)
+        frames[b] = (R, t, ok) if shape is not None and ok.sum() >= 20 else None
     out = dict(joint_traj)
     for p, c in edges:
         if frames[p] is None or frames[c] is None:
             continue
-        Rp, okp = frames[p]
-        Rc, okc = frames[c]
+        Rp, _, okp = frames[p]
+        Rc, _, okc = frames[c]
         ok = okp & okc
         if ok.sum() < 20:
             continue

@@ -142,10 +142,11 @@ def fit_free_joints(
         K = np.matmul(Hinv, Hcr)  # (P,F,3,N)
         S = -np.matmul(Hcr.swapaxes(-1, -2), K).sum(axis=1)  # (P,N,N)
         S[:, np.arange(N), np.arange(N)] += Hrr * (1 + 1e-6) + 1e-12
-        rhs = -gr + np.einsum("pfin,pfi->pn", K, gc)
+        rhs = -gr + np.matmul(gc[:, :, None, :], K)[:, :, 0, :].sum(axis=1)
         dr = np.linalg.solve(S, rhs[..., None])[..., 0]
         dr[pad] = 0.0
-        dc = -np.einsum("pfij,pfj->pfi", Hinv, gc + np.einsum("pfin,pn->pfi", Hcr, dr))
+        v = gc + np.matmul(Hcr, dr[:, None, :, None])[..., 0]
+        dc = -np.matmul(Hinv, v[..., None])[..., 0]
         # Cap the step so a bad frame cannot fling its point across the room.
         norm = np.linalg.norm(dc, axis=2, keepdims=True)
         dc = dc * np.minimum(1.0, 0.05 / np.maximum(norm, 1e-12))
@@ -249,37 +250,43 @@ def fill_nan_time(x: Array) -> Array:
     return x[choose]
 
 
-def sphere_fit_start(anchor: Array, moving: Array) -> Array | None:
+BodyFrame = tuple[Array, Array, NDArray[np.bool_]]
+
+
+def anchor_frame(anchor: Array) -> BodyFrame | None:
+    """Per-frame rigid frame ``(R, t, ok)`` of a body with >= 3 points, or None."""
+    R, t, ok, shape = body_frames(anchor)
+    if shape is None or ok.sum() < 10:
+        return None
+    return R, t, ok
+
+
+def sphere_fit_start(anchor: Array, moving: Array, frame: BodyFrame | None = None) -> Array | None:
     """Joint fixed in the rigid frame of ``anchor`` (>= 3 points): a linear sphere fit.
 
     Each ``moving`` point, seen from the anchor's frame, stays on a sphere about the joint.
     Solving ``2 y.p + k_i = |y|^2`` (``k_i = rho_i^2 - |p|^2``) is linear least squares; it
     is biased for small motion ranges but lands next to the answer, which is all a start
-    needs. Returns (F, 3) world joint points, or None when the anchor has no frame.
+    needs. ``frame`` may pass the anchor's precomputed :func:`anchor_frame`. Returns
+    (F, 3) world joint points, or None when the anchor has no frame.
     """
-    R, t, ok, shape = body_frames(anchor)
-    if shape is None or ok.sum() < 10:
+    fr = frame if frame is not None else anchor_frame(anchor)
+    if fr is None:
         return None
-    y = np.einsum("tji,tnj->tni", R, moving - t[:, None])  # into anchor frame
-    y = y[ok]
+    R, t, ok = fr
+    y = np.einsum("tji,tnj->tni", R, moving - t[:, None])[ok]  # into anchor frame
     n = moving.shape[1]
-    rows_A = []
-    rows_b = []
-    for i in range(n):
-        yi = y[:, i]
-        good = np.isfinite(yi).all(axis=1)
-        if good.sum() < 10:
-            continue
-        yi = yi[good]
-        A = np.zeros((len(yi), 3 + n))
-        A[:, :3] = 2 * yi
-        A[:, 3 + i] = 1.0
-        rows_A.append(A)
-        rows_b.append((yi**2).sum(axis=1))
-    if not rows_A:
+    good = np.isfinite(y).all(axis=2)  # (F', n)
+    if (good.sum(axis=0) >= 10).sum() == 0:
         return None
-    A = np.concatenate(rows_A)
-    b = np.concatenate(rows_b)
+    # Stack every (frame, marker) sample as one row: [2 y, one-hot marker] . [p, k] = |y|^2
+    yy = np.where(good[..., None], y, 0.0)
+    A = np.zeros((*good.shape, 3 + n))
+    A[..., :3] = 2 * yy
+    A[..., 3:] = np.eye(n)[None] * good[..., None]
+    b = (yy**2).sum(axis=2)
+    A = A[good]
+    b = b[good]
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
     p = sol[:3]
     if not np.isfinite(p).all():

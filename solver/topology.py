@@ -17,6 +17,8 @@ from numpy.typing import NDArray
 from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 
 from solver.jointfit import (
+    FreeJointFit,
+    anchor_frame,
     dof_corrected,
     fill_nan_time,
     fit_free_joints,
@@ -43,63 +45,99 @@ class PairScores:
 
 
 def best_start_fit(
-    markers: Array, bodies: list[IntArray], pairs: list[tuple[int, int]], **fit_kw: float
+    markers: Array,
+    bodies: list[IntArray],
+    pairs: list[tuple[int, int]],
+    starts: str = "both",
+    **fit_kw: float,
 ) -> tuple[Array, Array, Array, Array, Array]:
     """Fit the free joint of every pair from several starts; keep the best per pair.
 
+    ``starts``: ``"both"`` (the bodies' midpoint and the rigid-frame sphere fit, the better
+    kept per pair) or ``"sphere"`` (the sphere fit where a body has a frame, else the
+    midpoint: half the work, for the refit of known joints).
     Returns ``(centres (P,F,3), rms (P,), score (P,), mean_distance (P,), radii (P,N))``.
     """
     groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
     X, W, _ = pack_pairs(markers, groups)
-    starts = []
+    used = {x for pr in pairs for x in pr}
+    centroid = {b: fill_nan_time(nan_centroid(markers[:, bodies[b]])) for b in used}
+    # one rigid frame per body with three or more markers, shared by all its pairs
+    frames = {b: anchor_frame(markers[:, bodies[b]]) for b in used if len(bodies[b]) >= 3}
     mid = []
     sph = []
     for a, b in pairs:
-        ca = fill_nan_time(nan_centroid(markers[:, bodies[a]]))
-        cb = fill_nan_time(nan_centroid(markers[:, bodies[b]]))
-        mid.append(0.5 * (ca + cb))
+        mid.append(0.5 * (centroid[a] + centroid[b]))
         s = None
-        # A body with three or more markers has a frame the joint is fixed in.
         for anchor, moving in ((a, b), (b, a)):
-            if len(bodies[anchor]) >= 3:
-                s = sphere_fit_start(markers[:, bodies[anchor]], markers[:, bodies[moving]])
+            if frames.get(anchor) is not None:
+                s = sphere_fit_start(
+                    markers[:, bodies[anchor]], markers[:, bodies[moving]], frames[anchor]
+                )
                 if s is not None:
                     break
         sph.append(s if s is not None else mid[-1])
-    starts.append(np.stack(mid))
-    starts.append(np.stack(sph))
+    start_list = [np.stack(sph)] if starts == "sphere" else [np.stack(mid), np.stack(sph)]
     best = None
-    for start in starts:
+    for start in start_list:
         fit = fit_free_joints(X, W, start, **fit_kw)  # type: ignore[arg-type]
         score = dof_corrected(fit)
-        key = np.where(np.isfinite(score), score, fit.rms * 1e3)
         if best is None:
-            best = (fit, score, key)
-        else:
-            better = key < best[2]
-            f0 = best[0]
-            best = (
-                type(fit)(
-                    centres=np.where(better[:, None, None], fit.centres, f0.centres),
-                    radii=np.where(better[:, None], fit.radii, f0.radii),
-                    rms=np.where(better, fit.rms, f0.rms),
-                    mean_distance=np.where(better, fit.mean_distance, f0.mean_distance),
-                    frame_rms=np.where(better[:, None], fit.frame_rms, f0.frame_rms),
-                    n_markers=fit.n_markers,
-                    cost=np.where(better, fit.cost, f0.cost),
-                ),
-                np.where(better, score, best[1]),
-                np.minimum(key, best[2]),
-            )
+            best = (fit, score)
+            continue
+        better = score < best[1]
+        f0 = best[0]
+        best = (
+            FreeJointFit(
+                centres=np.where(better[:, None, None], fit.centres, f0.centres),
+                radii=np.where(better[:, None], fit.radii, f0.radii),
+                rms=np.where(better, fit.rms, f0.rms),
+                mean_distance=np.where(better, fit.mean_distance, f0.mean_distance),
+                frame_rms=np.where(better[:, None], fit.frame_rms, f0.frame_rms),
+                n_markers=fit.n_markers,
+                cost=np.where(better, fit.cost, f0.cost),
+            ),
+            np.minimum(score, best[1]),
+        )
     assert best is not None
-    fit, score, _ = best
+    fit, score = best
     return fit.centres, fit.rms, score, fit.mean_distance, fit.radii
+
+
+def candidate_pairs(markers: Array, bodies: list[IntArray], k: int = 6) -> list[tuple[int, int]]:
+    """Body pairs worth scoring: each body with its ``k`` nearest bodies.
+
+    Nearness is the median over frames of the closest marker-to-marker distance. Bodies
+    joined by a joint are neighbours in space, so this drops most of the ``B^2/2`` pairs
+    (and all of a second performer's) without a distance threshold.
+    """
+    B = len(bodies)
+    if B <= k + 1:
+        return [(a, b) for a in range(B) for b in range(a + 1, B)]
+    F = markers.shape[0]
+    sub = markers[np.linspace(0, F - 1, min(F, 100)).astype(np.intp)]
+    d = np.linalg.norm(sub[:, :, None] - sub[:, None], axis=3)  # (F, M, M)
+    near = np.full((B, B), np.inf)
+    for a in range(B):
+        for b in range(a + 1, B):
+            block = d[:, bodies[a]][:, :, bodies[b]]
+            with np.errstate(all="ignore"):
+                closest = np.nanmin(np.where(np.isfinite(block), block, np.inf), axis=(1, 2))
+            closest = closest[np.isfinite(closest)]
+            if closest.size:
+                near[a, b] = near[b, a] = float(np.median(closest))
+    keep = set()
+    for a in range(B):
+        for b in np.argsort(near[a])[:k]:
+            if np.isfinite(near[a, b]) and a != b:
+                keep.add((min(a, int(b)), max(a, int(b))))
+    return sorted(keep)
 
 
 def score_pairs(markers: Array, bodies: list[IntArray]) -> PairScores:
     """Score all body pairs on (already subsampled) frames ``markers (F, M, 3)``."""
     B = len(bodies)
-    pairs = [(a, b) for a in range(B) for b in range(a + 1, B)]
+    pairs = candidate_pairs(markers, bodies)
     score = np.full((B, B), np.inf)
     rms = np.full((B, B), np.inf)
     dist = np.full((B, B), np.inf)

@@ -45,7 +45,7 @@ def test_human_joint_centres_and_bones(human) -> None:
 
 
 @pytest.mark.xfail(
-    reason="issue target not reached: median joint error ~10 mm (target 5 mm); "
+    reason="issue target not reached: median joint error 8-12 mm over seeds 0-2 (target 5 mm); "
     "knees/elbows slide along the hinge axis, clavicles have small ROM",
     strict=False,
 )
