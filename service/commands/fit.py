@@ -16,8 +16,8 @@ from solver.skeleton import Skeleton
 class ProgressBar:
     """A one-line progress bar on stderr (no dependency; silent when not a terminal)."""
 
-    def __init__(self, stream: TextIO = sys.stderr, width: int = 30) -> None:
-        self.stream = stream
+    def __init__(self, stream: TextIO | None = None, width: int = 30) -> None:
+        self.stream = stream if stream is not None else sys.stderr
         self.width = width
         self.t0 = time.perf_counter()
         self.tty = stream.isatty()

@@ -1,0 +1,67 @@
+"""``bonestream synth`` -> ``bonestream fit`` end to end, through real files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.cli import main
+from solver.skeleton import Skeleton
+
+
+@pytest.fixture(scope="module")
+def chain_c3d(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit") / "chain.c3d"
+    assert main(["synth", "chain", "--out", str(out), "--duration", "20"]) == 0
+    return out
+
+
+def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> None:
+    skel_path = tmp_path / "skeleton.json"
+    report_path = tmp_path / "report.json"
+    rc = main(["fit", str(chain_c3d), "--out", str(skel_path), "--report", str(report_path)])
+    assert rc == 0
+    out = capsys.readouterr()
+    assert "3 bodies, 2 joints" in out.out
+    assert "%" in out.err  # the progress bar went to stderr
+    skel = Skeleton.load(skel_path)
+    doc = json.loads(skel_path.read_text())
+    assert doc["format"] == "bonestream.skeleton" and doc["version"] == 1
+    assert len(skel.bodies) == 3 and len(skel.joints) == 2
+    rep = json.loads(report_path.read_text())
+    assert {"clustering", "topology", "joints", "rigid_skeleton"} <= set(rep["stage_seconds"])
+    assert len(rep["joints"]) == 2 and all("identifiable" in j for j in rep["joints"])
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [(b"", "empty"), (b"not a c3d file at all" * 10, "")],
+)
+def test_fit_bad_file_is_a_clear_error(tmp_path, capsys, content, words) -> None:
+    bad = tmp_path / "bad.c3d"
+    bad.write_bytes(content)
+    rc = main(["fit", str(bad), "--out", str(tmp_path / "s.json")])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert err.startswith("bonestream fit: error:")
+    assert "Traceback" not in err
+    assert words in err
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_fit_truncated_file_is_a_clear_error(chain_c3d, tmp_path, capsys) -> None:
+    data = chain_c3d.read_bytes()
+    bad = tmp_path / "cut.c3d"
+    bad.write_bytes(data[: len(data) // 3])
+    rc = main(["fit", str(bad), "--out", str(tmp_path / "s.json")])
+    assert rc == 1
+    assert "bonestream fit: error:" in capsys.readouterr().err
+
+
+def test_fit_still_subject_names_the_problem(tmp_path, capsys) -> None:
+    still = tmp_path / "still.c3d"
+    assert main(["synth", "still", "--out", str(still), "--duration", "8"]) == 0
+    rc = main(["fit", str(still), "--out", str(tmp_path / "s.json")])
+    assert rc == 1
+    assert "did not move" in capsys.readouterr().err
