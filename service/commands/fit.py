@@ -14,13 +14,14 @@ from solver.skeleton import Skeleton
 
 
 class ProgressBar:
-    """A one-line progress bar on stderr (no dependency; silent when not a terminal)."""
+    """A progress bar on stderr: redrawn in place on a terminal, one line per stage
+    otherwise (logs, CI)."""
 
     def __init__(self, stream: TextIO | None = None, width: int = 30) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.width = width
         self.t0 = time.perf_counter()
-        self.tty = stream.isatty()
+        self.tty = self.stream.isatty()
 
     def __call__(self, stage: str, fraction: float) -> None:
         n = round(fraction * self.width)
