@@ -25,7 +25,14 @@ from solver.jointfit import fill_nan_time
 from solver.preprocess import trim_and_select, validate_markers
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
-from solver.topology import PairScores, Tree, best_start_fit, score_pairs, spanning_forest
+from solver.topology import (
+    PairScores,
+    Tree,
+    best_start_fit,
+    relative_motion,
+    score_pairs,
+    spanning_forest,
+)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -183,7 +190,8 @@ def _fit_from_stats(
     ntop = min(T, settings.topology_frames)
     top_idx = np.unique(np.linspace(0, T - 1, ntop).astype(np.intp))
     scores = score_pairs(Y[top_idx], bodies)
-    tree = spanning_forest(scores, np.array([len(b) for b in bodies]))
+    motion = relative_motion(clus.sd, bodies)
+    tree = spanning_forest(scores, np.array([len(b) for b in bodies]), motion)
     report.stage_seconds["topology"] = time.perf_counter() - t
     progress("joints", 0.5)
     t = time.perf_counter()

@@ -96,15 +96,72 @@ def test_occluded_clusters_and_tree() -> None:
     assert not m.missing_edges and not m.false_edges
 
 
-@pytest.mark.xfail(
-    reason="sparse bodies: 1-2 marker pairs still make the thorax a hub", strict=False
-)
-def test_sparse_tree() -> None:
+@pytest.fixture(scope="module")
+def sparse():
     synth = make_case("sparse", seed=0)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    return synth, skel, match(skel, synth)
+
+
+def test_sparse_tree_nearly_exact(sparse) -> None:
+    """One or two markers per bone: measured 17 of 18 bodies (the lumbar marker rides with
+    the thorax: 9-11 deg of trunk motion) and every other edge right."""
+    _, _, m = sparse
+    assert m.ari >= 0.85
+    assert len(m.missing_edges) <= 2 and len(m.false_edges) <= 1
+
+
+@pytest.mark.xfail(
+    reason="sparse: lumbar single marker merges with the thorax; joint centres "
+    "~75 mm median (target 10 mm)",
+    strict=False,
+)
+def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
+    _, _, m = sparse
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 10.0
+
+
+def test_two_subjects_make_a_forest() -> None:
+    synth = make_case("two_subjects", seed=0)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert len(skel.roots) == 2
+    assert report.cut_edges, "the bogus edge between the two performers must be cut"
+    # no edge joins the two performers
+    for j in skel.joints:
+        pa = skel.bodies[skel.body_index[j.parent]].markers[0].split(":")[0]
+        ch = skel.bodies[skel.body_index[j.child]].markers[0].split(":")[0]
+        assert pa == ch
+    assert len(m.missing_edges) <= 1 and len(m.false_edges) <= 1
+
+
+@pytest.mark.xfail(
+    reason="two subjects: one clavicle attaches to the other clavicle (both "
+    "SC joints sit at the sternum)",
+    strict=False,
+)
+def test_two_subjects_tree_exact() -> None:
+    synth = make_case("two_subjects", seed=0)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert not m.missing_edges and not m.false_edges
+
+
+@pytest.mark.xfail(
+    reason="real-skin wobble (1-8 mm): thigh markers split off as singletons "
+    "and joint-line markers join the neighbour (ARI ~0.7)",
+    strict=False,
+)
+def test_realskin_clusters_and_tree_exact() -> None:
+    synth = make_case("human_realskin", seed=0)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
 def test_still_subject_is_not_identifiable() -> None:
