@@ -103,6 +103,13 @@ def make_pose_solver(skeleton: Skeleton) -> PoseSolverLike:
     return PoseSolver(skeleton)
 
 
+def _f32(a: NDArray[np.float64]) -> NDArray[np.float32]:
+    """The wire dtype, read-only, so the frozen ``Pose`` keeps it without another copy."""
+    out = a.astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
 class CommandError(Exception):
     """A command that is legal in this state but cannot be carried out (bad args, no fit,
     unreadable file). Nothing was changed."""
@@ -627,11 +634,11 @@ class Session:
                 t_src=msg.t_src,
                 skel=skel.id,
                 sver=skel.skeleton_version,
-                pos=pf.body_positions,
-                rot=pf.local_rotations,
-                wrot=pf.body_rotations,
-                joints=pf.joint_positions,
-                err=pf.err,
+                pos=_f32(pf.body_positions),
+                rot=_f32(pf.local_rotations),
+                wrot=_f32(pf.body_rotations),
+                joints=_f32(pf.joint_positions),
+                err=_f32(pf.err),
                 lat_ns=max(0, lat),
                 rate=msg.rate,
                 tc=msg.tc,

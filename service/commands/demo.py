@@ -80,8 +80,8 @@ class _TimedSender:
         self.sent: dict[int, int] = {}
 
     def send(self, m: Any, t_pub: int) -> None:
-        self.inner.send(m, t_pub)
         self.sent[m.frame] = time.time_ns()
+        self.inner.send(m, t_pub)
         if len(self.sent) > 100_000:
             self.sent.clear()
 

@@ -167,7 +167,9 @@ def test_commands_late_joiner_poses_and_a_stalled_subscriber(take, skeleton_file
                 # ingest kept up although one subscriber never read anything
                 assert counters["accepted"] >= 400
                 assert counters["poses"] == counters["accepted"]
-                assert counters["queue_dropped"] == 0 if "queue_dropped" in counters else True
+                # nothing late or malformed; frames skipped by the tracking backlog policy
+                # never reach the core and are counted apart, as queue_dropped
+                assert counters["received"] == counters["accepted"]
                 print(
                     f"pose lat_ns p50 {np.percentile(lat, 50) / 1e6:.2f} ms, "
                     f"p99 {np.percentile(lat, 99) / 1e6:.2f} ms"
@@ -358,3 +360,27 @@ def test_osc_in_and_out(take, skeleton_file: Path) -> None:  # type: ignore[no-u
         asyncio.run(main())
     finally:
         rx.close()
+
+
+def test_config_file_then_flags_and_loopback_defaults(tmp_path: Path) -> None:
+    from service.config import ConfigError, ServeConfig
+
+    d = ServeConfig()
+    assert "127.0.0.1" in d.zmq_pub and "127.0.0.1" in d.zmq_cmd and d.osc_in_host == "127.0.0.1"
+    f = tmp_path / "serve.toml"
+    f.write_text(
+        'stage = "a"\nwindow = 30\nosc_out = ["127.0.0.1:9001"]\n'
+        '[serve]\nmqtt = "mqtt://127.0.0.1:1884"\nzmq_sub = ["tcp://127.0.0.1:5550"]\n'
+    )
+    cfg = load_config(f, {"window": 12.0, "stage": None})
+    assert (cfg.stage, cfg.window, cfg.osc_out) == ("a", 12.0, (("127.0.0.1", 9001),))
+    assert cfg.mqtt is not None and cfg.mqtt.port == 1884
+    assert cfg.zmq_sub == ("tcp://127.0.0.1:5550",)
+    assert cfg.session_settings().window_s == 12.0
+    f.write_text("windw = 3\n")
+    with pytest.raises(ConfigError, match="unknown setting"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="HOST:PORT"):
+        load_config(None, {"osc_out": ["nohost"]})
+    with pytest.raises(ConfigError, match="stage"):
+        load_config(None, {"stage": "a/b"})
