@@ -474,7 +474,8 @@ class IncrementalCalibrator:
     pairwise statistics (cheap); ``refit()`` runs steps 1-4 on the window (heavy: call it
     from a worker); ``status()`` reports progress; ``skeleton_`` is the latest fit.
     Convergence: two consecutive refits with the same bodies and tree, every joint
-    identified, and no joint offset moved by more than ``tolerance_m``.
+    identified, and the joint geometry steady within ``tolerance_m`` (see
+    :func:`_same_fit`).
     """
 
     def __init__(
@@ -611,11 +612,15 @@ class IncrementalCalibrator:
 
 
 def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
-    """Same bodies (marker sets), same tree, every joint identified in both, and joint
-    geometry unchanged within ``tol``.
+    """Has the fit stopped changing between two refits?
 
-    Geometry is compared through distances from each joint to the markers of its two
-    bodies: they do not depend on which rest frame each fit picked (offsets do).
+    Same bodies (marker sets) and tree, every joint identified in both, and the joint
+    geometry steady: the median change over joints within ``tol`` and the 90th
+    percentile within ``3 * tol``. A single weakly fixed joint (a hinge centre that can
+    slide along its axis) may still wander; it is reported per joint instead of holding
+    the whole skeleton back. Geometry is compared through distances from each joint to
+    the markers of its two bodies, which do not depend on which rest frame each fit
+    picked (offsets do).
     """
     if len(a.bodies) != len(b.bodies) or len(a.joints) != len(b.joints):
         return False
@@ -625,16 +630,16 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
         return False
     name_map = {ka[k].name: kb[k].name for k in ka}
     jb = {(j.parent, j.child): j for j in b.joints}
+    changes = []
     for j in a.joints:
         other = jb.get((name_map[j.parent], name_map[j.child]))
         if other is None or not (j.identifiable and other.identifiable):
             return False
-        if (
-            float(np.max(np.abs(_joint_marker_distances(a, j) - _joint_marker_distances(b, other))))
-            > tol
-        ):
-            return False
-    return True
+        d = _joint_marker_distances(a, j) - _joint_marker_distances(b, other)
+        changes.append(float(np.max(np.abs(d))))
+    if not changes:
+        return True
+    return float(np.median(changes)) <= tol and float(np.percentile(changes, 90)) <= 3 * tol
 
 
 def _joint_marker_distances(s: Skeleton, j: Joint) -> Array:

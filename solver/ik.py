@@ -9,49 +9,54 @@ identities whatever the skeleton's rest frames are. The joints are held together
 construction*: a child's proximal joint is its parent's transform applied to the joint's
 ``offset_in_parent``, so a marker is
 
-    x_m = p_root + Σ_{e on the path root→b} Q_parent(e) s_e + Q_b (u_m - c_b)
+    x_m = p_root + Σ_{c on the path root→b} Q_parent(c) s_c + Q_b (u_m - c_b)
 
-with ``s_e = offset_in_parent(e) - offset_in_child(parent(e))`` the rest vector from one
+with ``s_c = offset_in_parent(c) - offset_in_child(parent(c))`` the rest vector from one
 joint to the next, ``u_m`` the marker offset and ``c_b`` the body's ``offset_in_child``.
-We minimise ``Σ_m ||x_m - observed_m||² / σ_m²`` over the markers kept (``σ_m`` is the
-marker's ``sd`` from calibration, floored) plus, for bodies with at most one usable marker,
-``||log(L_ref⁻¹ L_b)||² / prior_sd²`` pulling the local rotation towards the previous
-frame's (``L_b = Q_parent⁻¹ Q_b``). Each frame:
+We minimise a robust sum over the kept markers of ``||x_m - observed_m||² / σ_m²``
+(``σ_m`` the marker's calibration ``sd``, floored; Huber beyond ``huber_k σ_m``) plus, for
+bodies with at most one usable marker, ``||vee(T_b⁻¹ L_b)||² / prior_sd²`` pulling the local
+rotation ``L_b = Q_parent⁻¹ Q_b`` towards a target ``T_b``: the last local rotation the
+markers themselves determined (the closed-form start below, at the latest frame where the
+body and its parent both had one). Each frame:
 
-1. **Rigidity screen.** Pairwise distances of a body's markers are pose-independent; a
-   marker inconsistent with most of its body's other markers is set aside (not used for
-   the start nor the first step, re-tested against the pose later).
-2. **Closed-form start.** Weighted absolute orientation (Kabsch, one batched SVD over all
-   bodies) from each body's markers; then, in at most ``kabsch_passes - 1`` more passes,
-   bodies that could not be solved (fewer than three non-collinear points) are solved again
-   with the joints to neighbours already solved added as points. That is how a bone with
-   one or two markers gets a start. Bodies left over compose the previous frame's local
-   rotations onto their nearest solved ancestor. Root origins follow in closed form (the
-   model is linear in ``p_root`` once the rotations are fixed).
-3. **Gauss-Newton.** Parameters ``3R + 3B`` (root origins, left-multiplied world rotation
-   increments ``Q_b ← exp(δ_b) Q_b``). The derivative of ``x_m`` by ``δ_a`` is
-   ``-[v_ma]×`` with ``v_ma`` the chain vector of ancestor ``a`` in ``x_m``, so the normal
-   matrix comes from one matrix product ``Vᵀ W V`` of the stacked chain vectors
-   (``skew(a)ᵀ skew(b) = (a·b) I - b aᵀ``); the gradient from one more. A small relative
-   damping keeps unobservable directions at rest. Every step re-tests all seen markers
-   against the current pose: a marker whose residual exceeds
-   ``max(reject_k σ_m, reject_min)`` is rejected (and reported); one that fits again is
-   taken back. A frame stops when the last step was below ``tol_rot``/``tol_pos`` and the
-   set of kept markers did not change.
+1. **Rigidity screen.** Distances between markers of one body do not depend on the pose;
+   a marker inconsistent with at least as many of its body's markers as it agrees with is
+   set aside (not used for the start nor the first steps; re-tested against the pose later).
+2. **Closed-form start.** Absolute orientation (Kabsch, one batched SVD over all bodies)
+   from each body's markers; then passes over the bodies still unsolved (fewer than three
+   non-collinear points), adding as points the joints to neighbours already solved, until a
+   pass solves nothing new. That is how a bone with one or two markers gets a start. Bodies
+   left over take their prior targets as local rotations below their nearest solved
+   ancestor. Root origins follow in closed form (the model is linear in ``p_root``).
+3. **Gauss-Newton / IRLS.** Parameters ``3R + 3B`` (root origins, left-multiplied world
+   rotation steps ``Q_b ← cayley(δ_b) Q_b``). The derivative of ``x_m`` by ``δ_a`` is
+   ``-[v_ma]×`` with ``v_ma`` the chain vector of ancestor ``a`` in ``x_m``; the normal
+   matrix is assembled from per-body subtree moments in O(M + B) (see :func:`_gn_step`) and
+   solved densely (57 unknowns for a human: one LAPACK call per frame). A small damping
+   keeps unobservable directions at rest. Steps larger than ``retest_step`` are checked
+   against the robust cost and halved if it rose. Once a step is below ``retest_step`` every
+   seen marker is re-tested against the pose: one whose residual exceeds
+   ``max(reject_k σ_m, reject_min)`` is rejected (and reported), one that fits again is
+   taken back. A frame stops when its last step was below ``tol_rot``/``tol_pos`` and its
+   kept markers did not change (one or two steps for most frames).
 
-Live and batch give identical results: the batch runs the very same array code with frames
-stacked on a leading axis, and a frame reads the previous frame's pose *only* when it needs
-a prior (a body with at most one usable marker, a body without a start, a tree with no
-marker). The batch first solves every frame as if independent, then re-solves, in waves of
-consecutive dependants, exactly the frames that asked for the previous pose, with the
-previous frame's final pose. Where the previous pose is not used it enters only through
-``np.where`` selections or exact zero weights, so it cannot change a single bit.
+Live and batch give the same results, and a batch is one vectorised pass. A frame takes
+from the frames before it only *data*: the prior targets (closed-form local rotations,
+carried forward per body) and, for a tree with no marker at all, the last pose, which it
+repeats. It never takes the previous frame's *solution* as a prior: that would chain every
+frame to the one before (with 3% occlusion most frames have some hand or foot down to one
+marker) and force a batch to solve frame after frame. So the batch computes every frame's
+closed-form start at once, carries the targets forward with a cumulative maximum over
+frame indices, and runs the Gauss-Newton steps on all frames together; a frame that
+converges leaves the active set. The live path is the same code with one frame; the two
+differ only by the rounding of BLAS kernels chosen by array size (about 1e-15 m).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -59,8 +64,28 @@ from numpy.typing import ArrayLike, NDArray
 
 from solver.errors import BadInputError
 from solver.pose import FROM_PRIOR, HELD, OUTLIER_REJECTED, SOLVED_FROM_MARKERS, PoseFrame, Poses
-from solver.rotations import EPS, matrix_from_quat, quat_from_matrix, vee_skew_part
+from solver.rotations import (
+    EYE,
+    SKEW9,
+    cayley,
+    kabsch,
+    matrix_from_quat,
+    quat_from_matrix,
+    vee_skew_part,
+)
 from solver.skeleton import Skeleton
+
+try:  # the gufunc behind np.linalg.solve, without its per-call checks
+    from numpy.linalg import _umath_linalg as _ula
+
+    def _solve(H: NDArray[np.float64], g: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _ula.solve1(H, g, signature="dd->d")  # type: ignore[no-any-return,unused-ignore]
+
+except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+
+    def _solve(H: NDArray[np.float64], g: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(np.linalg.solve(H, g[..., None])[..., 0], np.float64)
+
 
 F64 = NDArray[np.float64]
 Bool = NDArray[np.bool_]
@@ -74,6 +99,10 @@ __all__ = [
 ]
 
 _MAX_ABS = 1.0e4  # metres; coordinates beyond are treated as missing (garbage, not a marker)
+_NEG_SKEW = -SKEW9  # v @ _NEG_SKEW = -skew(v), row-major
+_add = np.add.reduce
+_any = np.logical_or.reduce
+_max = np.maximum.reduce
 
 
 @dataclass(frozen=True)
@@ -87,14 +116,15 @@ class IKSettings:
     reject_k, reject_min : a seen marker is rejected when its residual exceeds
         ``max(reject_k * sd, reject_min)`` (m). Also the tolerance of the rigidity screen on
         pairwise distances (combined sd).
-    prior_sd : strength (rad) of the pull towards the previous frame's local rotation for
-        bodies with at most ``prior_max_markers`` usable markers.
+    prior_sd : strength (rad) of the pull towards the last local rotation the markers
+        determined, for bodies with at most ``prior_max_markers`` usable markers.
     prior_max_markers : bodies with this many usable markers or fewer get the prior.
     max_iter : Gauss-Newton steps at most per frame.
     tol_rot, tol_pos : a frame stops when its last step was below both (rad, m) and the
         kept markers did not change. Measured on the human fixture, the error left after a
-        step is about ``0.1 * step²`` (a step of 0.03 rad leaves ~1e-4 rad, ~0.05 mm at the
-        hand), far below the marker noise; most frames take two steps.
+        step is about ``0.1 * step²`` rad (a step of 0.05 rad leaves ~2.5e-4 rad, ~0.1 mm
+        at the hand), far below the marker noise; about half the frames take one step, the
+        others two.
     max_step : cap (rad) on one body's rotation step, a trust region against bad starts.
     huber_k : markers whose residual exceeds ``huber_k * sd`` are down-weighted (Huber
         IRLS) until the retest decides whether to reject them: a wrong marker's pull is
@@ -106,8 +136,11 @@ class IKSettings:
     kabsch_passes : closed-form passes at most (the first from markers, each next one adds
         the joints to neighbours solved so far); passes stop as soon as one solves nothing
         new, so a chain of two-marker bodies is solved link by link.
-    kabsch_min_ratio : a body's point set counts as non-collinear when the second singular
-        value of its covariance exceeds this fraction of the first.
+    kabsch_min_ratio : a body's point set counts as determining its rotation when the
+        second singular value of its covariance exceeds this fraction of the first (three
+        points or more, not in a line).
+    kabsch_refine : below this quality a body solved from its markers alone is solved again
+        with the joints to its neighbours added (limb markers are often nearly in a line).
     damping : Levenberg term added to the normal matrix diagonal (1/rad², 1/m², against
         marker weights of 1/sd² ~ 1e5-1e6 per metre²): keeps directions no marker or prior
         constrains (a body spinning about the line through its joint and single marker
@@ -118,17 +151,18 @@ class IKSettings:
     sd_floor: float = 0.001
     reject_k: float = 5.0
     reject_min: float = 0.012
-    prior_sd: float = 0.15
+    prior_sd: float = 0.3
     prior_max_markers: int = 1
     max_iter: int = 6
-    tol_rot: float = 0.03
-    tol_pos: float = 1e-3
+    tol_rot: float = 0.05
+    tol_pos: float = 2e-3
     max_step: float = 0.8
     retest_step: float = 0.15
     huber_k: float = 3.0
     backtrack: int = 4
     kabsch_passes: int = 32
-    kabsch_min_ratio: float = 0.01
+    kabsch_min_ratio: float = 1e-3
+    kabsch_refine: float = 0.02
     damping: float = 1e-6
     chunk: int = 512
 
@@ -388,28 +422,29 @@ class _Model:
             srow = [(0, int(m), 0, u[m], np.zeros(3)) for m in np.flatnonzero(mbody == b)]
             if par[b] >= 0:
                 srow.append((1, 0, int(par[b]), jc[b], jp[b]))
-            for c in children[b]:
-                srow.append((1, 0, int(c), jp[c], jc[c]))
+            for ch in children[b]:
+                srow.append((1, 0, int(ch), jp[ch], jc[ch]))
             slots.append(srow)
         S = max(1, max(len(r) for r in slots))
         self.S = S
-        kind = np.full((B, S), -1, np.int8)
+        slot_kind = np.full((B, S), -1, np.int8)
         self.slot_marker = np.zeros((B, S), np.intp)
         self.slot_nb = np.zeros((B, S), np.intp)
         self.slot_model = np.zeros((B, S, 3))
         self.slot_nb_off = np.zeros((B, S, 3))
         for b, srow in enumerate(slots):
             for k, (kd, m, nb, model, nboff) in enumerate(srow):
-                kind[b, k] = kd
+                slot_kind[b, k] = kd
                 self.slot_marker[b, k] = m
                 self.slot_nb[b, k] = nb
                 self.slot_model[b, k] = model
                 self.slot_nb_off[b, k] = nboff
-        self.slot_is_marker = kind == 0
-        self.slot_is_joint = kind == 1
+        self.slot_is_marker = slot_kind == 0
+        self.slot_is_joint = slot_kind == 1
         self.slot_model_T = np.ascontiguousarray(np.swapaxes(self.slot_model, -1, -2))
-        # Nearest solved ancestor: score ancestors by depth so argmax picks the deepest.
-        self.anc_score = anc * (depth[None, :] + 1.0)
+        # Bodies by depth (parents first), for composing prior targets down the tree.
+        self.levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+        self.roots_tree = np.arange(R)
 
     def h_flat(self, n: int) -> NDArray[np.intp]:
         """Flat indices of the normal-matrix blocks in an (n, P, P) stack (cached for the
@@ -422,354 +457,165 @@ class _Model:
         return idx
 
 
-# Linear map from a vector (3,) to the 9 entries of -skew(v) (row-major).
-_NEG_SKEW = np.einsum("ijk->kij", EPS).reshape(3, 9)
-
-
 # ---------------------------------------------------------------------- the frame solver
+_OUT_POSE = (
+    "body_positions",
+    "body_rotations",
+    "local_rotations",
+    "joint_positions",
+    "root_positions",
+)
+
+
 @dataclass
-class _Ref:
-    """The previous pose as seen by a block of frames (leading axis N, or broadcast)."""
+class _State:
+    """What a frame takes from the frames before it (live: the solver; batch: the block).
 
-    Q: F64  # (N, B, 3, 3)
-    p: F64  # (N, 3, R)
-    valid: Bool  # (N, R)
+    ``target`` (B, 3, 3): each body's last closed-form local rotation (the prior target);
+    ``last`` the last frame's pose outputs (what a tree without any marker repeats), NaN
+    before any was solved.
+    """
 
+    target: F64
+    last: dict[str, F64]
 
-@dataclass
-class _Result:
-    Q: F64
-    p: F64
-    valid: Bool
-    uses_ref: Bool
-    out: dict[str, NDArray[Any]] = field(default_factory=dict)
+    @classmethod
+    def initial(cls, md: _Model) -> _State:
+        nan = np.nan
+        return cls(
+            target=np.broadcast_to(EYE, (md.B, 3, 3)).copy(),
+            last={
+                "body_positions": np.full((md.B, 3), nan),
+                "body_rotations": np.full((md.B, 4), nan),
+                "local_rotations": np.full((md.B, 4), nan),
+                "joint_positions": np.full((md.J, 3), nan),
+                "root_positions": np.full((md.R, 3), nan),
+            },
+        )
 
 
 def _fk(md: _Model, Q: F64, p: F64) -> tuple[F64, F64]:
     """Forward kinematics for rotations Q (n, B, 3, 3) and root origins p (n, 3, R).
 
     Returns the chain vectors (n, 3, B*Kb) and every point (n, 3, M + B + J): markers,
-    body origins, joints. Products are per frame (broadcast ``matmul``), so a frame gives
-    the same bits whatever else is in the block.
+    body origins, joints (coordinate-major, so the path sums are one product per frame).
     """
     n = Q.shape[0]
     VT = (Q @ md.off).transpose(0, 2, 1, 3).reshape(n, 3, md.B * md.Kb)
-    return VT, VT @ md.pts + np.take(p, md.pts_tree, axis=2)
+    return VT, VT @ md.pts + p.take(md.pts_tree, axis=2)
 
 
-def _cayley(v: F64) -> F64:
-    """Rotation matrices ``(I - [v/2]x)⁻¹ (I + [v/2]x)`` for steps v (..., 3), radians.
+def _local(md: _Model, Q: F64) -> F64:
+    """Local rotations ``Q_parent⁻¹ Q_b`` (roots: ``Q_b``) of (n, B, 3, 3) rotations."""
+    Qx = np.concatenate([Q, np.broadcast_to(EYE, (Q.shape[0], 1, 3, 3))], axis=1)
+    return Qx.take(md.par_or_self, axis=1).swapaxes(-1, -2) @ Q
 
-    A retraction (equal to ``exp_so3`` to second order), exactly orthonormal to rounding for
-    any step, and cheaper than Rodrigues (no trigonometry): the quaternion ``(v/2, 1)``.
+
+def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64, F64, Bool]:
+    """Kabsch passes: rotations Q (N, B, 3, 3), origins (N, B, 3) and which bodies they
+    determined (N, B).
+
+    Pass 1 uses each body's markers. Each next pass takes the bodies still undetermined,
+    adding as points the joints to neighbours determined so far; the first of them also
+    re-solves bodies whose markers are nearly in a line (quality below ``kabsch_refine``:
+    their twist is noisy), which makes their start much closer at no extra pass.
     """
-    h = 0.5 * v
-    n2 = (h * h).sum(-1)
-    k = 2.0 / (1.0 + n2)
-    kh = h * k[..., None]
-    out = kh[..., :, None] * h[..., None, :]
-    out += (kh @ _SKEW9).reshape(out.shape)
-    out += (1.0 - k * n2)[..., None, None] * _EYE
-    return out
-
-
-_EYE = np.eye(3)
-_EYE.setflags(write=False)
-_SKEW9 = -_NEG_SKEW  # v @ _SKEW9 = skew(v) row-major
-
-
-def _kabsch(a: F64, y: F64, w: F64, min_ratio: float) -> tuple[F64, F64, Bool]:
-    """Weighted absolute orientation, batched: model points ``a`` onto observed ``y``.
-
-    a, y : (..., S, 3); w : (..., S) weights, 0 for absent points.
-    Returns rotation (..., 3, 3), origin (..., 3) with ``y ≈ origin + R a``, and whether the
-    point set determined the rotation (three or more points, not collinear).
-    """
-    sw = w.sum(-1)
-    ok = (w > 0).sum(-1) >= 3
-    wn = w / np.where(sw > 0, sw, 1.0)[..., None]
-    abar = wn[..., None, :] @ a  # (..., 1, 3)
-    ybar = wn[..., None, :] @ y
-    H = np.swapaxes(a * wn[..., None], -1, -2) @ y - np.swapaxes(abar, -1, -2) * ybar
-    U, s, Vt = np.linalg.svd(H)
-    U[..., :, 2] *= np.sign(np.linalg.det(U @ Vt))[..., None]
-    R = np.swapaxes(U @ Vt, -1, -2)
-    ok &= s[..., 1] > min_ratio * s[..., 0]
-    origin = ybar[..., 0, :] - (abar @ np.swapaxes(R, -1, -2))[..., 0, :]
-    return R, origin, ok
-
-
-def _start(md: _Model, st: IKSettings, x0: F64, usable: Bool, ref: _Ref) -> tuple[F64, Bool]:
-    """Closed-form start (rotations only): Kabsch passes, then the previous pose's local
-    rotations for what is left. Returns Q (N, B, 3, 3) and which frames used ``ref``."""
-    N, B = x0.shape[0], md.B
-    ys = np.take(x0, md.slot_marker, axis=1)  # (N, B, S, 3) marker slots
-    wm = np.take(usable, md.slot_marker, axis=1) & md.slot_is_marker
-    Q, org, solved = _kabsch(md.slot_model, ys, wm.astype(np.float64), st.kabsch_min_ratio)
-    for _ in range(min(st.kabsch_passes, md.B) - 1):
-        n_i, b_i = np.nonzero(~solved)
+    B = md.B
+    ys = x0.take(md.slot_marker, axis=1)  # (N, B, S, 3) marker slots
+    wm = usable.take(md.slot_marker, axis=1) & md.slot_is_marker
+    Q, org, q = kabsch(md.slot_model, ys, wm.astype(np.float64))
+    solved = q > st.kabsch_min_ratio
+    weak = solved & (q < st.kabsch_refine)
+    for pas in range(min(st.kabsch_passes, B) - 1):
+        todo = ~solved | weak if pas == 0 else ~solved
+        n_i, b_i = np.nonzero(todo)
         if n_i.size == 0:
             break
-        nb = md.slot_nb[b_i]  # (L, S)
+        nb = md.slot_nb[b_i]  # (L, S) the neighbour seen by each slot
         n_col = n_i[:, None]
         nbs = solved[n_col, nb] & md.slot_is_joint[b_i]
         if not nbs.any():
             break
-        jw = (md.slot_nb_off[b_i][:, :, None, :] @ np.swapaxes(Q[n_col, nb], -1, -2))[..., 0, :]
+        jw = (md.slot_nb_off[b_i][:, :, None, :] @ Q[n_col, nb].swapaxes(-1, -2))[..., 0, :]
         y = np.where(nbs[..., None], jw + org[n_col, nb], ys[n_i, b_i])
-        Rk, ok_org, ok = _kabsch(
-            md.slot_model[b_i], y, (wm[n_i, b_i] | nbs) * 1.0, st.kabsch_min_ratio
-        )
+        wk = (wm[n_i, b_i] | nbs).astype(np.float64)
+        Rk, ok_org, qk = kabsch(md.slot_model[b_i], y, wk)
+        ok = qk > np.maximum(st.kabsch_min_ratio, q[n_i, b_i])
+        if not ok.any():
+            break
         n_ok, b_ok = n_i[ok], b_i[ok]
         Q[n_ok, b_ok] = Rk[ok]
         org[n_ok, b_ok] = ok_org[ok]
+        q[n_ok, b_ok] = qk[ok]
         solved[n_ok, b_ok] = True
-    uses_ref = np.zeros(N, bool)
-    if not solved.all():
-        # Q_b = Q_s · Q_ref_s⁻¹ · Q_ref_b for the nearest solved ancestor s (Q_ref_b when
-        # none is solved): the previous frame's local rotations below s.
-        need = ~solved
-        uses_ref = need.any(-1)
-        score = np.where(solved[:, None, :], md.anc_score[None], 0.0)
-        s_idx = np.argmax(score, axis=-1)  # (N, B)
-        has_s = score.max(-1) > 0
-        n_ix = np.arange(N)[:, None]
-        refQ = np.broadcast_to(ref.Q, (N, B, 3, 3))
-        comp = Q[n_ix, s_idx] @ np.swapaxes(refQ[n_ix, s_idx], -1, -2) @ refQ
-        Q = np.where(need[..., None, None], np.where(has_s[..., None, None], comp, refQ), Q)
-    return Q, uses_ref
+    return Q, org, solved
 
 
-def _solve_block(md: _Model, st: IKSettings, x: F64, ref: _Ref) -> _Result:
-    """Solve N frames (x: (N, M, 3), NaN = missing) given each frame's previous pose."""
-    N = x.shape[0]
-    B, M, R = md.B, md.M, md.R
-    with np.errstate(invalid="ignore"):
-        vis = (np.abs(x) < _MAX_ABS).all(-1)  # NaN compares False
-    x0 = np.where(vis[..., None], x, 0.0)
-    xT = x0.transpose(0, 2, 1)  # (N, 3, M)
+def _targets(
+    md: _Model, Q: F64, org: F64, solved: Bool, x0: F64, usable: Bool, state: _State
+) -> tuple[F64, F64]:
+    """Prior targets (N, B, 3, 3), from data only (never from a solved pose), and the
+    carried-forward part at the last frame (B, 3, 3) for the next block.
 
-    # 1. rigidity screen: pairwise distances within a body do not depend on the pose.
-    usable = vis
-    if md.scr_i.size:
-        dv = np.take(x0, md.scr_i, axis=1) - np.take(x0, md.scr_k, axis=1)
-        dev = np.abs(np.sqrt((dv * dv).sum(-1)) - md.scr_d0)
-        both = np.take(vis, md.scr_i, axis=1) & np.take(vis, md.scr_k, axis=1)
-        good = both & (dev <= md.scr_tol)
-        nbad = (both & ~good) @ md.scr_inc
-        usable = vis & ~((nbad > 0) & (nbad >= good @ md.scr_inc))
-
-    # 2. closed-form start; root origins by linear least squares given the rotations.
-    Q, uses_ref = _start(md, st, x0, usable, ref)
-    VT, pts = _fk(md, Q, np.zeros((N, 3, R)))
-    wst = np.where(usable, md.w0, 0.0)
-    sw = wst @ md.tree_inc  # (N, R)
-    if not (sw > 0).all():  # the screen left a tree nothing: start from all it has seen
-        wst = np.where((sw <= 0)[:, md.mtree] & vis, md.w0, wst)
-        sw = wst @ md.tree_inc
-    p = (
-        ((xT - pts[:, :, :M]) * wst[:, None, :])
-        @ md.tree_inc
-        / np.where(sw > 0, sw, 1.0)[:, None, :]
-    )
-    held = sw <= 0  # (N, R): the tree has no marker at all this frame
-    if held.any():
-        uses_ref |= held.any(-1)
-        p = np.where(held[:, None, :], ref.p, p)
-    held_b = held[:, md.tree]
-
-    # 3. Gauss-Newton (IRLS with Huber weights, backtracking on the robust cost) on the
-    # frames still going (``a``; None = all of them, in order).
-    pts = pts + np.take(p, md.pts_tree, axis=2)
-    r = xT - pts[:, :, :M]
-    e2 = (r * r).sum(1)
-    inl = usable
-    iters = np.zeros(N, np.int64)
-    prior_body = np.zeros((N, B), bool)
-    a: NDArray[np.intp] | None = None
-    Qa, pa, va, xa, hb, ia, ita = Q, p, vis, xT, held_b, inl, iters
-    refQ = ref.Q
-    lam_p = 1.0 / st.prior_sd**2
-    pts_f = pts
-    for it in range(st.max_iter):
-        n = Qa.shape[0]
-        f = np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300)))
-        w = np.where(ia, md.w0 * f, 0.0)
-        pb = (ia @ md.body_inc <= st.prior_max_markers) & ~hb
-        lam = e_pr = None
-        if pb.any():
-            anyp = pb.any(-1)
-            if a is None:
-                uses_ref |= anyp
-            else:
-                uses_ref[a] |= anyp
-            lam = np.where(pb, lam_p, 0.0)
-            e_pr = _prior_err(md, Qa, refQ)
-        step = _gn_step(md, Qa, VT, r, w, lam, e_pr, st.damping)
-        dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
-        dr = step[:, 3 * R :].reshape(n, B, 3)
-        ang = np.sqrt((dr * dr).sum(-1))
-        big = ang > st.max_step
-        if big.any():
-            sc = np.where(big, st.max_step / np.where(big, ang, 1.0), 1.0)
-            dr = dr * sc[..., None]
-            ang = ang * sc
-        Qn = _cayley(dr) @ Qa
-        pn = pa + dp
-        VTn, ptsn = _fk(md, Qn, pn)
-        rn = xa - ptsn[:, :, :M]
-        e2n = (rn * rn).sum(1)
-        e_n = None if lam is None else _prior_err(md, Qn, refQ)
-        # Large steps (far from the solution, or pulled by a wrong marker) are checked
-        # against the robust cost; small ones are in Gauss-Newton's quadratic regime.
-        check = ang.max(-1) > st.retest_step
-        worse = check
-        if check.any():
-            cost0 = _cost(md, e2, f, ia, lam, e_pr)
-            worse = check & (_cost(md, e2n, None, ia, lam, e_n) > cost0)
-        if worse.any():
-            # Backtrack: halve the step of the frames whose robust cost rose (a large
-            # residual makes plain Gauss-Newton overshoot); no descent at all = done.
-            scale = np.ones(n)
-            for _ in range(st.backtrack):
-                wi = np.flatnonzero(worse)
-                scale[wi] *= 0.5
-                s_ = scale[wi]
-                Qn[wi] = _cayley(dr[wi] * s_[:, None, None]) @ Qa[wi]
-                pn[wi] = pa[wi] + dp[wi] * s_[:, None, None]
-                VTn[wi], ptsn[wi] = _fk(md, Qn[wi], pn[wi])
-                rn[wi] = xa[wi] - ptsn[wi][:, :, :M]
-                e2n[wi] = (rn[wi] * rn[wi]).sum(1)
-                ew = None
-                if lam is not None:
-                    ew = _prior_err(md, Qn[wi], refQ if refQ.shape[0] == 1 else refQ[wi])
-                    e_n[wi] = ew
-                still = _cost(md, e2n[wi], None, ia[wi], None if lam is None else lam[wi], ew)
-                worse[wi] = still > cost0[wi]
-                if not worse.any():
-                    break
-            if worse.any():  # keep the old pose of frames that found no descent
-                wi = np.flatnonzero(worse)
-                Qn[wi], pn[wi], VTn[wi], ptsn[wi], rn[wi], e2n[wi] = (
-                    Qa[wi], pa[wi], VT[wi], pts[wi], r[wi], e2[wi]
-                )  # fmt: skip
-                scale[wi] = 0.0
-            ang = ang * scale[:, None]
-            dp = dp * scale[:, None, None]
-        Qa, pa, VT, pts, r, e2 = Qn, pn, VTn, ptsn, rn, e2n
-        ita = ita + 1
-        amax = ang.max(-1)
-        # Re-test the markers only once the pose has settled: far from the solution good
-        # markers have large residuals, and rejecting them would lock in the wrong pose.
-        settled = amax < st.retest_step
-        new = np.where(settled[:, None], va & (e2 < md.tau2), ia)
-        done = (amax < st.tol_rot) & (np.abs(dp).max(axis=(1, 2)) < st.tol_pos)
-        done &= ~(new != ia).any(-1)
-        ia = new
-        if it == st.max_iter - 1:
-            done[:] = True
-        if done.all() and a is None:
-            Q, p, inl, iters, prior_body, pts_f = Qa, pa, ia, ita, pb, pts
-            break
-        if a is None:  # first split: materialise the per-frame results
-            a = np.arange(N)
-            inl = inl.copy()
-            Q = Q.copy()
-            p = p.copy()
-            pts_f = np.empty_like(pts)
-        if done.any():
-            d = a[done]
-            Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d] = (
-                Qa[done], pa[done], ia[done], ita[done], pb[done], pts[done]
-            )  # fmt: skip
-            keep = ~done
-            if not keep.any():
-                break
-            a = a[keep]
-            Qa, pa, va, xa, hb, ia, ita = (
-                Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep]
-            )  # fmt: skip
-            VT, pts, r, e2 = VT[keep], pts[keep], r[keep], e2[keep]
-            refQ = ref.Q[a]
-
-    # 4. outputs.
-    pts = pts_f.transpose(0, 2, 1)  # (N, M + B + J, 3)
-    d3 = x0 - pts[:, :M]
-    e2 = (d3 * d3).sum(-1)
-    rejected = vis & ~inl
-    ninl = inl @ md.body_inc
-    err = np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.where(ninl > 0, ninl, 1.0))
-    err[ninl <= 0] = np.nan
-    flags = (
-        (ninl >= 2) * SOLVED_FROM_MARKERS
-        | prior_body * FROM_PRIOR
-        | (rejected @ md.body_inc > 0) * OUTLIER_REJECTED
-        | held_b * (HELD | FROM_PRIOR)
-    ).astype(np.uint8)
-    valid = ~held | ref.valid
-    Qx = np.concatenate([Q, np.broadcast_to(_EYE, (N, 1, 3, 3))], axis=1)
-    rot = np.concatenate(
-        [Q if md.rest_identity else Q @ md.rest, np.swapaxes(Qx[:, md.par_or_self], -1, -2) @ Q],
-        axis=1,
-    )
-    quats = quat_from_matrix(rot)
-    out: dict[str, NDArray[Any]] = {
-        "body_positions": pts[:, M : M + B],
-        "body_rotations": quats[:, :B],
-        "local_rotations": quats[:, B:],
-        "joint_positions": pts[:, M + B :],
-        "root_positions": p.transpose(0, 2, 1),
-        "err": err,
-        "flags": flags,
-        "rejected": rejected,
-        "n_used": inl.sum(-1),
-        "iterations": iters,
-    }
-    if not valid.all():  # a held tree with no pose ever solved: nothing to say
-        bad = ~valid[:, md.tree]
-        for k in ("body_positions", "body_rotations", "local_rotations"):
-            out[k] = np.where(bad[..., None], np.nan, out[k])
-        out["joint_positions"] = np.where(
-            bad[:, md.joint_child][..., None], np.nan, out["joint_positions"]
-        )
-        out["root_positions"] = np.where(~valid[..., None], np.nan, out["root_positions"])
-    return _Result(Q=Q, p=p, valid=valid, uses_ref=uses_ref, out=out)
+    Per body: the local rotation of the closed-form start at the latest frame (this one
+    included) where the body and its parent were both determined, carried forward; for a
+    body down to one marker whose parent is determined, that target turned by the least
+    rotation that points it at the marker (so the prior holds the twist the marker cannot
+    see, and does not fight the marker over what it can). Never taking a solved pose is
+    what keeps every frame independent of the previous frame's solution: a batch is one
+    vectorised pass.
+    """
+    N, B = Q.shape[0], md.B
+    par_ok = np.concatenate([solved, np.ones((N, 1), bool)], 1).take(md.par_or_self, axis=1)
+    good = solved & par_ok
+    L = _local(md, Q)
+    if good.all():
+        return L, L[-1]
+    src = np.where(good, np.arange(1, N + 1)[:, None], 0)
+    src = np.maximum.accumulate(src, axis=0)  # 0 = from before this block
+    T = np.concatenate([state.target[None], L], axis=0)[src, np.arange(B)]
+    carried = T[-1].copy()
+    one = ~solved & par_ok & (md.parent >= 0) & (usable @ md.body_inc == 1)
+    if one.any():
+        n_i, b_i = np.nonzero(one)
+        # the body's single usable marker
+        slot = (usable[n_i[:, None], md.slot_marker[b_i]] & md.slot_is_marker[b_i]).argmax(1)
+        m = md.slot_marker[b_i, slot]
+        pi = md.parent[b_i]
+        Qp = Q[n_i, pi]
+        joint = org[n_i, pi] + (Qp @ md.jp[b_i][..., None])[..., 0]
+        d = ((x0[n_i, m] - joint)[:, None, :] @ Qp)[:, 0]  # in the parent's axes
+        v = (T[n_i, b_i] @ (md.u[m] - md.jc[b_i])[..., None])[..., 0]
+        d /= np.maximum(np.sqrt(_add(d * d, -1)), 1e-12)[:, None]
+        v /= np.maximum(np.sqrt(_add(v * v, -1)), 1e-12)[:, None]
+        c = _add(v * d, -1)
+        ax = np.cross(v, d)
+        K = (ax @ SKEW9).reshape(-1, 3, 3)
+        Rm = EYE + K + (K @ K) / np.maximum(1.0 + c, 1e-12)[:, None, None]
+        ok = c > -0.99  # nearly opposite: the least rotation is ill-defined; keep the target
+        T[n_i[ok], b_i[ok]] = Rm[ok] @ T[n_i[ok], b_i[ok]]
+    return T, carried
 
 
-def _prior_err(md: _Model, Q: F64, refQ: F64) -> F64:
-    """Prior residuals (n, B, 3): ``Q_b vee(L_ref⁻¹ L_b)``, the local rotation's departure
-    from the previous frame's, in world axes (its norm is that of ``vee(L_ref⁻¹ L_b)``)."""
-    n = Q.shape[0]
-    ex = np.broadcast_to(_EYE, (n, 1, 3, 3))
-    rq = np.broadcast_to(refQ, Q.shape)
-    Qx = np.concatenate([Q, ex], axis=1)
-    Rx = np.concatenate([rq, ex], axis=1)
-    L = np.swapaxes(np.take(Qx, md.par_or_self, axis=1), -1, -2) @ Q
-    Lr = np.swapaxes(np.take(Rx, md.par_or_self, axis=1), -1, -2) @ rq
-    return (Q @ vee_skew_part(np.swapaxes(Lr, -1, -2) @ L)[..., None])[..., 0]
+def _prior_err(md: _Model, Q: F64, T: F64) -> F64:
+    """Prior residuals (n, B, 3): ``Q_b vee(T_b⁻¹ L_b)``, the local rotation's departure
+    from its target, turned into world axes (same norm)."""
+    return (Q @ vee_skew_part(T.swapaxes(-1, -2) @ _local(md, Q))[..., None])[..., 0]
 
 
-def _cost(md: _Model, e2: F64, f: F64 | None, ia: Bool, lam: F64 | None, e_pr: F64 | None) -> F64:
-    """Robust cost per frame: Huber on the kept markers' residuals (in units of sd²) plus
-    the prior. ``f`` (the Huber weight factor of ``e2``) is recomputed when omitted."""
-    if f is None:
-        f = np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300)))
+def _cost(md: _Model, e2: F64, ia: Bool, lam: F64 | None, e_pr: F64 | None) -> F64:
+    """Robust cost per frame: Huber on the kept markers' squared residuals ``e2`` (in units
+    of sd²) plus the prior."""
+    f = np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300)))
     rho = np.where(f < 1.0, 2.0 * e2 * f - md.hub2, e2)
     c = np.where(ia, rho, 0.0) @ md.w0
     if lam is not None and e_pr is not None:
-        c = c + ((e_pr * e_pr).sum(-1) * lam).sum(-1)
+        c = c + _add(_add(e_pr * e_pr, -1) * lam, -1)
     return c
 
 
 def _gn_step(
-    md: _Model,
-    Q: F64,
-    VT: F64,
-    r: F64,
-    w: F64,
-    lam: F64 | None,
-    e_pr: F64 | None,
-    damping: float,
+    md: _Model, Q: F64, VT: F64, r: F64, w: F64, lam: F64 | None, e_pr: F64 | None, damping: float
 ) -> F64:
     """One Gauss-Newton step for n frames: returns (n, P) = [root origins (R, 3), δ (B, 3)].
 
@@ -778,19 +624,19 @@ def _gn_step(
     ``H_ab = Σ_m w_m ((v_ma·v_mb) I - v_mb v_maᵀ)``. For an ancestor ``a`` of ``b``,
     ``v_ma`` is the same segment vector ``s_c`` for every marker below ``b`` (``c`` the child
     of ``a`` towards ``b``), so every block needs only per-body subtree moments: the weight
-    ``W_b``, the first moment ``S_b = Σ w v_mb`` and second ``T_b = Σ w v_mb v_mbᵀ``, each
-    a sum of a body's own markers and its children's segment vectors weighted by their
-    subtree weights: O(M + B) per frame instead of O(M B²).
+    ``W_b``, the first moment ``S_b = Σ w v_mb`` and the second ``T_b = Σ w v_mb v_mbᵀ``,
+    each the sum of the body's own markers and its children's segment vectors weighted by
+    their subtree weights. That is O(M + B) per frame instead of O(M B²) for ``JᵀWJ``.
     """
     n = Q.shape[0]
-    B, M, R, P = md.B, md.M, md.R, md.P
-    Wsub = w @ md.sub  # (n, B)
-    pts = np.take(VT, md.col_pts, axis=2)  # (n, 3, M + B): marker vectors, then segment vectors
+    B, R, P = md.B, md.R, md.P
+    Wsub = w @ md.sub  # (n, B) subtree weights
+    pts = VT.take(md.col_pts, axis=2)  # (n, 3, M + B): marker vectors, then segment vectors
     wp = pts * np.concatenate([w, Wsub], axis=-1)[:, None, :]
     wr = r * w[:, None, :]
     Rsub = wr @ md.sub  # (n, 3, B) weighted residual sums over subtrees
     y = np.concatenate([wr, Rsub], axis=-1)
-    # One product gives S (3), T (9) and the gradient (3) per body.
+    # One product gives, per body, S (3 rows), T (9) and the rotation gradient (3).
     z = (
         np.concatenate(
             [
@@ -804,35 +650,32 @@ def _gn_step(
     )  # (n, 15, B)
     S = z[:, :3]
     Tt = z[:, 3:12].transpose(0, 2, 1).reshape(n, B, 3, 3)
-    dsum = Tt[..., 0, 0] + Tt[..., 1, 1] + (Tt[..., 2, 2] + damping)  # (n, B)
-    if lam is not None:
+    dsum = Tt[..., 0, 0] + Tt[..., 1, 1] + (Tt[..., 2, 2] + damping)  # trace + damping
+    sc = VT.take(md.pair_c_col, axis=2)  # (n, 3, L) segment vector of each ancestor pair
+    Sb = S.take(md.pair_b, axis=2)
+    pdot = _add(sc * Sb, 1)
+    if lam is not None:  # the prior adds λ I at (b, b) and (p, p), -λ I at (p, b), (b, p)
         dsum = dsum + lam + lam @ md.c2p
-    sc = np.take(VT, md.pair_c_col, axis=2)  # (n, 3, L)
-    Sb = np.take(S, md.pair_b, axis=2)
-    pdot = (sc * Sb).sum(1)
-    if lam is not None:
-        pdot = pdot - lam[:, md.pair_b] * md.pair_is_parent
-    pair = pdot[..., None, None] * _EYE - (Sb[:, :, None, :] * sc[:, None, :, :]).transpose(
-        0, 3, 1, 2
-    )
+        pdot = pdot - lam.take(md.pair_b, axis=1) * md.pair_is_parent
+    outer = (Sb[:, :, None, :] * sc[:, None, :, :]).transpose(0, 3, 1, 2)
+    pair = pdot[..., None, None] * EYE - outer
     rr = (S.transpose(0, 2, 1) @ _NEG_SKEW).reshape(n, B, 3, 3)  # -skew(S_a)
     blk = np.concatenate(
         [
-            dsum[..., None, None] * _EYE - Tt,
+            dsum[..., None, None] * EYE - Tt,
             pair,
-            np.swapaxes(pair, -1, -2),
+            pair.swapaxes(-1, -2),
             rr,
-            np.swapaxes(rr, -1, -2),
-            ((w @ md.tree_inc) + damping)[..., None, None] * _EYE,
+            rr.swapaxes(-1, -2),
+            ((w @ md.tree_inc) + damping)[..., None, None] * EYE,
         ],
         axis=1,
     )
     H = np.zeros(n * P * P)
     H[md.h_flat(n)] = blk.reshape(-1)
-    H = H.reshape(n, P, P)
     g = np.concatenate(
         [
-            Rsub[:, :, md.roots].transpose(0, 2, 1).reshape(n, 3 * R),
+            Rsub.take(md.roots, axis=2).transpose(0, 2, 1).reshape(n, 3 * R),
             z[:, 12:].transpose(0, 2, 1).reshape(n, 3 * B),
         ],
         axis=-1,
@@ -842,16 +685,205 @@ def _gn_step(
         # gets -λe at b and +λe at the parent.
         le = e_pr * lam[..., None]
         g[:, 3 * R :] -= (le - md.c2p.T @ le).reshape(n, 3 * B)
-    return np.linalg.solve(H, g[..., None])[..., 0]
+    return _solve(H.reshape(n, P, P), g)
+
+
+def _solve_block(
+    md: _Model, st: IKSettings, x: F64, state: _State
+) -> tuple[dict[str, NDArray[Any]], _State]:
+    """Solve N consecutive frames (x: (N, M, 3), NaN = missing) after ``state``.
+
+    Returns the outputs (arrays with a leading N axis) and the state after the last frame.
+    """
+    N = x.shape[0]
+    B, M, R = md.B, md.M, md.R
+    with np.errstate(invalid="ignore"):
+        vis = np.logical_and.reduce(np.abs(x) < _MAX_ABS, -1)  # NaN compares False
+    x0 = np.where(vis[..., None], x, 0.0)
+    xT = x0.transpose(0, 2, 1)  # (N, 3, M)
+
+    # 1. rigidity screen: pairwise distances within a body do not depend on the pose.
+    usable = vis
+    if md.scr_i.size:
+        dv = x0.take(md.scr_i, axis=1) - x0.take(md.scr_k, axis=1)
+        dev = np.abs(np.sqrt(_add(dv * dv, -1)) - md.scr_d0)
+        both = vis.take(md.scr_i, axis=1) & vis.take(md.scr_k, axis=1)
+        good = both & (dev <= md.scr_tol)
+        nbad = (both & ~good) @ md.scr_inc
+        usable = vis & ~((nbad > 0) & (nbad >= good @ md.scr_inc))
+
+    # 2. closed-form start; prior targets; bodies left over take their target below the
+    # nearest determined ancestor (parents first); root origins by linear least squares.
+    Q, org, solved = _closed_form(md, st, x0, usable)
+    T, carried = _targets(md, Q, org, solved, x0, usable, state)
+    if not solved.all():
+        need = ~solved
+        for level in md.levels:
+            nl = need[:, level]
+            if nl.any():
+                Qp = np.concatenate([Q, np.broadcast_to(EYE, (N, 1, 3, 3))], axis=1)
+                Qp = Qp.take(md.par_or_self[level], axis=1)
+                Q[:, level] = np.where(nl[..., None, None], Qp @ T[:, level], Q[:, level])
+    VT, pts = _fk(md, Q, np.zeros((N, 3, R)))
+    wst = np.where(usable, md.w0, 0.0)
+    sw = wst @ md.tree_inc  # (N, R)
+    if not (sw > 0).all():  # the screen left a tree nothing: start from all it has seen
+        wst = np.where((sw <= 0).take(md.mtree, axis=1) & vis, md.w0, wst)
+        sw = wst @ md.tree_inc
+    p = ((xT - pts[:, :, :M]) * wst[:, None, :]) @ md.tree_inc
+    p /= np.maximum(sw, 1e-300)[:, None, :]
+    held = sw <= 0  # (N, R): the tree has no marker at all this frame
+    held_b = held.take(md.tree, axis=1)
+
+    # 3. Gauss-Newton / IRLS on the frames still going (``a``; None = all, in order).
+    pts += p.take(md.pts_tree, axis=2)
+    r = xT - pts[:, :, :M]
+    e2 = _add(r * r, 1)
+    inl = usable
+    iters = np.zeros(N, np.int64)
+    prior_body = np.zeros((N, B), bool)
+    a: NDArray[np.intp] | None = None
+    Qa, pa, va, xa, hb, ia, ita, Ta = Q, p, vis, xT, held_b, inl, iters, T
+    lam_p = 1.0 / st.prior_sd**2
+    pts_f = pts
+    for it in range(st.max_iter):
+        n = Qa.shape[0]
+        w = np.where(ia, md.w0 * np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300))), 0.0)
+        pb = (ia @ md.body_inc <= st.prior_max_markers) & ~hb
+        lam = e_pr = None
+        if pb.any():
+            lam = np.where(pb, lam_p, 0.0)
+            e_pr = _prior_err(md, Qa, Ta)
+        step = _gn_step(md, Qa, VT, r, w, lam, e_pr, st.damping)
+        dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
+        dr = step[:, 3 * R :].reshape(n, B, 3)
+        ang = np.sqrt(_add(dr * dr, -1))
+        amax = _max(ang, -1)
+        if (amax > st.max_step).any():  # trust region against bad starts
+            sc = np.minimum(1.0, st.max_step / np.maximum(ang, 1e-300))
+            dr = dr * sc[..., None]
+            ang = ang * sc
+            amax = _max(ang, -1)
+        Qn = cayley(dr) @ Qa
+        pn = pa + dp
+        VTn, ptsn = _fk(md, Qn, pn)
+        rn = xa - ptsn[:, :, :M]
+        e2n = _add(rn * rn, 1)
+        # Large steps (far from the solution, or pulled by a wrong marker) are checked
+        # against the robust cost and halved if it rose; small ones are in Gauss-Newton's
+        # quadratic regime.
+        worse = amax > st.retest_step
+        if worse.any():
+            e_n = None if lam is None else _prior_err(md, Qn, Ta)
+            cost0 = _cost(md, e2, ia, lam, e_pr)
+            worse &= _cost(md, e2n, ia, lam, e_n) > cost0
+            scale = np.ones(n)
+            for _ in range(st.backtrack):
+                if not worse.any():
+                    break
+                wi = np.flatnonzero(worse)
+                scale[wi] *= 0.5
+                s_ = scale[wi, None, None]
+                Qn[wi] = cayley(dr[wi] * s_) @ Qa[wi]
+                pn[wi] = pa[wi] + dp[wi] * s_
+                VTn[wi], ptsn[wi] = _fk(md, Qn[wi], pn[wi])
+                rn[wi] = xa[wi] - ptsn[wi][:, :, :M]
+                e2n[wi] = _add(rn[wi] * rn[wi], 1)
+                lw = ew = None
+                if lam is not None:
+                    lw = lam[wi]
+                    ew = _prior_err(md, Qn[wi], Ta[wi])
+                worse[wi] = _cost(md, e2n[wi], ia[wi], lw, ew) > cost0[wi]
+            if worse.any():  # no descent found: keep the old pose (and stop there)
+                wi = np.flatnonzero(worse)
+                Qn[wi], pn[wi], VTn[wi], ptsn[wi], rn[wi], e2n[wi] = (
+                    Qa[wi], pa[wi], VT[wi], pts[wi], r[wi], e2[wi]
+                )  # fmt: skip
+                scale[wi] = 0.0
+            amax = amax * scale
+            dp = dp * scale[:, None, None]
+        Qa, pa, VT, pts, r, e2 = Qn, pn, VTn, ptsn, rn, e2n
+        ita = ita + 1
+        # Re-test the markers only once the pose has settled: far from the solution good
+        # markers have large residuals, and rejecting them would lock in the wrong pose.
+        new = va & (e2 < md.tau2)
+        if not (amax < st.retest_step).all():
+            new = np.where((amax < st.retest_step)[:, None], new, ia)
+        done = (amax < st.tol_rot) & (_max(_max(np.abs(dp), 2), 1) < st.tol_pos)
+        done &= ~_any(new != ia, -1)
+        ia = new
+        if it == st.max_iter - 1:
+            done[:] = True
+        if a is None and done.all():
+            Q, p, inl, iters, prior_body, pts_f = Qa, pa, ia, ita, pb, pts
+            break
+        if a is None:  # first split: materialise the per-frame results
+            a = np.arange(N)
+            inl, Q, p, pts_f = inl.copy(), Q.copy(), p.copy(), np.empty_like(pts)
+        if done.any():
+            d = a[done]
+            Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d] = (
+                Qa[done], pa[done], ia[done], ita[done], pb[done], pts[done]
+            )  # fmt: skip
+            keep = ~done
+            if not keep.any():
+                break
+            a = a[keep]
+            Qa, pa, va, xa, hb, ia, ita, Ta = (
+                Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep], Ta[keep]
+            )  # fmt: skip
+            VT, pts, r, e2 = VT[keep], pts[keep], r[keep], e2[keep]
+
+    # 4. outputs.
+    pts = pts_f.transpose(0, 2, 1)  # (N, M + B + J, 3)
+    d3 = x0 - pts[:, :M]
+    e2 = _add(d3 * d3, -1)
+    rejected = vis & ~inl
+    ninl = inl @ md.body_inc
+    err = np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.maximum(ninl, 1.0))
+    err[ninl <= 0] = np.nan
+    flags = (
+        (ninl >= 2) * SOLVED_FROM_MARKERS
+        | (prior_body | held_b) * FROM_PRIOR
+        | (rejected @ md.body_inc > 0) * OUTLIER_REJECTED
+        | held_b * HELD
+    ).astype(np.uint8)
+    world = Q if md.rest_identity else Q @ md.rest
+    quats = quat_from_matrix(np.concatenate([world, _local(md, Q)], axis=1))
+    out: dict[str, NDArray[Any]] = {
+        "body_positions": pts[:, M : M + B],
+        "body_rotations": quats[:, :B],
+        "local_rotations": quats[:, B:],
+        "joint_positions": pts[:, M + B :],
+        "root_positions": p.transpose(0, 2, 1),
+        "err": err,
+        "flags": flags,
+        "rejected": rejected,
+        "n_used": _add(inl, -1, dtype=np.int64),
+        "iterations": iters,
+    }
+    if held.any():
+        # A tree without any marker repeats its last pose (NaN before it ever had one).
+        src = np.maximum.accumulate(np.where(held, 0, np.arange(1, N + 1)[:, None]), axis=0)
+        for k in _OUT_POSE:
+            v = np.concatenate([state.last[k][None], out[k]], axis=0)
+            tree = md.roots_tree if k == "root_positions" else md.tree
+            if k == "joint_positions":
+                tree = md.tree.take(md.joint_child)
+            out[k] = v[src.take(tree, axis=1), np.arange(len(tree))]
+    new_state = _State(target=carried, last={k: out[k][-1] for k in _OUT_POSE})
+    return out, new_state
 
 
 # ---------------------------------------------------------------------- public API
 class PoseSolver:
     """Live and batch pose solving on one fitted :class:`Skeleton`.
 
-    Holds the previous frame's pose (the prior for bodies that are not seen enough).
-    ``solve_frame`` solves one frame; ``solve_take`` solves many frames and gives exactly
-    what feeding them one by one to ``solve_frame`` would, state included.
+    Holds what a frame takes from the ones before: per body the last local rotation its
+    markers determined (the prior target of a body seen too little) and the last pose (what
+    a tree without any marker repeats). ``solve_frame`` solves one frame; ``solve_take``
+    solves many frames at once and gives what feeding them one by one would, state
+    included.
 
     Parameters
     ----------
@@ -875,11 +907,9 @@ class PoseSolver:
 
     # -- state
     def reset(self) -> None:
-        """Forget the previous pose (the next frame starts from the rest pose as its prior)."""
-        md = self._md
-        self._Q = np.broadcast_to(np.eye(3), (md.B, 3, 3)).copy()
-        self._p = np.zeros((3, md.R))
-        self._valid = np.zeros(md.R, bool)
+        """Forget the past: the next frame's prior targets are the rest pose, and a tree
+        without markers has no pose to repeat (NaN)."""
+        self._state = _State.initial(self._md)
 
     @property
     def n_markers(self) -> int:
@@ -918,7 +948,7 @@ class PoseSolver:
         return x
 
     def solve_frame(self, xyz: ArrayLike) -> PoseFrame:
-        """Solve one frame and remember it as the prior of the next.
+        """Solve one frame (and remember what the next frame needs from it).
 
         Parameters
         ----------
@@ -927,15 +957,12 @@ class PoseSolver:
 
         Returns
         -------
-        PoseFrame; a frame without any usable marker repeats the previous pose flagged
-        ``HELD`` (NaN before any pose was ever solved). Raises :class:`BadInputError` for
-        a wrong shape or non-numeric input.
+        PoseFrame. A tree without any usable marker repeats its last pose, flagged ``HELD``
+        (NaN before it was ever seen). Raises :class:`BadInputError` for a wrong shape or
+        non-numeric input.
         """
         x = self._check(_as_float(xyz, "marker positions"), 0)
-        ref = _Ref(Q=self._Q[None], p=self._p[None], valid=self._valid[None])
-        res = _solve_block(self._md, self.settings, x[None], ref)
-        self._Q, self._p, self._valid = res.Q[0], res.p[0], res.valid[0]
-        o = res.out
+        o, self._state = _solve_block(self._md, self.settings, x[None], self._state)
         return PoseFrame(
             body_positions=o["body_positions"][0],
             body_rotations=o["body_rotations"][0],
@@ -957,7 +984,7 @@ class PoseSolver:
         rate: float | None = None,
         progress: Callable[[int, int], None] | None = None,
     ) -> Poses:
-        """Solve a take; identical to calling :meth:`solve_frame` on each frame in turn.
+        """Solve a take: what calling :meth:`solve_frame` on each frame in turn gives.
 
         Parameters
         ----------
@@ -966,9 +993,9 @@ class PoseSolver:
             ``frame / rate`` (``rate`` default 1).
         progress : called as ``progress(done, total)`` after each block of frames.
 
-        Frames are solved in blocks of ``settings.chunk``: every frame first as if it did not
-        depend on the previous one (one vectorised pass), then the frames that did need the
-        previous pose are solved again, in waves, from their predecessor's final pose.
+        Frames are solved ``settings.chunk`` at a time, all frames of a block in the same
+        array operations (a frame only reads the frames before it through data: see the
+        module docstring), so results equal the frame-by-frame ones to rounding.
         """
         x = self._check(_as_float(markers, "markers"), 1)
         T = x.shape[0]
@@ -977,23 +1004,11 @@ class PoseSolver:
         tm = fr / float(rate or 1.0) if time is None else np.asarray(time, np.float64)
         if fr.shape != (T,) or tm.shape != (T,):
             raise BadInputError(f"frame and time must have {T} entries")
-        keys = (
-            "body_positions",
-            "body_rotations",
-            "local_rotations",
-            "joint_positions",
-            "root_positions",
-            "err",
-            "flags",
-            "rejected",
-            "n_used",
-            "iterations",
-        )
-        outs: dict[str, list[NDArray[Any]]] = {k: [] for k in keys}
+        outs: dict[str, list[NDArray[Any]]] = {k: [] for k in _OUT_KEYS}
         ch = self.settings.chunk
         for s0 in range(0, T, ch):
-            blk = self._solve_chunk(x[s0 : s0 + ch])
-            for k in keys:
+            blk, self._state = _solve_block(md, self.settings, x[s0 : s0 + ch], self._state)
+            for k in _OUT_KEYS:
                 outs[k].append(blk[k])
             if progress is not None:
                 progress(min(T, s0 + ch), T)
@@ -1005,34 +1020,11 @@ class PoseSolver:
             marker_labels=self.skeleton.marker_labels,
             frame=fr,
             time=tm,
-            **cat,
+            **cat,  # type: ignore[arg-type]
         )
 
-    def _solve_chunk(self, x: F64) -> dict[str, NDArray[Any]]:
-        md, st = self._md, self.settings
-        n = x.shape[0]
-        placeholder = _Ref(
-            Q=np.broadcast_to(self._Q, (n, md.B, 3, 3)),
-            p=np.broadcast_to(self._p, (n, 3, md.R)),
-            valid=np.broadcast_to(self._valid, (n, md.R)),
-        )
-        # Frame 0 of the chunk sees the true previous pose; the others a stand-in that is
-        # only read by frames that will be solved again below.
-        res = _solve_block(md, st, x, placeholder)
-        Q, p, valid, out = res.Q, res.p, res.valid, res.out
-        pending = res.uses_ref.copy()
-        pending[0] = False
-        while pending.any():
-            ready = pending & ~np.concatenate([[False], pending[:-1]])
-            t = np.flatnonzero(ready)
-            ref = _Ref(Q=Q[t - 1], p=p[t - 1], valid=valid[t - 1])
-            r2 = _solve_block(md, st, x[t], ref)
-            Q[t], p[t], valid[t] = r2.Q, r2.p, r2.valid
-            for k, v in r2.out.items():
-                out[k][t] = v
-            pending[t] = False
-        self._Q, self._p, self._valid = Q[-1].copy(), p[-1].copy(), valid[-1].copy()
-        return out
+
+_OUT_KEYS = (*_OUT_POSE, "err", "flags", "rejected", "n_used", "iterations")
 
 
 def _empty(key: str, md: _Model) -> NDArray[Any]:

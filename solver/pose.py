@@ -18,7 +18,7 @@ Flags per body (bit set, ``uint8``):
 
 * :data:`SOLVED_FROM_MARKERS` - two or more of its markers were used.
 * :data:`FROM_PRIOR` - at most one marker was usable: the rotation comes from the joints
-  to its neighbours and a pull towards the previous frame's local rotation.
+  to its neighbours and a pull towards the last local rotation its markers determined.
 * :data:`OUTLIER_REJECTED` - at least one of its seen markers was rejected as wrong.
 * :data:`HELD` - its whole tree had no usable marker: the previous pose is repeated
   (or, before any pose was solved, the rest pose at the origin, with NaN outputs).

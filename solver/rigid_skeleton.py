@@ -21,7 +21,7 @@ from solver.rigid_frames import kabsch, reference_shape
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-IDENTIFIABLE_DEG = 8.0  # primary angular spread below which a joint is not located
+IDENTIFIABLE_DEG = 4.0  # primary angular spread below which a joint is not located
 HINGE_DEG = 4.0  # secondary spread below which the joint moved as a hinge
 FULL_COVERAGE_DEG = 25.0  # primary spread counted as full coverage
 

@@ -4,11 +4,11 @@ Why not scipy ``Rotation`` everywhere: on the live path every call counts. ``Rot
 builds an object and validates its input, about 50 us for 18 matrices on our machines,
 against a few microseconds for the plain-array versions below. Inside the solver, rotations
 are ``(..., 3, 3)`` float64 matrices (``world_from_body``); quaternions appear only at the
-output edge. All functions broadcast over any leading axes and never loop in Python.
+output edge. All functions broadcast over leading axes and never loop in Python.
 
 Conventions: quaternions are ``x y z w`` (scalar last, as scipy and the wire protocol);
-a rotation vector ``v`` is the axis times the angle in radians, and ``exp_so3(v)`` is the
-matrix that turns by ``|v|`` about ``v`` counter-clockwise (right-hand rule).
+a rotation vector ``v`` is the axis times the angle in radians, and ``exp_so3(v)`` turns
+by ``|v|`` about ``v`` counter-clockwise (right-hand rule).
 """
 
 from __future__ import annotations
@@ -16,51 +16,105 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-F64 = NDArray[np.float64]
+try:  # the gufuncs behind np.linalg, without its per-call checks (~5 us each)
+    from numpy.linalg import _umath_linalg as _ula
 
-# Levi-Civita symbol: skew(v)[i, j] = -EPS[i, j, k] v[k], cross(a, b)[i] = EPS[i, j, k] a[j] b[k].
+    def _svd(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        return _ula.svd_f(a, signature="d->ddd")  # type: ignore[no-any-return,unused-ignore]
+
+    def _det(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _ula.det(a, signature="d->d")  # type: ignore[no-any-return,unused-ignore]
+
+except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+
+    def _svd(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        return tuple(np.linalg.svd(a))
+
+    def _det(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.linalg.det(a)
+
+
+F64 = NDArray[np.float64]
+Bool = NDArray[np.bool_]
+
+# Levi-Civita symbol: cross(a, b)[i] = EPS[i, j, k] a[j] b[k]; skew(v)[i, j] = -EPS[i, j, k] v[k].
 EPS = np.zeros((3, 3, 3))
 EPS[0, 1, 2] = EPS[1, 2, 0] = EPS[2, 0, 1] = 1.0
 EPS[0, 2, 1] = EPS[2, 1, 0] = EPS[1, 0, 2] = -1.0
 EPS.setflags(write=False)
-
-_SKEW = -EPS  # skew(v) = einsum("ijk,...k->...ij", _SKEW, v)
+SKEW9 = np.ascontiguousarray(-np.einsum("ijk->kij", EPS).reshape(3, 9))
+"""``v @ SKEW9`` is ``skew(v)`` flattened row-major (one product for a stack of vectors)."""
+SKEW9.setflags(write=False)
+EYE = np.eye(3)
+EYE.setflags(write=False)
 
 
 def skew(v: ArrayLike) -> F64:
     """Cross-product matrices: ``skew(v) @ u == cross(v, u)``. (..., 3) -> (..., 3, 3)."""
-    return np.einsum("ijk,...k->...ij", _SKEW, np.asarray(v, np.float64))
+    a = np.asarray(v, np.float64)
+    return (a @ SKEW9).reshape(*a.shape[:-1], 3, 3)
 
 
 def exp_so3(v: ArrayLike) -> F64:
     """Rotation matrices from rotation vectors (Rodrigues). (..., 3) radians -> (..., 3, 3).
 
     Written as ``cos t I + sinc(t) [v]x + b(t) v v^T`` with ``b = (1 - cos t) / t^2``
-    evaluated as ``sinc(t/2)^2 / 2`` so small angles need no special case (no 0/0, exact
-    identity at zero) and the result is orthonormal to rounding for any angle.
+    evaluated as ``sinc(t/2)^2 / 2`` so small angles need no special case.
     """
-    v = np.asarray(v, np.float64)
-    t2 = np.einsum("...i,...i->...", v, v)
-    t = np.sqrt(t2)
+    vv = np.asarray(v, np.float64)
+    t = np.sqrt((vv * vv).sum(-1))
     a = np.sinc(t / np.pi)  # sin t / t
     h = np.sinc(t / (2.0 * np.pi))
-    b = 0.5 * h * h  # (1 - cos t) / t^2
-    c = np.cos(t)
-    out = b[..., None, None] * (v[..., :, None] * v[..., None, :])
-    out += np.einsum("ijk,...k->...ij", _SKEW, a[..., None] * v)
-    out[..., 0, 0] += c
-    out[..., 1, 1] += c
-    out[..., 2, 2] += c
+    out = (0.5 * h * h)[..., None, None] * (vv[..., :, None] * vv[..., None, :])
+    out += skew(a[..., None] * vv)
+    out += np.cos(t)[..., None, None] * EYE
     return out
 
 
-def log_so3(r: ArrayLike) -> F64:
-    """Rotation vectors of rotation matrices (the inverse of :func:`exp_so3`), radians.
+def cayley(v: F64) -> F64:
+    """Rotations ``(I - [v/2]x)⁻¹ (I + [v/2]x)`` for steps ``v`` (..., 3), radians.
 
-    Accurate for every angle in [0, pi]: near pi the axis is taken from the symmetric part
-    (the skew part vanishes there). (..., 3, 3) -> (..., 3).
+    A retraction (it agrees with :func:`exp_so3` to second order, which is all a
+    Gauss-Newton update needs), exactly orthonormal to rounding for any step and cheaper
+    than Rodrigues: no trigonometry, it is the rotation of the quaternion ``(v/2, 1)``.
     """
-    return quat_to_rotvec(quat_from_matrix(r))
+    h = 0.5 * v
+    n2 = np.add.reduce(h * h, -1)
+    k = 2.0 / (1.0 + n2)
+    kh = h * k[..., None]
+    out = kh[..., :, None] * h[..., None, :]
+    out += (kh @ SKEW9).reshape(out.shape)
+    out += (1.0 - k * n2)[..., None, None] * EYE
+    return out
+
+
+def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
+    """Absolute orientation, batched: the rotation and origin taking model points ``a``
+    onto observed points ``y`` in least squares (Kabsch / Umeyama without scale).
+
+    Parameters
+    ----------
+    a, y : (..., S, 3) model points (body frame) and observed points (world); broadcast.
+    w : (..., S) 0/1 flags of the points present.
+
+    Returns
+    -------
+    R : (..., 3, 3) proper rotations with ``y ≈ origin + R a``; origin : (..., 3);
+    quality : (...) the second singular value of the covariance over the first (0 with
+        fewer than three points): how far from collinear the set is, so how well it
+        determines the rotation about its long axis. One batched SVD over all sets.
+    """
+    sw = np.add.reduce(w, -1)
+    wn = w / np.maximum(sw, 1.0)[..., None]
+    abar = wn[..., None, :] @ a  # (..., 1, 3)
+    ybar = wn[..., None, :] @ y
+    H = (a * wn[..., None]).swapaxes(-1, -2) @ y - abar.swapaxes(-1, -2) * ybar
+    U, s, Vt = _svd(H)
+    U[..., :, 2] *= np.sign(_det(U @ Vt))[..., None]
+    R = (U @ Vt).swapaxes(-1, -2)
+    quality = np.where(sw >= 3, s[..., 1] / np.maximum(s[..., 0], 1e-300), 0.0)
+    origin = ybar[..., 0, :] - (abar @ R.swapaxes(-1, -2))[..., 0, :]
+    return R, origin, quality
 
 
 def vee_skew_part(r: ArrayLike) -> F64:
@@ -69,23 +123,28 @@ def vee_skew_part(r: ArrayLike) -> F64:
     Equal to the rotation vector to second order in the angle; used for residuals that are
     driven to zero, where only its zero and its first derivative matter. (..., 3, 3) -> (..., 3).
     """
-    r = np.asarray(r, np.float64)
+    m = np.asarray(r, np.float64)
     return 0.5 * np.stack(
-        [r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]],
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
         axis=-1,
     )
 
 
+def log_so3(r: ArrayLike) -> F64:
+    """Rotation vectors of rotation matrices (inverse of :func:`exp_so3`), radians, [0, pi]."""
+    return quat_to_rotvec(quat_from_matrix(r))
+
+
 # Shepperd's four candidate quaternions (rows; each proportional to x y z w, scaled by
 # 4 * its own largest component) as one linear map of the 9 matrix entries plus a constant.
-_SHEP_LIN = np.zeros((9, 4, 4))
-_SHEP_C = np.zeros((4, 4))
+_SHEP_LIN3 = np.zeros((9, 4, 4))
+_SHEP_C2 = np.zeros((4, 4))
 
 
 def _shep(row: int, col: int, terms: tuple[tuple[int, int, float], ...], c: float = 0.0) -> None:
     for i, j, f in terms:
-        _SHEP_LIN[3 * i + j, row, col] += f
-    _SHEP_C[row, col] = c
+        _SHEP_LIN3[3 * i + j, row, col] += f
+    _SHEP_C2[row, col] = c
 
 
 for _r, _diag in enumerate(((1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
@@ -97,10 +156,11 @@ for _row, _col, _i, _j in ((0, 1, 0, 1), (0, 2, 0, 2), (1, 2, 1, 2)):  # symmetr
 for _k, (_i, _j) in enumerate(((2, 1), (0, 2), (1, 0))):  # skew parts: 4 w * (x, y, z)
     _shep(_k, 3, ((_i, _j, 1.0), (_j, _i, -1.0)))
     _shep(3, _k, ((_i, _j, 1.0), (_j, _i, -1.0)))
-_SHEP_LIN = _SHEP_LIN.reshape(9, 16)
-_SHEP_C = _SHEP_C.reshape(16)
+_SHEP_LIN = _SHEP_LIN3.reshape(9, 16)
+_SHEP_C = _SHEP_C2.reshape(16)
 _SHEP_LIN.setflags(write=False)
 _SHEP_C.setflags(write=False)
+_DIAG16 = np.array([0, 5, 10, 15])
 
 
 def quat_from_matrix(r: ArrayLike) -> F64:
@@ -113,20 +173,20 @@ def quat_from_matrix(r: ArrayLike) -> F64:
     frame, without reference to other frames. All four candidates come from one matrix
     product (a few microseconds for a frame's bodies, against about 50 for scipy).
     """
-    r = np.asarray(r, np.float64)
-    lead = r.shape[:-2]
-    cand = (r.reshape(-1, 9) @ _SHEP_LIN + _SHEP_C).reshape(-1, 4, 4)
-    pick = np.argmax(cand[:, (0, 1, 2, 3), (0, 1, 2, 3)], axis=-1)
-    q = cand[np.arange(cand.shape[0]), pick]
-    q *= (np.sign(q[:, 3:4]) + (q[:, 3:4] == 0)) / np.linalg.norm(q, axis=-1, keepdims=True)
+    m = np.asarray(r, np.float64)
+    lead = m.shape[:-2]
+    cand = m.reshape(-1, 9) @ _SHEP_LIN + _SHEP_C  # (K, 16)
+    pick = cand.take(_DIAG16, axis=1).argmax(1)
+    q = cand.reshape(-1, 4, 4)[np.arange(cand.shape[0]), pick]
+    q *= (np.sign(q[:, 3:4]) + (q[:, 3:4] == 0)) / np.sqrt(np.add.reduce(q * q, 1))[:, None]
     return q.reshape(*lead, 4)
 
 
 def matrix_from_quat(q: ArrayLike) -> F64:
-    """Rotation matrices from quaternions ``x y z w`` (normalised first). (..., 4) -> (..., 3, 3)."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    """Rotation matrices (..., 3, 3) from quaternions ``x y z w`` (..., 4), normalised first."""
+    qa = np.asarray(q, np.float64)
+    qa = qa / np.linalg.norm(qa, axis=-1, keepdims=True)
+    x, y, z, w = qa[..., 0], qa[..., 1], qa[..., 2], qa[..., 3]
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
@@ -141,16 +201,14 @@ def matrix_from_quat(q: ArrayLike) -> F64:
 
 
 def quat_to_rotvec(q: ArrayLike) -> F64:
-    """Rotation vectors (radians, angle in [0, pi]) of quaternions ``x y z w``. (..., 4) -> (..., 3)."""
-    q = np.asarray(q, np.float64)
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    s = np.linalg.norm(q[..., :3], axis=-1)
-    ang = 2.0 * np.arctan2(s, q[..., 3])
-    # angle / sin(angle/2), finite at zero: 2 / sinc-like limit.
-    scale = np.where(
-        s > 1e-12, ang / np.where(s > 1e-12, s, 1.0), 2.0 / np.maximum(q[..., 3], 1e-300)
-    )
-    return q[..., :3] * scale[..., None]
+    """Rotation vectors (..., 3), radians, angle in [0, pi], of quaternions ``x y z w``."""
+    qa = np.asarray(q, np.float64)
+    qa = np.where(qa[..., 3:4] < 0, -qa, qa)
+    s = np.linalg.norm(qa[..., :3], axis=-1)
+    ang = 2.0 * np.arctan2(s, qa[..., 3])
+    tiny = s <= 1e-12
+    scale = np.where(tiny, 2.0 / np.maximum(qa[..., 3], 1e-300), ang / np.where(tiny, 1.0, s))
+    return qa[..., :3] * scale[..., None]
 
 
 def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
