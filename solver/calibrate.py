@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import NotIdentifiableError, TooFewFramesError
-from solver.jointfit import fill_nan_time
+from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time
 from solver.preprocess import trim_and_select, validate_markers
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
@@ -228,7 +228,7 @@ def _refit_joints(
 
 
 HINGE_RATIO = 0.4
-REFIT_DISTANCE_WEIGHT = 0.0
+REFIT_DISTANCE_WEIGHT = DISTANCE_WEIGHT
 
 
 def slide_hinges(
