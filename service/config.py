@@ -68,7 +68,7 @@ class ServeConfig:
     rate: float = 120.0
     status_interval: float = 1.0
     ingest_queue: int = 2048
-    max_backlog: int = 8
+    max_backlog_ms: float = 100.0
     sndhwm: int = 1000
     extra: Mapping[str, Any] = field(default_factory=dict)
 
@@ -155,7 +155,7 @@ def _coerce(key: str, v: Any) -> Any:
         return _pos_float(v, key)
     if key in ("min_seconds", "mqtt_pose_hz"):
         return _pos_float(v, key, zero_ok=True)
-    if key in ("ingest_queue", "sndhwm", "max_backlog"):
+    if key in ("ingest_queue", "sndhwm"):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(f"{key} must be a positive integer, got {v!r}")
         return v

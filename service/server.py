@@ -15,9 +15,11 @@ Queues and drop policies (all bounded)
     * ingest: one deque of ``ingest_queue`` frames between the socket readers and the core.
       When full the *oldest* frame is dropped (counted as ``queue_dropped``): for live
       tracking the newest frame is the one worth solving, and calibration loses nothing
-      by missing a frame. While tracking, a backlog beyond ``max_backlog`` frames is
-      skipped too (oldest first, counted): a pose that is a second late is worth less
-      than none. Below that, each socket has ZeroMQ's own RCVHWM.
+      by missing a frame. While tracking, frames that waited longer than
+      ``max_backlog_ms`` are skipped too (oldest first, counted): a pose that is late by
+      more than a few frames is worth less than none. The limit is a time, not a count,
+      so it means the same at 120 Hz and at 1000 Hz. Skipped frames still count as
+      ``received``. Below that, each socket has ZeroMQ's own RCVHWM.
     * ZeroMQ out: XPUB with ``SNDHWM`` per subscriber; a subscriber that stops reading
       loses messages once its queue is full (PUB semantics: never blocks), so it cannot
       stall ingest or other subscribers.
@@ -56,6 +58,14 @@ log = logging.getLogger("bonestream.serve")
 _MQTT_BACKOFF_START_S = 0.5
 _MQTT_BACKOFF_CAP_S = 10.0
 _TICK_S = 0.2
+
+
+def _lower_priority() -> None:
+    """Refit worker initialiser: nice the process (best effort)."""
+    try:
+        os.nice(10)
+    except OSError:
+        pass
 
 
 class _RateLimitedLog:
@@ -265,6 +275,7 @@ class Server:
         """Queue one frame for the core; drops the oldest when full (module docstring)."""
         if len(self._queue) == self._queue.maxlen:
             self.session.count("queue_dropped")
+            self.session.count("received")
         self._queue.append((payload, now_ns))
         self._wake.set()
 
@@ -286,13 +297,17 @@ class Server:
             self._wake.clear()
             n = 0
             while q:
-                if session.state is State.TRACKING and len(q) > self.config.max_backlog:
-                    # Tracking: only fresh frames are worth solving. Skip to the newest
-                    # ``max_backlog`` rather than fall further and further behind.
-                    skip = len(q) - self.config.max_backlog
-                    for _ in range(skip):
+                if session.state is State.TRACKING:
+                    # Tracking: only fresh frames are worth solving; skip the stale ones
+                    # rather than fall further and further behind.
+                    oldest_ok = time.monotonic_ns() - int(self.config.max_backlog_ms * 1e6)
+                    skip = 0
+                    while len(q) > 1 and q[0][1] < oldest_ok:
                         q.popleft()
-                    session.count("queue_dropped", skip)
+                        skip += 1
+                    if skip:
+                        session.count("queue_dropped", skip)
+                        session.count("received", skip)
                 payload, now = q.popleft()
                 before = session.counters["malformed"]
                 out = session.receive_frame(payload, now)
@@ -367,15 +382,26 @@ class Server:
                 self._send_zmq(self.session.status_message(), "status")
 
     async def _ticker(self) -> None:
+        """Periodic status; also measures event-loop lag as the overshoot of this task's
+        own sleep (the worst over the last few seconds goes into ``status``)."""
+        recent: collections.deque[float] = collections.deque(maxlen=int(5 / _TICK_S))
         while True:
             self.dispatch(self.session.tick(time.monotonic_ns()))
+            t0 = time.monotonic()
             await asyncio.sleep(_TICK_S)
+            recent.append(max(0.0, time.monotonic() - t0 - _TICK_S) * 1e3)
+            self.session.loop_lag_ms = {
+                "last": round(recent[-1], 3),
+                "max_5s": round(max(recent), 3),
+            }
 
     # ------------------------------------------------------------------ refits
     def _pool(self) -> concurrent.futures.ProcessPoolExecutor:
         if self._executor is None:
+            # The worker runs at a lower priority: on a small machine a refit must take
+            # the CPU the event loop does not need, never the other way round.
             self._executor = concurrent.futures.ProcessPoolExecutor(
-                1, mp_context=multiprocessing.get_context("spawn")
+                1, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
             )
         return self._executor
 

@@ -260,6 +260,8 @@ class Session:
             0,
         )
         self.last_error = ""
+        # set by the shell (it owns the event loop); reported in ``status``
+        self.loop_lag_ms: dict[str, float] | None = None
         self._outbox: list[Outgoing] = []
         self._newest: int | None = None
         self._stale_run = 0
@@ -365,6 +367,8 @@ class Session:
         lat = self._latency.figures()
         if lat:
             extra["latency"] = lat
+        if self.loop_lag_ms is not None:
+            extra["loop_lag_ms"] = dict(self.loop_lag_ms)
         if self.last_error:
             extra["last_error"] = self.last_error
         return P.Status(
