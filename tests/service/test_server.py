@@ -168,8 +168,11 @@ def test_commands_late_joiner_poses_and_a_stalled_subscriber(take, skeleton_file
                 assert counters["accepted"] >= 400
                 assert counters["poses"] == counters["accepted"]
                 # nothing late or malformed; frames skipped by the tracking backlog policy
-                # never reach the core and are counted apart, as queue_dropped
-                assert counters["received"] == counters["accepted"]
+                # are received but never reach the core: counted as queue_dropped
+                assert counters["received"] == counters["accepted"] + counters.get(
+                    "queue_dropped", 0
+                )
+                assert counters["malformed"] == 0 and counters["dropped"] == 0
                 print(
                     f"pose lat_ns p50 {np.percentile(lat, 50) / 1e6:.2f} ms, "
                     f"p99 {np.percentile(lat, 99) / 1e6:.2f} ms"
