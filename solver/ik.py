@@ -63,8 +63,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from solver.errors import BadInputError
-from solver.pose import FROM_PRIOR, HELD, OUTLIER_REJECTED, SOLVED_FROM_MARKERS, PoseFrame, Poses
+from solver.pose import FROM_PRIOR, HELD, PoseFrame, Poses
 from solver.rotations import (
+    EPS,
     EYE,
     SKEW9,
     cayley,
@@ -100,6 +101,7 @@ __all__ = [
 
 _MAX_ABS = 1.0e4  # metres; coordinates beyond are treated as missing (garbage, not a marker)
 _NEG_SKEW = -SKEW9  # v @ _NEG_SKEW = -skew(v), row-major
+_EPS9 = EPS.reshape(3, 9)  # cross(a, b)_i = _EPS9 @ vec(a_j b_k)
 _add = np.add.reduce
 _any = np.logical_or.reduce
 _max = np.maximum.reduce
@@ -121,10 +123,10 @@ class IKSettings:
     prior_max_markers : bodies with this many usable markers or fewer get the prior.
     max_iter : Gauss-Newton steps at most per frame.
     tol_rot, tol_pos : a frame stops when its last step was below both (rad, m) and the
-        kept markers did not change. Measured on the human fixture, the error left after a
-        step is about ``0.1 * step²`` rad (a step of 0.05 rad leaves ~2.5e-4 rad, ~0.1 mm
-        at the hand), far below the marker noise; about half the frames take one step, the
-        others two.
+        kept markers did not change. Gauss-Newton converges about quadratically from the
+        closed-form start: measured on the synthetic human, stopping at 0.15 rad leaves
+        0.02 mm median (0.9 mm, 0.8 degrees at the 99th percentile) against a fully
+        converged solve, well inside the marker noise, and 60% of frames need one step.
     max_step : cap (rad) on one body's rotation step, a trust region against bad starts.
     huber_k : markers whose residual exceeds ``huber_k * sd`` are down-weighted (Huber
         IRLS) until the retest decides whether to reject them: a wrong marker's pull is
@@ -145,7 +147,8 @@ class IKSettings:
         marker weights of 1/sd² ~ 1e5-1e6 per metre²): keeps directions no marker or prior
         constrains (a body spinning about the line through its joint and single marker
         without a prior) at rest instead of singular.
-    chunk : frames per batched block in :meth:`PoseSolver.solve_take` (memory vs speed).
+    chunk : frames per batched block in :meth:`PoseSolver.solve_take`: 128 keeps a block's
+        arrays in cache (measured: 5,800 frames/s against 5,000 with 512).
     """
 
     sd_floor: float = 0.001
@@ -154,8 +157,8 @@ class IKSettings:
     prior_sd: float = 0.3
     prior_max_markers: int = 1
     max_iter: int = 6
-    tol_rot: float = 0.05
-    tol_pos: float = 2e-3
+    tol_rot: float = 0.15
+    tol_pos: float = 0.01
     max_step: float = 0.8
     retest_step: float = 0.15
     huber_k: float = 3.0
@@ -164,7 +167,7 @@ class IKSettings:
     kabsch_min_ratio: float = 1e-3
     kabsch_refine: float = 0.02
     damping: float = 1e-6
-    chunk: int = 512
+    chunk: int = 128
 
     def __post_init__(self) -> None:
         for name in (
@@ -224,8 +227,9 @@ def to_skeleton_order(skeleton: Skeleton, xyz: ArrayLike, labels: Sequence[str])
 
 
 def _as_float(x: ArrayLike, what: str) -> F64:
+    """float64 view or copy of ``x`` (the solver only reads its input)."""
     try:
-        return np.array(x, dtype=np.float64)
+        return np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise BadInputError(f"{what} must be numeric, got {type(x).__name__}: {exc}") from exc
 
@@ -277,7 +281,6 @@ class _Model:
             if par[b] >= 0:
                 anc[b] = anc[par[b]]
                 anc[b, par[b]] = True
-        self.anc = anc
         children = [np.flatnonzero(par == b) for b in range(B)]
         self.par_or_self = np.where(par >= 0, par, B)  # index into [Q, I]: roots -> identity
 
@@ -339,7 +342,6 @@ class _Model:
         for j in range(Jn):
             pts[col_seg[path[self.joint_child[j]] > 0], M + B + j] = 1.0
         self.pts = pts
-        self.pm = np.ascontiguousarray(pts[:, :M])
         self.pts_tree = np.concatenate([self.mtree, tree, tree[self.joint_child]])
 
         # Normal-equation assembly by subtree moments (see _gn_step).
@@ -377,6 +379,16 @@ class _Model:
         blocks += [(3 * r, 3 * r) for r in range(R)]
         self.h_index = _block_index(blocks, self.P)
         self._h_flat: dict[int, NDArray[np.intp]] = {}
+        # Unknowns of each tree (its root origin, its bodies' rotations), for forests.
+        self.tree_params = [
+            np.concatenate(
+                [
+                    3 * r + np.arange(3),
+                    (rot0 + 3 * np.flatnonzero(tree == r)[:, None] + np.arange(3)).ravel(),
+                ]
+            )
+            for r in range(R)
+        ]
         c2p = np.zeros((B, B))
         for c in range(B):
             if par[c] >= 0:
@@ -411,6 +423,10 @@ class _Model:
         inc[np.arange(len(pi)), self.scr_i] = 1.0
         inc[np.arange(len(pi)), self.scr_k] = 1.0
         self.scr_inc = inc
+        self.scr_inc_T = np.ascontiguousarray(inc.T)
+        diff = inc.copy()
+        diff[np.arange(len(pi)), self.scr_k] = -1.0
+        self.scr_diff = diff
 
         # Kabsch slots per body: its markers, then its joints to neighbours. A slot has a
         # model point (b's rest axes, from b's origin) and, for a joint, where the neighbour
@@ -441,9 +457,8 @@ class _Model:
                 self.slot_nb_off[b, k] = nboff
         self.slot_is_marker = slot_kind == 0
         self.slot_is_joint = slot_kind == 1
-        self.slot_model_T = np.ascontiguousarray(np.swapaxes(self.slot_model, -1, -2))
-        # Bodies by depth (parents first), for composing prior targets down the tree.
-        self.levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+        self.slot_nbj = np.where(self.slot_is_joint, self.slot_nb, B)  # B: never solved
+        self.slot_static = np.concatenate([self.slot_model, self.slot_nb_off], axis=-1)
         self.roots_tree = np.arange(R)
 
     def h_flat(self, n: int) -> NDArray[np.intp]:
@@ -467,31 +482,55 @@ _OUT_POSE = (
 )
 
 
-@dataclass
 class _State:
     """What a frame takes from the frames before it (live: the solver; batch: the block).
 
-    ``target`` (B, 3, 3): each body's last closed-form local rotation (the prior target);
-    ``last`` the last frame's pose outputs (what a tree without any marker repeats), NaN
-    before any was solved.
+    ``target()`` (B, 3, 3): each body's last closed-form local rotation, the prior target;
+    ``last()`` the last frame's pose outputs (what a tree without any marker repeats), NaN
+    before any was solved. Both are kept lazily (the last frame's closed-form rotations and
+    outputs, resolved only when a later frame needs them): a clean stream never pays.
     """
 
-    target: F64
-    last: dict[str, F64]
+    def __init__(
+        self,
+        target: F64,
+        pending: tuple[F64, Bool] | None = None,
+        last: dict[str, NDArray[Any]] | None = None,
+        last_row: int = -1,
+        md: _Model | None = None,
+    ) -> None:
+        self._target = target
+        self._pending = pending  # (Q (B, 3, 3), good (B,)) of the last frame, unresolved
+        self._last = last
+        self._row = last_row
+        self._md = md
 
     @classmethod
     def initial(cls, md: _Model) -> _State:
-        nan = np.nan
-        return cls(
-            target=np.broadcast_to(EYE, (md.B, 3, 3)).copy(),
-            last={
-                "body_positions": np.full((md.B, 3), nan),
-                "body_rotations": np.full((md.B, 4), nan),
-                "local_rotations": np.full((md.B, 4), nan),
-                "joint_positions": np.full((md.J, 3), nan),
-                "root_positions": np.full((md.R, 3), nan),
-            },
-        )
+        return cls(target=np.broadcast_to(EYE, (md.B, 3, 3)).copy(), md=md)
+
+    def target(self) -> F64:
+        if self._pending is not None:
+            assert self._md is not None
+            Q, good = self._pending
+            L = _local(self._md, Q[None])[0]
+            self._target = np.where(good[:, None, None], L, self._target)
+            self._pending = None
+        return self._target
+
+    def last(self, key: str) -> NDArray[Any]:
+        if self._last is None:
+            assert self._md is not None
+            md = self._md
+            shape = {
+                "body_positions": (md.B, 3),
+                "body_rotations": (md.B, 4),
+                "local_rotations": (md.B, 4),
+                "joint_positions": (md.J, 3),
+                "root_positions": (md.R, 3),
+            }[key]
+            return np.full(shape, np.nan)
+        return self._last[key][self._row]
 
 
 def _fk(md: _Model, Q: F64, p: F64) -> tuple[F64, F64]:
@@ -502,7 +541,7 @@ def _fk(md: _Model, Q: F64, p: F64) -> tuple[F64, F64]:
     """
     n = Q.shape[0]
     VT = (Q @ md.off).transpose(0, 2, 1, 3).reshape(n, 3, md.B * md.Kb)
-    return VT, VT @ md.pts + p.take(md.pts_tree, axis=2)
+    return VT, VT @ md.pts + (p if md.R == 1 else p.take(md.pts_tree, axis=2))
 
 
 def _local(md: _Model, Q: F64) -> F64:
@@ -533,13 +572,13 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
             break
         nb = md.slot_nb[b_i]  # (L, S) the neighbour seen by each slot
         n_col = n_i[:, None]
-        nbs = solved[n_col, nb] & md.slot_is_joint[b_i]
+        nbs = np.concatenate([solved, np.zeros((len(solved), 1), bool)], 1)[n_col, md.slot_nbj[b_i]]
         if not nbs.any():
             break
-        jw = (md.slot_nb_off[b_i][:, :, None, :] @ Q[n_col, nb].swapaxes(-1, -2))[..., 0, :]
+        static = md.slot_static[b_i]  # (L, S, 6): model point, point seen from the neighbour
+        jw = (static[:, :, None, 3:] @ Q[n_col, nb].swapaxes(-1, -2))[..., 0, :]
         y = np.where(nbs[..., None], jw + org[n_col, nb], ys[n_i, b_i])
-        wk = (wm[n_i, b_i] | nbs).astype(np.float64)
-        Rk, ok_org, qk = kabsch(md.slot_model[b_i], y, wk)
+        Rk, ok_org, qk = kabsch(static[..., :3], y, (wm[n_i, b_i] | nbs) * 1.0)
         ok = qk > np.maximum(st.kabsch_min_ratio, q[n_i, b_i])
         if not ok.any():
             break
@@ -551,50 +590,57 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
     return Q, org, solved
 
 
-def _targets(
-    md: _Model, Q: F64, org: F64, solved: Bool, x0: F64, usable: Bool, state: _State
-) -> tuple[F64, F64]:
-    """Prior targets (N, B, 3, 3), from data only (never from a solved pose), and the
-    carried-forward part at the last frame (B, 3, 3) for the next block.
-
-    Per body: the local rotation of the closed-form start at the latest frame (this one
-    included) where the body and its parent were both determined, carried forward; for a
-    body down to one marker whose parent is determined, that target turned by the least
-    rotation that points it at the marker (so the prior holds the twist the marker cannot
-    see, and does not fight the marker over what it can). Never taking a solved pose is
-    what keeps every frame independent of the previous frame's solution: a batch is one
-    vectorised pass.
-    """
-    N, B = Q.shape[0], md.B
-    par_ok = np.concatenate([solved, np.ones((N, 1), bool)], 1).take(md.par_or_self, axis=1)
-    good = solved & par_ok
+def _ffill(md: _Model, Q: F64, solved: Bool, state: _State) -> F64:
+    """Per frame and body (N, B, 3, 3): the local rotation of the closed-form start at the
+    latest frame (this one included) where the body and its parent were both determined;
+    from before the block (``state``) where there was none."""
+    good = _good(md, solved)
     L = _local(md, Q)
     if good.all():
-        return L, L[-1]
-    src = np.where(good, np.arange(1, N + 1)[:, None], 0)
+        return L
+    src = np.where(good, np.arange(1, len(Q) + 1)[:, None], 0)
     src = np.maximum.accumulate(src, axis=0)  # 0 = from before this block
-    T = np.concatenate([state.target[None], L], axis=0)[src, np.arange(B)]
-    carried = T[-1].copy()
+    return np.concatenate([state.target()[None], L], axis=0)[src, np.arange(md.B)]
+
+
+def _targets(md: _Model, base: F64, Q: F64, org: F64, solved: Bool, x0: F64, usable: Bool) -> F64:
+    """Prior targets (N, B, 3, 3), from data only (never from a solved pose).
+
+    ``base`` (:func:`_ffill`) carried forward, and for a body down to one marker whose
+    parent is determined, turned by the least rotation that points it at the marker: the
+    prior then holds the twist the marker cannot see, and does not fight the marker over
+    what it can. Never taking a solved pose is what keeps every frame independent of the
+    previous frame's solution, so a batch is one vectorised pass.
+    """
+    N = Q.shape[0]
+    par_ok = np.concatenate([solved, np.ones((N, 1), bool)], 1).take(md.par_or_self, axis=1)
     one = ~solved & par_ok & (md.parent >= 0) & (usable @ md.body_inc == 1)
-    if one.any():
-        n_i, b_i = np.nonzero(one)
-        # the body's single usable marker
-        slot = (usable[n_i[:, None], md.slot_marker[b_i]] & md.slot_is_marker[b_i]).argmax(1)
-        m = md.slot_marker[b_i, slot]
-        pi = md.parent[b_i]
-        Qp = Q[n_i, pi]
-        joint = org[n_i, pi] + (Qp @ md.jp[b_i][..., None])[..., 0]
-        d = ((x0[n_i, m] - joint)[:, None, :] @ Qp)[:, 0]  # in the parent's axes
-        v = (T[n_i, b_i] @ (md.u[m] - md.jc[b_i])[..., None])[..., 0]
-        d /= np.maximum(np.sqrt(_add(d * d, -1)), 1e-12)[:, None]
-        v /= np.maximum(np.sqrt(_add(v * v, -1)), 1e-12)[:, None]
-        c = _add(v * d, -1)
-        ax = np.cross(v, d)
-        K = (ax @ SKEW9).reshape(-1, 3, 3)
-        Rm = EYE + K + (K @ K) / np.maximum(1.0 + c, 1e-12)[:, None, None]
-        ok = c > -0.99  # nearly opposite: the least rotation is ill-defined; keep the target
-        T[n_i[ok], b_i[ok]] = Rm[ok] @ T[n_i[ok], b_i[ok]]
-    return T, carried
+    if not one.any():
+        return base
+    T = base.copy()
+    n_i, b_i = np.nonzero(one)
+    # the body's single usable marker
+    slot = (usable[n_i[:, None], md.slot_marker[b_i]] & md.slot_is_marker[b_i]).argmax(1)
+    m = md.slot_marker[b_i, slot]
+    pi = md.parent[b_i]
+    Qp = Q[n_i, pi]
+    joint = org[n_i, pi] + (Qp @ md.jp[b_i][..., None])[..., 0]
+    d = ((x0[n_i, m] - joint)[:, None, :] @ Qp)[:, 0]  # in the parent's axes
+    v = (T[n_i, b_i] @ (md.u[m] - md.jc[b_i])[..., None])[..., 0]
+    d /= np.maximum(np.sqrt(_add(d * d, -1)), 1e-12)[:, None]
+    v /= np.maximum(np.sqrt(_add(v * v, -1)), 1e-12)[:, None]
+    c = _add(v * d, -1)
+    K = (np.cross(v, d) @ SKEW9).reshape(-1, 3, 3)
+    Rm = EYE + K + (K @ K) / np.maximum(1.0 + c, 1e-12)[:, None, None]
+    ok = c > -0.99  # nearly opposite: the least rotation is ill-defined; keep the target
+    T[n_i[ok], b_i[ok]] = Rm[ok] @ T[n_i[ok], b_i[ok]]
+    return T
+
+
+def _good(md: _Model, solved: Bool) -> Bool:
+    """Bodies whose closed-form local rotation is known: they and their parent solved."""
+    ext = np.concatenate([solved, np.ones((solved.shape[0], 1), bool)], 1)
+    return solved & ext.take(md.par_or_self, axis=1)
 
 
 def _prior_err(md: _Model, Q: F64, T: F64) -> F64:
@@ -636,20 +682,15 @@ def _gn_step(
     wr = r * w[:, None, :]
     Rsub = wr @ md.sub  # (n, 3, B) weighted residual sums over subtrees
     y = np.concatenate([wr, Rsub], axis=-1)
-    # One product gives, per body, S (3 rows), T (9) and the rotation gradient (3).
-    z = (
-        np.concatenate(
-            [
-                wp,
-                (wp[:, :, None, :] * pts[:, None, :, :]).reshape(n, 9, -1),
-                pts[:, (1, 2, 0)] * y[:, (2, 0, 1)] - pts[:, (2, 0, 1)] * y[:, (1, 2, 0)],
-            ],
-            axis=1,
-        )
-        @ md.inc2
-    )  # (n, 15, B)
+    # One product sums, per body, S (3 rows), the outer products v wv (9, giving T) and
+    # v y (9, giving the gradient Σ v × y after contracting with the Levi-Civita symbol).
+    wy = np.concatenate([wp, y], axis=1)  # (n, 6, K)
+    z = np.concatenate([wp, (pts[:, :, None, :] * wy[:, None, :, :]).reshape(n, 18, -1)], 1)
+    z = z @ md.inc2  # (n, 21, B): rows S_i, then (i, j) of v_i wv_j and of v_i y_j
     S = z[:, :3]
-    Tt = z[:, 3:12].transpose(0, 2, 1).reshape(n, B, 3, 3)
+    zz = z[:, 3:].reshape(n, 3, 6, B)
+    Tt = zz[:, :, :3].transpose(0, 3, 1, 2)  # (n, B, 3, 3): Σ w v vᵀ
+    grad = _EPS9 @ zz[:, :, 3:].reshape(n, 9, B)  # (n, 3, B): Σ v × y
     dsum = Tt[..., 0, 0] + Tt[..., 1, 1] + (Tt[..., 2, 2] + damping)  # trace + damping
     sc = VT.take(md.pair_c_col, axis=2)  # (n, 3, L) segment vector of each ancestor pair
     Sb = S.take(md.pair_b, axis=2)
@@ -675,8 +716,12 @@ def _gn_step(
     H[md.h_flat(n)] = blk.reshape(-1)
     g = np.concatenate(
         [
-            Rsub.take(md.roots, axis=2).transpose(0, 2, 1).reshape(n, 3 * R),
-            z[:, 12:].transpose(0, 2, 1).reshape(n, 3 * B),
+            (
+                Rsub[:, :, md.roots[0]]
+                if R == 1
+                else Rsub.take(md.roots, axis=2).transpose(0, 2, 1).reshape(n, 3 * R)
+            ),
+            grad.transpose(0, 2, 1).reshape(n, 3 * B),
         ],
         axis=-1,
     )
@@ -685,7 +730,15 @@ def _gn_step(
         # gets -λe at b and +λe at the parent.
         le = e_pr * lam[..., None]
         g[:, 3 * R :] -= (le - md.c2p.T @ le).reshape(n, 3 * B)
-    return _solve(H.reshape(n, P, P), g)
+    H = H.reshape(n, P, P)
+    if md.R == 1:
+        return _solve(H, g)
+    # Trees share no marker: the normal matrix is block diagonal by tree, so each tree is
+    # its own (smaller) system; LU on R blocks costs about 1/R² of one over all of them.
+    step = np.empty((n, P))
+    for idx in md.tree_params:
+        step[:, idx] = _solve(H[:, idx[:, None], idx], g[:, idx])
+    return step
 
 
 def _solve_block(
@@ -697,33 +750,37 @@ def _solve_block(
     """
     N = x.shape[0]
     B, M, R = md.B, md.M, md.R
-    with np.errstate(invalid="ignore"):
-        vis = np.logical_and.reduce(np.abs(x) < _MAX_ABS, -1)  # NaN compares False
+    vis = np.logical_and.reduce(np.abs(x) < _MAX_ABS, -1)  # NaN compares False, silently
     x0 = np.where(vis[..., None], x, 0.0)
     xT = x0.transpose(0, 2, 1)  # (N, 3, M)
 
     # 1. rigidity screen: pairwise distances within a body do not depend on the pose.
     usable = vis
     if md.scr_i.size:
-        dv = x0.take(md.scr_i, axis=1) - x0.take(md.scr_k, axis=1)
-        dev = np.abs(np.sqrt(_add(dv * dv, -1)) - md.scr_d0)
-        both = vis.take(md.scr_i, axis=1) & vis.take(md.scr_k, axis=1)
-        good = both & (dev <= md.scr_tol)
-        nbad = (both & ~good) @ md.scr_inc
-        usable = vis & ~((nbad > 0) & (nbad >= good @ md.scr_inc))
+        dv = md.scr_diff @ x0  # (N, P, 3) marker differences of each pair
+        bad = np.abs(np.sqrt(_add(dv * dv, -1)) - md.scr_d0) > md.scr_tol
+        both = (vis @ md.scr_inc_T) > 1.5
+        bad &= both
+        if bad.any():
+            nbad = bad @ md.scr_inc
+            usable = vis & ~((nbad > 0) & (nbad >= (both ^ bad) @ md.scr_inc))
 
     # 2. closed-form start; prior targets; bodies left over take their target below the
     # nearest determined ancestor (parents first); root origins by linear least squares.
     Q, org, solved = _closed_form(md, st, x0, usable)
-    T, carried = _targets(md, Q, org, solved, x0, usable, state)
+    T: F64 | None = None
+    base: F64 | None = None
     if not solved.all():
+        base = _ffill(md, Q, solved, state)
+        T = _targets(md, base, Q, org, solved, x0, usable)
         need = ~solved
-        for level in md.levels:
-            nl = need[:, level]
-            if nl.any():
-                Qp = np.concatenate([Q, np.broadcast_to(EYE, (N, 1, 3, 3))], axis=1)
-                Qp = Qp.take(md.par_or_self[level], axis=1)
-                Q[:, level] = np.where(nl[..., None, None], Qp @ T[:, level], Q[:, level])
+        bodies = np.flatnonzero(_any(need, 0))
+        for d in sorted(set(md.depth[bodies].tolist())):  # parents first
+            level = bodies[md.depth[bodies] == d]
+            Qp = np.concatenate([Q, np.broadcast_to(EYE, (N, 1, 3, 3))], axis=1)
+            Qp = Qp.take(md.par_or_self[level], axis=1)
+            Q[:, level] = np.where(need[:, level, None, None], Qp @ T[:, level], Q[:, level])
+    Qk = Q  # the closed-form rotations (the GN never writes into this array)
     VT, pts = _fk(md, Q, np.zeros((N, 3, R)))
     wst = np.where(usable, md.w0, 0.0)
     sw = wst @ md.tree_inc  # (N, R)
@@ -734,32 +791,43 @@ def _solve_block(
     p /= np.maximum(sw, 1e-300)[:, None, :]
     held = sw <= 0  # (N, R): the tree has no marker at all this frame
     held_b = held.take(md.tree, axis=1)
+    any_held = bool(held.any())
 
     # 3. Gauss-Newton / IRLS on the frames still going (``a``; None = all, in order).
-    pts += p.take(md.pts_tree, axis=2)
+    pts += p if R == 1 else p.take(md.pts_tree, axis=2)
     r = xT - pts[:, :, :M]
     e2 = _add(r * r, 1)
     inl = usable
     iters = np.zeros(N, np.int64)
     prior_body = np.zeros((N, B), bool)
     a: NDArray[np.intp] | None = None
-    Qa, pa, va, xa, hb, ia, ita, Ta = Q, p, vis, xT, held_b, inl, iters, T
+    Qa, pa, va, xa, hb, ia, ita = Q, p, vis, xT, held_b, inl, iters
+    Ta = T
     lam_p = 1.0 / st.prior_sd**2
-    pts_f = pts
+    pts_f, e2_f = pts, e2
     for it in range(st.max_iter):
         n = Qa.shape[0]
-        w = np.where(ia, md.w0 * np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300))), 0.0)
-        pb = (ia @ md.body_inc <= st.prior_max_markers) & ~hb
+        if (e2 > md.hub2).any():  # Huber: down-weight large residuals (IRLS)
+            w = np.where(ia, md.w0 * np.minimum(1.0, np.sqrt(md.hub2 / np.maximum(e2, 1e-300))), 0)
+        else:
+            w = np.where(ia, md.w0, 0.0)
+        pb = ia @ md.body_inc <= st.prior_max_markers
+        if any_held:
+            pb &= ~hb
         lam = e_pr = None
         if pb.any():
             lam = np.where(pb, lam_p, 0.0)
+            if Ta is None:
+                base = _ffill(md, Qk, solved, state)
+                T = _targets(md, base, Qk, org, solved, x0, usable)
+                Ta = T if a is None else T[a]
             e_pr = _prior_err(md, Qa, Ta)
         step = _gn_step(md, Qa, VT, r, w, lam, e_pr, st.damping)
         dp = step[:, : 3 * R].reshape(n, R, 3).transpose(0, 2, 1)
         dr = step[:, 3 * R :].reshape(n, B, 3)
         ang = np.sqrt(_add(dr * dr, -1))
         amax = _max(ang, -1)
-        if (amax > st.max_step).any():  # trust region against bad starts
+        if amax.max() > st.max_step:  # trust region against bad starts
             sc = np.minimum(1.0, st.max_step / np.maximum(ang, 1e-300))
             dr = dr * sc[..., None]
             ang = ang * sc
@@ -773,8 +841,8 @@ def _solve_block(
         # against the robust cost and halved if it rose; small ones are in Gauss-Newton's
         # quadratic regime.
         worse = amax > st.retest_step
-        if worse.any():
-            e_n = None if lam is None else _prior_err(md, Qn, Ta)
+        if amax.max() > st.retest_step:
+            e_n = None if lam is None or Ta is None else _prior_err(md, Qn, Ta)
             cost0 = _cost(md, e2, ia, lam, e_pr)
             worse &= _cost(md, e2n, ia, lam, e_n) > cost0
             scale = np.ones(n)
@@ -790,7 +858,7 @@ def _solve_block(
                 rn[wi] = xa[wi] - ptsn[wi][:, :, :M]
                 e2n[wi] = _add(rn[wi] * rn[wi], 1)
                 lw = ew = None
-                if lam is not None:
+                if lam is not None and Ta is not None:
                     lw = lam[wi]
                     ew = _prior_err(md, Qn[wi], Ta[wi])
                 worse[wi] = _cost(md, e2n[wi], ia[wi], lw, ew) > cost0[wi]
@@ -807,7 +875,7 @@ def _solve_block(
         # Re-test the markers only once the pose has settled: far from the solution good
         # markers have large residuals, and rejecting them would lock in the wrong pose.
         new = va & (e2 < md.tau2)
-        if not (amax < st.retest_step).all():
+        if amax.max() >= st.retest_step:
             new = np.where((amax < st.retest_step)[:, None], new, ia)
         done = (amax < st.tol_rot) & (_max(_max(np.abs(dp), 2), 1) < st.tol_pos)
         done &= ~_any(new != ia, -1)
@@ -815,39 +883,37 @@ def _solve_block(
         if it == st.max_iter - 1:
             done[:] = True
         if a is None and done.all():
-            Q, p, inl, iters, prior_body, pts_f = Qa, pa, ia, ita, pb, pts
+            Q, p, inl, iters, prior_body, pts_f, e2_f = Qa, pa, ia, ita, pb, pts, e2
             break
         if a is None:  # first split: materialise the per-frame results
             a = np.arange(N)
-            inl, Q, p, pts_f = inl.copy(), Q.copy(), p.copy(), np.empty_like(pts)
+            inl, Q, p, pts_f, e2_f = inl.copy(), Q.copy(), p.copy(), np.empty_like(pts), e2.copy()
         if done.any():
             d = a[done]
-            Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d] = (
-                Qa[done], pa[done], ia[done], ita[done], pb[done], pts[done]
+            Q[d], p[d], inl[d], iters[d], prior_body[d], pts_f[d], e2_f[d] = (
+                Qa[done], pa[done], ia[done], ita[done], pb[done], pts[done], e2[done]
             )  # fmt: skip
             keep = ~done
             if not keep.any():
                 break
             a = a[keep]
-            Qa, pa, va, xa, hb, ia, ita, Ta = (
-                Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep], Ta[keep]
+            Qa, pa, va, xa, hb, ia, ita = (
+                Qa[keep], pa[keep], va[keep], xa[keep], hb[keep], ia[keep], ita[keep]
             )  # fmt: skip
+            if Ta is not None:
+                Ta = Ta[keep]
             VT, pts, r, e2 = VT[keep], pts[keep], r[keep], e2[keep]
 
     # 4. outputs.
     pts = pts_f.transpose(0, 2, 1)  # (N, M + B + J, 3)
-    d3 = x0 - pts[:, :M]
-    e2 = _add(d3 * d3, -1)
+    e2 = e2_f  # squared residuals at the final pose
     rejected = vis & ~inl
     ninl = inl @ md.body_inc
-    err = np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.maximum(ninl, 1.0))
-    err[ninl <= 0] = np.nan
-    flags = (
-        (ninl >= 2) * SOLVED_FROM_MARKERS
-        | (prior_body | held_b) * FROM_PRIOR
-        | (rejected @ md.body_inc > 0) * OUTLIER_REJECTED
-        | held_b * HELD
-    ).astype(np.uint8)
+    err = np.where(
+        ninl > 0, np.sqrt((np.where(inl, e2, 0.0) @ md.body_inc) / np.maximum(ninl, 1.0)), np.nan
+    )
+    flags = (ninl >= 2).view(np.uint8) | (prior_body.view(np.uint8) << 1)
+    flags |= ((rejected @ md.body_inc) > 0).view(np.uint8) << 2
     world = Q if md.rest_identity else Q @ md.rest
     quats = quat_from_matrix(np.concatenate([world, _local(md, Q)], axis=1))
     out: dict[str, NDArray[Any]] = {
@@ -862,17 +928,26 @@ def _solve_block(
         "n_used": _add(inl, -1, dtype=np.int64),
         "iterations": iters,
     }
-    if held.any():
+    if any_held:
         # A tree without any marker repeats its last pose (NaN before it ever had one).
+        flags |= held_b.view(np.uint8) * (HELD | FROM_PRIOR)
         src = np.maximum.accumulate(np.where(held, 0, np.arange(1, N + 1)[:, None]), axis=0)
         for k in _OUT_POSE:
-            v = np.concatenate([state.last[k][None], out[k]], axis=0)
+            v = np.concatenate([state.last(k)[None], out[k]], axis=0)
             tree = md.roots_tree if k == "root_positions" else md.tree
             if k == "joint_positions":
                 tree = md.tree.take(md.joint_child)
             out[k] = v[src.take(tree, axis=1), np.arange(len(tree))]
-    new_state = _State(target=carried, last={k: out[k][-1] for k in _OUT_POSE})
-    return out, new_state
+    # The next frame's state, lazily: the targets resolve only if a later frame needs them.
+    g_last = solved[-1] if solved[-1].all() else _good(md, solved[-1:])[0]
+    if g_last.all():  # the last frame alone fixes every body's target
+        nxt = _State(target=state._target, pending=(Qk[-1], g_last), md=md)
+    else:
+        if base is None:
+            base = _ffill(md, Qk, solved, state)
+        nxt = _State(target=base[-1], md=md)
+    nxt._last, nxt._row = out, -1
+    return out, nxt
 
 
 # ---------------------------------------------------------------------- public API

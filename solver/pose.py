@@ -20,8 +20,8 @@ Flags per body (bit set, ``uint8``):
 * :data:`FROM_PRIOR` - at most one marker was usable: the rotation comes from the joints
   to its neighbours and a pull towards the last local rotation its markers determined.
 * :data:`OUTLIER_REJECTED` - at least one of its seen markers was rejected as wrong.
-* :data:`HELD` - its whole tree had no usable marker: the previous pose is repeated
-  (or, before any pose was solved, the rest pose at the origin, with NaN outputs).
+* :data:`HELD` - its whole tree had no usable marker: the tree's last pose is repeated
+  (NaN before the tree was ever seen); ``FROM_PRIOR`` is set too.
 """
 
 from __future__ import annotations

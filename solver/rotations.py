@@ -105,15 +105,19 @@ def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
         determines the rotation about its long axis. One batched SVD over all sets.
     """
     sw = np.add.reduce(w, -1)
-    wn = w / np.maximum(sw, 1.0)[..., None]
-    abar = wn[..., None, :] @ a  # (..., 1, 3)
+    wn = w * (1.0 / np.maximum(sw, 1.0))[..., None]
+    abar = wn[..., None, :] @ a  # (..., 1, 3) centroids
     ybar = wn[..., None, :] @ y
     H = (a * wn[..., None]).swapaxes(-1, -2) @ y - abar.swapaxes(-1, -2) * ybar
     U, s, Vt = _svd(H)
-    U[..., :, 2] *= np.sign(_det(U @ Vt))[..., None]
-    R = (U @ Vt).swapaxes(-1, -2)
-    quality = np.where(sw >= 3, s[..., 1] / np.maximum(s[..., 0], 1e-300), 0.0)
-    origin = ybar[..., 0, :] - (abar @ R.swapaxes(-1, -2))[..., 0, :]
+    Rt = U @ Vt
+    flip = _det(Rt) < 0
+    if flip.any():  # a reflection fits better: turn the weakest axis round
+        U[..., :, 2] *= np.where(flip, -1.0, 1.0)[..., None]
+        Rt = U @ Vt
+    R = Rt.swapaxes(-1, -2)
+    quality = (sw >= 3) * (s[..., 1] / np.maximum(s[..., 0], 1e-300))
+    origin = ybar[..., 0, :] - (abar @ Rt)[..., 0, :]
     return R, origin, quality
 
 
