@@ -58,6 +58,7 @@ log = logging.getLogger("bonestream.serve")
 _MQTT_BACKOFF_START_S = 0.5
 _MQTT_BACKOFF_CAP_S = 10.0
 _TICK_S = 0.2
+_MAX_BATCH = 64  # frames solved in one call when a backlog built up
 
 
 def _lower_priority() -> None:
@@ -308,9 +309,14 @@ class Server:
                     if skip:
                         session.count("queue_dropped", skip)
                         session.count("received", skip)
-                payload, now = q.popleft()
                 before = session.counters["malformed"]
-                out = session.receive_frame(payload, now)
+                if session.state is State.TRACKING and len(q) > 1:
+                    # a backlog: solve it as one batch (several times the throughput)
+                    items = [q.popleft() for _ in range(min(len(q), _MAX_BATCH))]
+                    out = session.receive_frames(items)
+                else:
+                    payload, now = q.popleft()
+                    out = session.receive_frame(payload, now)
                 if session.counters["malformed"] != before:
                     self.bad_input(session.last_error)
                 self.dispatch(out)

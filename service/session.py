@@ -90,6 +90,8 @@ class PoseSolverLike(Protocol):
 
     def solve_frame(self, xyz: Any) -> PoseFrame: ...
 
+    def solve_take(self, markers: Any) -> Any: ...
+
 
 def make_pose_solver(skeleton: Skeleton) -> PoseSolverLike:
     """The pose solver for a locked skeleton.
@@ -425,6 +427,42 @@ class Session:
     def receive_frame(self, msg: P.Markers | bytes, now_ns: int) -> list[Outgoing]:
         """Take one markers payload received at ``now_ns`` (``clock`` time); see the
         ingest rules in the module docstring. Returns what to publish / run."""
+        m = self._admit(msg)
+        if m is None:
+            return self.take_outgoing()
+        if self.state is State.WAITING:
+            self.state = next_state(self.state, "frame")
+            self._start_calibrator(m)
+            self._message = "collecting motion: move every joint"
+            self._queue_status()
+        if self.state is State.CALIBRATING:
+            self._calibrate(m)
+        elif self.state is State.TRACKING:
+            self._track(m, now_ns)
+        return self.take_outgoing()
+
+    def receive_frames(self, items: list[tuple[P.Markers | bytes, int]]) -> list[Outgoing]:
+        """Several queued frames at once (a backlog), same rules as :meth:`receive_frame`.
+
+        While tracking, the frames are solved as one batch: the pose solver's batch path
+        gives the frame-by-frame results (to rounding) at several times the throughput,
+        which is what lets the service catch up after a stall instead of dropping frames.
+        """
+        if self.state is not State.TRACKING:
+            out: list[Outgoing] = []
+            for payload, now in items:
+                out.extend(self.receive_frame(payload, now))
+            return out
+        batch = []
+        for payload, now in items:
+            m = self._admit(payload)
+            if m is not None:
+                batch.append((m, now))
+        self._track_many(batch)
+        return self.take_outgoing()
+
+    def _admit(self, msg: P.Markers | bytes) -> P.Markers | None:
+        """Decode and apply the ingest rules (stage, late/duplicate); counts every case."""
         c = self.counters
         c["received"] += 1
         if not isinstance(msg, P.Markers):
@@ -433,26 +471,17 @@ class Session:
             except P.ProtocolError as exc:
                 c["malformed"] += 1
                 self.last_error = f"malformed markers frame: {exc}"
-                return self.take_outgoing()
+                return None
         if msg.stage != self.settings.stage:
             c["wrong_stage"] += 1
-            return self.take_outgoing()
+            return None
         if not self._accept_number(msg.frame):
             c["dropped"] += 1
-            return self.take_outgoing()
+            return None
         c["accepted"] += 1
         if msg.rate is not None and self._cal is None:
             self._rate = msg.rate
-        if self.state is State.WAITING:
-            self.state = next_state(self.state, "frame")
-            self._start_calibrator(msg)
-            self._message = "collecting motion: move every joint"
-            self._queue_status()
-        if self.state is State.CALIBRATING:
-            self._calibrate(msg)
-        elif self.state is State.TRACKING:
-            self._track(msg, now_ns)
-        return self.take_outgoing()
+        return msg
 
     def _accept_number(self, frame: int) -> bool:
         if self._newest is None or frame > self._newest:
@@ -614,20 +643,70 @@ class Session:
         )
         self._queue_status()
 
+    def _reorder_for(self, ids: tuple[str, ...]) -> Callable[[Any], NDArray[np.float64]]:
+        assert self._solver is not None
+        reorder = self._reorder.get(ids)
+        if reorder is None:
+            if len(self._reorder) > 64:
+                self._reorder.clear()
+            reorder = self._reorder[ids] = self._solver.order(ids)
+        return reorder
+
     def _track(self, msg: P.Markers, now_ns: int) -> None:
         assert self._solver is not None and self.skeleton is not None
-        reorder = self._reorder.get(msg.ids)
         try:
-            if reorder is None:
-                if len(self._reorder) > 64:
-                    self._reorder.clear()
-                reorder = self._reorder[msg.ids] = self._solver.order(msg.ids)
-            pf = self._solver.solve_frame(reorder(msg.xyz))
+            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(msg.xyz))
         except SolverError as exc:
             self.counters["solve_errors"] += 1
             self.last_error = f"frame {msg.frame}: {exc}"
             return
+        self._emit_pose(
+            msg,
+            now_ns,
+            pf.body_positions,
+            pf.local_rotations,
+            pf.body_rotations,
+            pf.joint_positions,
+            pf.err,
+        )
+
+    def _track_many(self, batch: list[tuple[P.Markers, int]]) -> None:
+        """Solve a run of frames in one call of the batch solver."""
+        if len(batch) <= 1:
+            for m, now in batch:
+                self._track(m, now)
+            return
+        assert self._solver is not None
+        try:
+            X = np.stack([self._reorder_for(m.ids)(m.xyz) for m, _ in batch])
+            poses = self._solver.solve_take(X)
+        except (SolverError, ValueError):
+            for m, now in batch:  # isolate the bad frame: one at a time
+                self._track(m, now)
+            return
+        for k, (m, now) in enumerate(batch):
+            self._emit_pose(
+                m,
+                now,
+                poses.body_positions[k],
+                poses.local_rotations[k],
+                poses.body_rotations[k],
+                poses.joint_positions[k],
+                poses.err[k],
+            )
+
+    def _emit_pose(
+        self,
+        msg: P.Markers,
+        now_ns: int,
+        pos: NDArray[np.float64],
+        rot: NDArray[np.float64],
+        wrot: NDArray[np.float64],
+        joints: NDArray[np.float64],
+        err: NDArray[np.float64],
+    ) -> None:
         skel = self.skeleton
+        assert skel is not None
         lat = self._clock() - now_ns
         self._latency.samples.append(lat)
         self.counters["poses"] += 1
@@ -638,11 +717,11 @@ class Session:
                 t_src=msg.t_src,
                 skel=skel.id,
                 sver=skel.skeleton_version,
-                pos=_f32(pf.body_positions),
-                rot=_f32(pf.local_rotations),
-                wrot=_f32(pf.body_rotations),
-                joints=_f32(pf.joint_positions),
-                err=_f32(pf.err),
+                pos=_f32(pos),
+                rot=_f32(rot),
+                wrot=_f32(wrot),
+                joints=_f32(joints),
+                err=_f32(err),
                 lat_ns=max(0, lat),
                 rate=msg.rate,
                 tc=msg.tc,

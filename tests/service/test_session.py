@@ -310,3 +310,24 @@ def test_calibration_fed_frame_by_frame_reaches_tracking(take) -> None:  # type:
     assert "calibrated" in events
     assert s.counters["refits"] >= 2
     assert np.nanmedian(np.stack([p.err for p in poses])) < 0.01
+
+
+def test_backlog_batch_gives_the_frame_by_frame_poses(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A backlog solved as one batch equals solving the frames one at a time, and late
+    frames inside the batch are still dropped and counted."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    one, many = Session(), Session()
+    for s in (one, many):
+        assert s.receive_command(cmd("load", path=str(src))).ok
+        s.take_outgoing()
+    msgs = list(frames(take, start=300, n=40, first_number=300))
+    ref = [p for m in msgs for p in of(P.Pose, one.receive_frame(m, NOW))]
+    batch = [(m, NOW) for m in msgs[:20]] + [(msgs[5], NOW)] + [(m, NOW) for m in msgs[20:]]
+    got = of(P.Pose, many.receive_frames(batch))
+    assert [p.frame for p in got] == [p.frame for p in ref]
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a.joints, b.joints, atol=1e-5)
+        np.testing.assert_allclose(a.wrot, b.wrot, atol=1e-5)
+    assert many.counters["dropped"] == 1
+    assert many.counters["received"] == 41 and many.counters["poses"] == 40
