@@ -16,10 +16,10 @@ ports, a temporary state directory holding the ground-truth skeleton of the synt
    produced a pose that reached the receiver. Drops are counted both at the receiver
    (missing poses) and by the service (``queue_dropped``, ``dropped`` counters).
 3. **Event-loop lag during refits.** ``recalibrate``, then the human take is fed at 120 Hz so
-   the service refits (in its worker process). The server exposes no loop-lag metric in
-   ``status``, so lag is measured from outside: ``status`` commands on the REP socket at
-   20 Hz, reply round-trip time recorded, compared with the same measurement while idle
-   tracking at 120 Hz. (If a future server reports ``loop_lag_ms`` in status, it is printed.)
+   the service refits (in its worker process). Lag is measured from outside too:
+   ``status`` commands on the REP socket at 20 Hz, reply round-trip time recorded,
+   compared with the same measurement while idle tracking at 120 Hz. The server's own ``loop_lag_ms`` from status (the overshoot of its
+   0.2 s ticker sleep) is printed too.
 
 The markers are the synthetic human take's frames in order (cycled); at rates above its
 120 Hz the same per-frame motion is simply played faster. Frame numbers increase across the
@@ -443,6 +443,8 @@ class Bench:
             r = self._read_reply(cid)
             res = r.result or {}
             lag = res.get("loop_lag_ms", res.get("loop_lag"))
+            if isinstance(lag, dict):  # the server reports {"last", "max_5s"} in ms
+                lag = lag.get("last")
             run.rtt.append(
                 (t_sent - t0, (t - t_sent) / 1e6, res.get("state", "?"),
                  bool(res.get("refit_running")), lag)

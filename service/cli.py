@@ -8,8 +8,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
+
+# Our matrices are tiny (3x3 batches, a 57x57 IK system): BLAS threading only adds
+# synchronisation and steals the second core from the event loop (measured in
+# benchmarks/bench_ik.py). Set before numpy is first imported; a user's setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # (command name, module under service.commands) in the order --help lists them.
 COMMANDS: tuple[tuple[str, str], ...] = (
