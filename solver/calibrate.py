@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import NotIdentifiableError, TooFewFramesError
-from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time
+from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time, fit_free_joints, pack_pairs
 from solver.preprocess import trim_and_select, validate_markers
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
@@ -198,7 +198,8 @@ def _fit_from_stats(
     step = max(1, int(np.ceil(T / settings.refit_max_frames)))
     ref_idx = np.arange(0, T, step)
     Yr = Y[ref_idx]
-    joint_traj = _refit_joints(Yr, bodies, tree, step)
+    start = _interpolated_starts(scores, tree, top_idx, ref_idx)
+    joint_traj = _refit_joints(Yr, bodies, tree, step, start)
     joint_traj = slide_hinges(Yr, bodies, tree, joint_traj)
     report.stage_seconds["joints"] = time.perf_counter() - t
     progress("rigid skeleton", 0.8)
@@ -209,21 +210,45 @@ def _fit_from_stats(
     return skel
 
 
+def _interpolated_starts(
+    scores: PairScores, tree: Tree, top_idx: IntArray, ref_idx: IntArray
+) -> Array | None:
+    """Each tree joint's topology-stage trajectory, interpolated onto the refit frames.
+
+    The topology stage already solved every candidate joint on a frame subsample; carried
+    over in time it is a start next to the answer, so the refit needs one run instead of
+    a run per start.
+    """
+    out = []
+    for p, c in tree.edges:
+        key = (min(p, c), max(p, c))
+        traj = scores.centres.get(key)
+        if traj is None:
+            return None
+        out.append(np.stack([np.interp(ref_idx, top_idx, traj[:, k]) for k in range(3)], 1))
+    return np.stack(out) if out else None
+
+
 def _refit_joints(
-    Y: Array, bodies: list[IntArray], tree: Tree, step: int = 1
+    Y: Array, bodies: list[IntArray], tree: Tree, step: int = 1, start: Array | None = None
 ) -> dict[tuple[int, int], Array]:
     """Step 3: refit every tree joint on (nearly) all frames; returns (F, 3) per edge.
 
     ``Y`` holds every ``step``-th frame. The smoothness pull towards neighbouring frames
     is a second difference, whose bias grows with the square of the frame spacing, so
-    its weight shrinks as ``1 / step**2``.
+    its weight shrinks as ``1 / step**2``. ``start`` (E, F, 3), when given, is the one
+    start used (see :func:`_interpolated_starts`); otherwise two starts are tried.
     """
     if not tree.edges:
         return {}
     pairs = list(tree.edges)
-    centres, _, _, _, _ = best_start_fit(
-        Y, bodies, pairs, starts="both", smooth=0.3 / step**2, distance_weight=REFIT_DISTANCE_WEIGHT
-    )
+    kw = {"smooth": 0.3 / step**2, "distance_weight": REFIT_DISTANCE_WEIGHT}
+    if start is not None:
+        groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
+        X, W, _ = pack_pairs(Y, groups)
+        centres = fit_free_joints(X, W, start, **kw).centres
+    else:
+        centres, _, _, _, _ = best_start_fit(Y, bodies, pairs, starts="both", **kw)
     return {e: centres[k] for k, e in enumerate(pairs)}
 
 

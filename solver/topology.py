@@ -10,7 +10,7 @@ for a human is the pelvis or trunk.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,7 @@ class PairScores:
     score: Array  # DoF-corrected RMS residual, metres
     rms: Array  # raw RMS residual, metres
     mean_distance: Array  # mean joint-to-marker distance, metres
+    centres: dict[tuple[int, int], Array] = field(default_factory=dict)  # (a<b) -> (F, 3)
 
 
 def best_start_fit(
@@ -141,16 +142,16 @@ def score_pairs(markers: Array, bodies: list[IntArray]) -> PairScores:
     score = np.full((B, B), np.inf)
     rms = np.full((B, B), np.inf)
     dist = np.full((B, B), np.inf)
+    centres: dict[tuple[int, int], Array] = {}
     if pairs:
-        _, r, s, d, _ = best_start_fit(markers, bodies, pairs)
-        # Pairs with three markers or fewer are not scored by the free point alone: fall
-        # back to the raw residual inflated by the noise it cannot see (handled later).
+        c, r, s, d, _ = best_start_fit(markers, bodies, pairs)
         for k, (a, b) in enumerate(pairs):
+            centres[(a, b)] = c[k]
             sk = s[k] if np.isfinite(s[k]) else np.inf
             score[a, b] = score[b, a] = sk
             rms[a, b] = rms[b, a] = r[k]
             dist[a, b] = dist[b, a] = d[k]
-    return PairScores(score, rms, dist)
+    return PairScores(score, rms, dist, centres)
 
 
 @dataclass(frozen=True)
