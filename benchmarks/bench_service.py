@@ -18,8 +18,8 @@ ports, a temporary state directory holding the ground-truth skeleton of the synt
 3. **Event-loop lag during refits.** ``recalibrate``, then the human take is fed at 120 Hz so
    the service refits (in its worker process). Lag is measured from outside too:
    ``status`` commands on the REP socket at 20 Hz, reply round-trip time recorded,
-   compared with the same measurement while idle tracking at 120 Hz. The server's own ``loop_lag_ms`` from status (the overshoot of its
-   0.2 s ticker sleep) is printed too.
+   compared with the same measurement while idle tracking at 120 Hz. The server's own
+   ``loop_lag_ms`` from status (the overshoot of its 0.2 s ticker sleep) is printed too.
 
 The markers are the synthetic human take's frames in order (cycled); at rates above its
 120 Hz the same per-frame motion is simply played faster. Frame numbers increase across the
