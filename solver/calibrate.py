@@ -327,13 +327,6 @@ def slide_hinges(
     return out
 
 
-def _distance_rms(centre: Array, markers: Array) -> float:
-    """RMS over markers and frames of |c_t - m_i(t)| about each marker's mean distance."""
-    d = np.linalg.norm(markers - centre[:, None], axis=2)
-    dev = d - np.nanmean(d, axis=0)
-    return float(np.sqrt(np.nanmean(dev**2)))
-
-
 def nan_centroid_points(points: Array) -> Array:
     from solver.jointfit import nan_centroid
 

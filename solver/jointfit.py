@@ -190,25 +190,6 @@ def inv3(H: Array) -> Array:
     return out.reshape(H.shape)
 
 
-def solve3(H: Array, g: Array) -> Array:
-    """Solve many symmetric 3x3 systems ``H x = g`` by the adjugate."""
-    a, b, c = H[..., 0, 0], H[..., 0, 1], H[..., 0, 2]
-    e, f, i = H[..., 1, 1], H[..., 1, 2], H[..., 2, 2]
-    A = e * i - f * f
-    B = c * f - b * i
-    C = b * f - c * e
-    E = a * i - c * c
-    F = b * c - a * f
-    I_ = a * e - b * b
-    det = a * A + b * B + c * C
-    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
-    g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
-    x0 = (A * g0 + B * g1 + C * g2) / det
-    x1 = (B * g0 + E * g1 + F * g2) / det
-    x2 = (C * g0 + F * g1 + I_ * g2) / det
-    return np.stack([x0, x1, x2], axis=-1)
-
-
 def dof_corrected(fit: FreeJointFit, distance_weight: float = DISTANCE_WEIGHT) -> Array:
     """Edge score: DoF-corrected variance plus the distance term, as an RMS (metres).
 

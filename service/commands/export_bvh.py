@@ -14,7 +14,8 @@ import argparse
 import time
 from pathlib import Path
 
-from service.commands.solve import Progress, load_inputs, solve_take_file
+from service.commands.progress import ProgressBar
+from service.commands.solve import load_inputs, solve_take_file
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
                 "(bonestream solve without --axes)"
             )
     else:
-        poses = solve_take_file(take, skel, progress=Progress("frames"), notes=sys.stderr)
+        poses = solve_take_file(take, skel, progress=ProgressBar("frames").frames, notes=sys.stderr)
     write_bvh(
         out,
         skel,

@@ -4,36 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
+from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, fit_with_report
 from solver.skeleton import Skeleton
-
-
-class ProgressBar:
-    """A progress bar on stderr: redrawn in place on a terminal, one line per stage
-    otherwise (logs, CI)."""
-
-    def __init__(self, stream: TextIO | None = None, width: int = 30) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.width = width
-        self.t0 = time.perf_counter()
-        self.tty = self.stream.isatty()
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        n = round(fraction * self.width)
-        bar = "#" * n + "-" * (self.width - n)
-        line = f"[{bar}] {fraction * 100:5.1f}% {stage:<16} {time.perf_counter() - self.t0:6.1f}s"
-        if self.tty:
-            self.stream.write("\r" + line)
-            if fraction >= 1.0:
-                self.stream.write("\n")
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
 
 
 def summary(skel: Skeleton, report: FitReport) -> str:
@@ -73,8 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     take = load_take(args.recording)
     bar = ProgressBar()
-    bar("reading", 0.0)
-    skel, report = fit_with_report(take.markers, take.rate, take.labels, progress=bar)
+    bar.stage("reading", 0.0)
+    skel, report = fit_with_report(take.markers, take.rate, take.labels, progress=bar.stage)
     out = Path(args.out)
     skel.save(out)
     doc: dict[str, Any] = report.to_dict()

@@ -15,39 +15,14 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
+from service.commands.progress import ProgressBar
+
 if TYPE_CHECKING:
     from replay_tools.take import Take
     from solver.pose import Poses
     from solver.skeleton import Skeleton
 
 AXES = ("native", "yup", "unity", "unreal")
-
-
-class Progress:
-    """``[#####-----]  42.0%  1234/2938 frames  3.1 s`` on stderr (one line per update when
-    stderr is not a terminal, at most every ``every`` seconds)."""
-
-    def __init__(self, label: str, stream: TextIO | None = None, every: float = 0.2) -> None:
-        self.label = label
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty()
-        self.t0 = time.perf_counter()
-        self.last = -1.0
-        self.every = every
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter() - self.t0
-        if done < total and now - self.last < self.every:
-            return
-        self.last = now
-        frac = done / total if total else 1.0
-        bar = "#" * round(30 * frac)
-        line = f"[{bar:-<30}] {frac * 100:5.1f}% {done}/{total} {self.label} {now:6.1f} s"
-        if self.tty:
-            self.stream.write("\r" + line + ("\n" if done >= total else ""))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
 
 
 def load_inputs(recording: str | Path, skeleton: str | Path) -> tuple[Take, Skeleton]:
@@ -138,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--out must end in .npz or .csv, got {str(out)!r}")
     take, skel = load_inputs(args.recording, args.skeleton)
     t0 = time.perf_counter()
-    poses = solve_to_file(take, skel, out, axes=args.axes, progress=Progress("frames"))
+    poses = solve_to_file(take, skel, out, axes=args.axes, progress=ProgressBar("frames").frames)
     print(summary(poses, time.perf_counter() - t0))
     print(f"poses ({args.axes} axes) written to {out}")
     return 0
