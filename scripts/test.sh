@@ -4,6 +4,8 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh || exit 1
+# as in the service (service/cli.py): tiny matrices, BLAS threads only add contention
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/ruff check . || exit 1
 .venv/bin/python -m pytest -q "$@"
 rc=$?

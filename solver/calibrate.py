@@ -246,7 +246,9 @@ def _refit_joints(
     if start is not None:
         groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
         X, W, _ = pack_pairs(Y, groups)
-        centres = fit_free_joints(X, W, start, **kw).centres
+        # more iterations than the default: from one start the result must not depend on
+        # where the subsample grid fell (refits of a sliding window have to agree)
+        centres = fit_free_joints(X, W, start, n_iter=40, **kw).centres
     else:
         centres, _, _, _, _ = best_start_fit(Y, bodies, pairs, starts="both", **kw)
     return {e: centres[k] for k, e in enumerate(pairs)}
@@ -647,26 +649,30 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
     if set(ka) != set(kb):
         return False
     name_map = {ka[k].name: kb[k].name for k in ka}
-    jb = {(j.parent, j.child): j for j in b.joints}
+    # joints as unordered body pairs: a refit may root the same tree elsewhere
+    jb = {frozenset((j.parent, j.child)): j for j in b.joints}
     changes = []
     for j in a.joints:
-        other = jb.get((name_map[j.parent], name_map[j.child]))
+        other = jb.get(frozenset((name_map[j.parent], name_map[j.child])))
         if other is None or not (j.identifiable and other.identifiable):
             return False
-        d = _joint_marker_distances(a, j) - _joint_marker_distances(b, other)
-        changes.append(float(np.max(np.abs(d))))
+        da = _joint_marker_distances(a, j)
+        db = _joint_marker_distances(b, other)
+        d = [da[body] - db[name_map[body]] for body in da]
+        changes.append(float(np.max(np.abs(np.concatenate(d)))))
     if not changes:
         return True
     return float(np.median(changes)) <= tol and float(np.percentile(changes, 90)) <= 3 * tol
 
 
-def _joint_marker_distances(s: Skeleton, j: Joint) -> Array:
+def _joint_marker_distances(s: Skeleton, j: Joint) -> dict[str, Array]:
+    """Body name -> distances from joint ``j`` to that body's markers (sorted labels)."""
     mm = s.marker_map
-    out = []
+    out = {}
     for body, off in ((j.parent, j.offset_in_parent), (j.child, j.offset_in_child)):
         labels = sorted(s.bodies[s.body_index[body]].markers)
-        out.extend(np.linalg.norm(np.subtract(mm[m].offset, off)) for m in labels)
-    return np.array(out)
+        out[body] = np.array([np.linalg.norm(np.subtract(mm[m].offset, off)) for m in labels])
+    return out
 
 
 __all__ = [
