@@ -45,8 +45,9 @@ def test_human_joint_centres_and_bones(human) -> None:
 
 
 @pytest.mark.xfail(
-    reason="issue target not reached: median joint error 8-12 mm over seeds 0-2 (target 5 mm); "
-    "knees/elbows slide along the hinge axis, clavicles have small ROM",
+    reason="issue target not reached: median joint error 5.6 mm on seed 0, worst 41 mm "
+    "(targets 5 and 10 mm); knees/elbows slide along the hinge axis, clavicles have "
+    "small ROM",
     strict=False,
 )
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
