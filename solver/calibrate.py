@@ -18,11 +18,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import NotIdentifiableError, TooFewFramesError
 from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time, fit_free_joints, pack_pairs
 from solver.preprocess import trim_and_select, validate_markers
+from solver.rigid_frames import body_frames
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
 from solver.topology import (
@@ -271,15 +273,11 @@ def slide_hinges(
     to that point (median over frames, at most 15 cm). Ball joints, joints that barely
     moved and joints of leaf bodies (no bone line beyond them) are left alone.
     """
-    from scipy.spatial.transform import Rotation
-
-    from solver.rigid_frames import body_frames
-
     edges = list(tree.edges)
     frames = {}
     for b in range(len(bodies)):
-        # markers alone where they define a frame: a misplaced hinge centre must not
-        # distort the very rotations used to find the hinge
+        # markers and joints together: three nearly collinear skin markers alone give
+        # frames too noisy to tell a hinge (measured ratio 0.40-0.50 instead of 0.32-0.36)
         mine = [joint_traj[e] for e in edges if b in e]
         pts = np.concatenate([Y[:, bodies[b]], *(j[:, None] for j in mine)], axis=1)
         R, t, ok, shape = body_frames(pts)
