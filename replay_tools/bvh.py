@@ -36,8 +36,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from replay_tools.atomic import atomic_write_bytes
 from replay_tools.errors import ReaderError
-from replay_tools.poses_io import _atomic_write
 from solver.axes import convert_quaternions, get_preset
 from solver.pose import Poses
 from solver.rotations import matrix_from_quat
@@ -233,7 +233,7 @@ def write_bvh(
             buf.append(row_fmt.format(*row.tolist()))
         text += "\n".join(buf) + "\n"
     p = Path(path)
-    _atomic_write(p, text.encode("ascii", errors="replace"))
+    atomic_write_bytes(p, text.encode("ascii", errors="replace"))
     return p
 
 

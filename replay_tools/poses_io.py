@@ -25,12 +25,12 @@ import csv
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from replay_tools.atomic import atomic_write_bytes
 from replay_tools.errors import ReaderError
 from solver.pose import FLAG_NAMES, Poses
 
@@ -77,9 +77,9 @@ def save_poses(
         payload.update({k: np.array(getattr(poses, k), dtype=str).reshape(-1) for k in _NAMES})
         payload.update({k: np.asarray(getattr(poses, k)) for k in _ARRAYS})
         np.savez_compressed(buf, **payload)
-        _atomic_write(p, buf.getvalue())
+        atomic_write_bytes(p, buf.getvalue())
     elif ext == ".csv":
-        _atomic_write(p, _csv_text(poses).encode("utf-8"))
+        atomic_write_bytes(p, _csv_text(poses).encode("utf-8"))
     else:
         raise ReaderError(f"{p}: cannot write poses as {ext!r}; use .npz or .csv")
     return p
@@ -146,16 +146,3 @@ def _csv_text(poses: Poses) -> str:
         text = text.replace("nan,", ",").replace(",nan\n", ",\n")
         out.write(text)
     return out.getvalue()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -28,13 +28,13 @@ from __future__ import annotations
 import io
 import os
 import re
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from replay_tools.atomic import atomic_write_bytes
 from replay_tools.c3d import listing, resolve_length_scale, unique_labels
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
@@ -381,16 +381,4 @@ def write_trc(
             "",
         ]
     )
-    if not p.parent.is_dir():
-        raise FileNotFoundError(f"{p}: the directory {p.parent} does not exist")
-    tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with tmp.open("w", encoding="utf-8", newline="\n") as f:
-            f.write(header)
-            f.write(rows)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(p, (header + rows).encode("utf-8"))

@@ -358,6 +358,8 @@ def test_write_read_round_trip_property(
     """Any gaps, any frame numbering: what read_c3d gives back is what was written."""
     data[0] = np.nan_to_num(data[0], nan=0.5)  # every marker seen once: none dropped
     data[:, :, 0] += np.arange(data.shape[1])  # spread the markers: a human-sized volume
+    # distinct trajectories: the reader drops a duplicated one by design (tested apart)
+    data[0, :, 2] = 0.1 + 0.7 * np.arange(data.shape[1])
     data[np.isnan(data).any(axis=2)] = np.nan
     path = tmp_path_factory.mktemp("rt") / "p.c3d"
     labels = [f"M{i}" for i in range(data.shape[1])]
