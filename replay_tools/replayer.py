@@ -62,7 +62,27 @@ class Sender(Protocol):
     def close(self) -> None: ...
 
 
-class ZmqPubSender:
+class _ZmqSender:
+    """What the ZeroMQ senders share: a socket of ``kind`` with a linger, the topic
+    framing of ``send`` and ``close`` (the context too when we made it)."""
+
+    def __init__(self, kind: int, context: zmq.Context[Any] | None, linger_s: float) -> None:
+        self._own_ctx = context is None
+        self._ctx = context or zmq.Context()
+        self.socket = self._ctx.socket(kind)
+        # On close, give queued frames this long to reach the peer, then drop them.
+        self.socket.setsockopt(zmq.LINGER, int(linger_s * 1000))
+
+    def send(self, m: P.Markers, t_pub: int) -> None:
+        self.socket.send_multipart((P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub)))
+
+    def close(self) -> None:
+        self.socket.close()
+        if self._own_ctx:
+            self._ctx.term()
+
+
+class ZmqPubSender(_ZmqSender):
     """Bind an XPUB socket and publish ``[topic, payload]`` multipart messages.
 
     XPUB rather than PUB so :meth:`wait_for_subscribers` can see a subscription arrive:
@@ -80,12 +100,8 @@ class ZmqPubSender:
         sndhwm: int = 100_000,
         linger_s: float = 5.0,
     ) -> None:
-        self._own_ctx = context is None
-        self._ctx = context or zmq.Context()
-        self.socket = self._ctx.socket(zmq.XPUB)
+        super().__init__(zmq.XPUB, context, linger_s)
         self.socket.setsockopt(zmq.SNDHWM, sndhwm)
-        # On close, give queued frames this long to reach subscribers, then drop them.
-        self.socket.setsockopt(zmq.LINGER, int(linger_s * 1000))
         try:
             self.socket.bind(address)
         except zmq.ZMQError as exc:
@@ -118,40 +134,21 @@ class ZmqPubSender:
             elif msg[:1] == b"\x00":
                 self.subscriptions = max(0, self.subscriptions - 1)
 
-    def send(self, m: P.Markers, t_pub: int) -> None:
-        self.socket.send_multipart((P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub)))
 
-    def close(self) -> None:
-        self.socket.close()
-        if self._own_ctx:
-            self._ctx.term()
-
-
-class ZmqPushSender:
+class ZmqPushSender(_ZmqSender):
     """Connect a PUSH socket (to a bound PULL). Blocks instead of dropping when the peer
     is slow, so ``--fast`` replays are lossless this way."""
 
     def __init__(
         self, address: str, *, context: zmq.Context[Any] | None = None, linger_s: float = 5.0
     ) -> None:
-        self._own_ctx = context is None
-        self._ctx = context or zmq.Context()
-        self.socket = self._ctx.socket(zmq.PUSH)
-        self.socket.setsockopt(zmq.LINGER, int(linger_s * 1000))
+        super().__init__(zmq.PUSH, context, linger_s)
         try:
             self.socket.connect(address)
         except zmq.ZMQError as exc:
             self.socket.close(0)
             raise OSError(f"cannot connect {address}: {exc}") from exc
         self.endpoint = address
-
-    def send(self, m: P.Markers, t_pub: int) -> None:
-        self.socket.send_multipart((P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub)))
-
-    def close(self) -> None:
-        self.socket.close()
-        if self._own_ctx:
-            self._ctx.term()
 
 
 class OscSender:
