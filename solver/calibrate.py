@@ -244,15 +244,19 @@ def _refit_joints(
     if not tree.edges:
         return {}
     pairs = list(tree.edges)
-    kw = {"smooth": 0.3 / step**2, "distance_weight": REFIT_DISTANCE_WEIGHT}
+    smooth = 0.3 / step**2
     if start is not None:
         groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
         X, W, _ = pack_pairs(Y, groups)
         # more iterations than the default: from one start the result must not depend on
         # where the subsample grid fell (refits of a sliding window have to agree)
-        centres = fit_free_joints(X, W, start, n_iter=40, **kw).centres
+        centres = fit_free_joints(
+            X, W, start, n_iter=40, smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
+        ).centres
     else:
-        centres, _, _, _, _ = best_start_fit(Y, bodies, pairs, starts="both", **kw)
+        centres, _, _, _, _ = best_start_fit(
+            Y, bodies, pairs, starts="both", smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
+        )
     return {e: centres[k] for k, e in enumerate(pairs)}
 
 
@@ -274,7 +278,7 @@ def slide_hinges(
     moved and joints of leaf bodies (no bone line beyond them) are left alone.
     """
     edges = list(tree.edges)
-    frames = {}
+    frames: dict[int, tuple[Array, Array, NDArray[np.bool_]] | None] = {}
     for b in range(len(bodies)):
         # markers and joints together: three nearly collinear skin markers alone give
         # frames too noisy to tell a hinge (measured ratio 0.40-0.50 instead of 0.32-0.36)
@@ -284,10 +288,11 @@ def slide_hinges(
         frames[b] = (R, t, ok) if shape is not None and ok.sum() >= 20 else None
     out = dict(joint_traj)
     for p, c in edges:
-        if frames[p] is None or frames[c] is None:
+        fp, fc = frames[p], frames[c]
+        if fp is None or fc is None:
             continue
-        Rp, _, okp = frames[p]
-        Rc, _, okc = frames[c]
+        Rp, _, okp = fp
+        Rc, _, okc = fc
         ok = okp & okc
         if ok.sum() < 20:
             continue
@@ -432,20 +437,19 @@ def _build_skeleton(
     # Bones: median over frames of joint-to-joint distances on each body.
     bones = []
     for b in order:
-        mine = [e for e in edges if b in e]
-        prox = [e for e in mine if e[1] == b]
-        dist = [e for e in mine if e[0] == b]
-        if prox:
-            starts = prox
-        elif len(dist) >= 2:
-            starts, dist = dist[:1], dist[1:]
+        touching = [e for e in edges if b in e]
+        proximal_edges = [e for e in touching if e[1] == b]
+        distal_edges = [e for e in touching if e[0] == b]
+        if proximal_edges:
+            first = proximal_edges[0]
+        elif len(distal_edges) >= 2:  # the root: bones run from its first distal joint
+            first, distal_edges = distal_edges[0], distal_edges[1:]
         else:
             continue
-        s = starts[0]
-        for e in dist:
-            d = np.linalg.norm(joint_traj[e] - joint_traj[s], axis=1)
+        for e in distal_edges:
+            d = np.linalg.norm(joint_traj[e] - joint_traj[first], axis=1)
             bones.append(
-                Bone(name_of[b], _jname(s, name_of), _jname(e, name_of), float(np.nanmedian(d)))
+                Bone(name_of[b], _jname(first, name_of), _jname(e, name_of), float(np.nanmedian(d)))
             )
     report.cut_edges = [(name_of[a], name_of[b]) for a, b in tree.cut]
     report.pair_scores_m = [[float(scores.score[a, b]) for b in order] for a in order]

@@ -68,7 +68,7 @@ def pack_pairs(
     W = np.zeros((P, F, N))
     for p, g in enumerate(groups):
         sub = markers[:, g]
-        seen = np.isfinite(sub).all(axis=2)
+        seen = np.all(np.isfinite(sub), axis=2)
         X[p, :, : len(g)] = np.where(seen[..., None], sub, 0.0)
         W[p, :, : len(g)] = seen
     return X, W, np.array([len(g) for g in groups], np.intp)
@@ -206,7 +206,7 @@ def dof_corrected(fit: FreeJointFit, distance_weight: float = DISTANCE_WEIGHT) -
 
 def nan_centroid(points: Array) -> Array:
     """(T, n, 3) -> (T, 3) centroid of the seen points, NaN where none is seen."""
-    seen = np.isfinite(points).all(axis=2)
+    seen = np.all(np.isfinite(points), axis=2)
     s = np.where(seen[..., None], points, 0.0).sum(axis=1)
     k = seen.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -217,7 +217,7 @@ def nan_centroid(points: Array) -> Array:
 
 def fill_nan_time(x: Array) -> Array:
     """Fill NaN rows of a (F, 3) series by nearest-neighbour in time (for starts only)."""
-    ok = np.isfinite(x).all(axis=1)
+    ok = np.all(np.isfinite(x), axis=1)
     if ok.all():
         return x
     if not ok.any():
@@ -257,7 +257,7 @@ def sphere_fit_start(anchor: Array, moving: Array, frame: BodyFrame | None = Non
     R, t, ok = fr
     y = np.einsum("tji,tnj->tni", R, moving - t[:, None])[ok]  # into anchor frame
     n = moving.shape[1]
-    good = np.isfinite(y).all(axis=2)  # (F', n)
+    good = np.all(np.isfinite(y), axis=2)  # (F', n)
     if (good.sum(axis=0) >= 10).sum() == 0:
         return None
     # Stack every (frame, marker) sample as one row: [2 y, one-hot marker] . [p, k] = |y|^2

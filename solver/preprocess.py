@@ -50,7 +50,7 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
             f"{T} frames ({T / rate:.2f} s at {rate:g} Hz) are too few to calibrate; "
             f"need at least {need} ({need / rate:.1f} s) of the performer moving"
         )
-    seen = np.isfinite(X).all(axis=2)
+    seen = np.all(np.isfinite(X), axis=2)
     if not seen.any():
         raise BadInputError("no marker is ever seen in this take (all samples missing)")
     X[~seen] = np.nan
@@ -83,7 +83,7 @@ class Cleaned:
 
 def trim_and_select(X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5) -> Cleaned:
     """Trim ``trim`` frames at both ends of every visible stretch; drop rarely-seen markers."""
-    seen = np.isfinite(X).all(axis=2)
+    seen = np.all(np.isfinite(X), axis=2)
     T = seen.shape[0]
     keep = seen.copy()
     for k in range(1, trim + 1):  # loop over the trim width, not over frames

@@ -33,7 +33,7 @@ def kabsch(
     obs = np.asarray(obs, np.float64)
     T, n, _ = obs.shape
     ref_b = np.broadcast_to(ref, (T, n, 3))
-    seen = np.isfinite(obs).all(axis=2) & np.isfinite(ref_b).all(axis=2)
+    seen = np.all(np.isfinite(obs), axis=2) & np.all(np.isfinite(ref_b), axis=2)
     w = seen.astype(np.float64)
     if weights is not None:
         w = w * np.broadcast_to(weights, (T, n))

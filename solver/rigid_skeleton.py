@@ -41,7 +41,7 @@ class BodyShape:
 
 def choose_rest_frame(markers: Array) -> int:
     """The frame, among those seeing the most markers, closest to the median posture."""
-    seen = np.isfinite(markers).all(axis=2)
+    seen = np.all(np.isfinite(markers), axis=2)
     count = seen.sum(axis=1)
     cand = np.flatnonzero(count >= count.max() * 0.98 - 1e-9)
     if cand.size > 2000:
@@ -66,7 +66,7 @@ def fit_body_shape(
     shape = reference_shape(pts)
     if shape is None:
         # No frame sees every point: anchor on the most-seen frame, fill from the others.
-        cnt = np.isfinite(pts).all(axis=2).sum(axis=1)
+        cnt = np.all(np.isfinite(pts), axis=2).sum(axis=1)
         f0 = int(np.argmax(cnt))
         shape = pts[f0].copy()
         R, t, ok = kabsch(shape, pts)
@@ -75,13 +75,15 @@ def fit_body_shape(
             med = np.nanmedian(local, axis=0)
         shape = np.where(np.isfinite(shape), shape, med)
         shape = shape - np.nanmean(shape, axis=0)
-    R, t, ok = kabsch(shape, pts) if n >= 3 else (np.tile(np.eye(3), (T, 1, 1)), None, None)
-    if ok is None or not ok.any():
-        ok = np.zeros(T, bool)
+    if n >= 3:
+        R, t, ok = kabsch(shape, pts)
+    else:  # fewer than three points carry no frame
+        R, t, ok = np.tile(np.eye(3), (T, 1, 1)), np.full((T, 3), np.nan), np.zeros(T, bool)
+    if not ok.any():
         R = np.tile(np.eye(3), (T, 1, 1))
     # residual spread per marker (how much it wobbled on the body)
     if ok.any():
-        pred = np.einsum("tij,nj->tni", R[ok], shape) + t[ok][:, None]  # type: ignore[index]
+        pred = np.einsum("tij,nj->tni", R[ok], shape) + t[ok][:, None]
         res = np.linalg.norm(pred - pts[ok], axis=2)
         with np.errstate(all="ignore"):
             sd = np.sqrt(np.nanmean(res[:, :m] ** 2, axis=0))
@@ -96,7 +98,7 @@ def fit_body_shape(
         world_shape = shape @ Rrest.T
         # translate so positions equal the rest frame's observation where seen
         obs = pts[rf]
-        good = np.isfinite(obs).all(axis=1)
+        good = np.all(np.isfinite(obs), axis=1)
         shift = (obs[good] - world_shape[good]).mean(axis=0)
         world_shape = world_shape + shift
     else:
@@ -120,7 +122,7 @@ def fit_body_shape(
 
 
 def _two_point_shape(pts: Array, rest_frame: int) -> Array:
-    seen = np.isfinite(pts).all(axis=2)
+    seen = np.all(np.isfinite(pts), axis=2)
     both = np.flatnonzero(seen.all(axis=1))
     if both.size == 0:
         return np.nan_to_num(pts[rest_frame])
@@ -174,7 +176,7 @@ def joint_motion(
         return _frame_free_motion(joint, child_points, parent_points)
     cen = _nanmean_points(pts)
     v = cen - joint
-    good = ok & np.isfinite(v).all(axis=1)
+    good = ok & np.all(np.isfinite(v), axis=1)
     if good.sum() < 10:
         return JointMotion(0.0, 0.0, 0.0, False, None)
     loc = np.einsum("tji,tj->ti", R[good], v[good])
@@ -202,7 +204,7 @@ def joint_motion(
 
 
 def _nanmean_points(pts: Array) -> Array:
-    seen = np.isfinite(pts).all(axis=2)
+    seen = np.all(np.isfinite(pts), axis=2)
     s = np.where(seen[..., None], pts, 0.0).sum(axis=1)
     k = seen.sum(axis=1)
     with np.errstate(all="ignore"):
@@ -215,7 +217,7 @@ def _frame_free_motion(joint: Array, child_points: Array, parent_points: Array) 
     """Neither side has a rigid frame: use the range of the angle at the joint."""
     a = _nanmean_points(child_points) - joint
     b = _nanmean_points(parent_points) - joint
-    good = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+    good = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1)
     if good.sum() < 10:
         return JointMotion(0.0, 0.0, 0.0, False, None)
     cosang = (a[good] * b[good]).sum(axis=1) / (

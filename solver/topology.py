@@ -207,8 +207,8 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
     ok_w = e_w < big
     med_w = float(np.median(e_w[ok_w])) if ok_w.any() else 0.0
     med_d = float(np.median(e_dist[np.isfinite(e_dist)])) if np.isfinite(e_dist).any() else 0
-    keep = []
-    cut = []
+    keep: list[tuple[int, int]] = []
+    cut: list[tuple[int, int]] = []
     for (a, b), s, d in zip(edges, e_w, e_dist, strict=True):
         # an edge the spanning tree needed only to connect (never scored), a joint far
         # from its markers, or an edge far worse than the tree's typical one

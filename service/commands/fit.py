@@ -61,14 +61,14 @@ def run(args: argparse.Namespace) -> int:
     print(summary(skel, report))
     print(f"skeleton written to {out}")
     if getattr(args, "solve", None):
-        from service.commands.solve import solve_to_file  # type: ignore[attr-defined]
+        from service.commands.solve import solve_to_file
 
         solve_to_file(take, skel, Path(args.solve))
         print(f"poses written to {args.solve}")
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "fit",
         help="fit a skeleton to a recording (C3D, TRC or .mcap)",
