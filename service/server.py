@@ -456,9 +456,23 @@ class Server:
     async def _commands(self) -> None:
         assert self._cmd is not None
         while True:
-            data = await self._cmd.recv()
-            reply = self.session.receive_command(data)
-            await self._cmd.send(P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns()))
+            # PROTOCOL.md frames ZeroMQ messages as [topic, payload]; a bare payload is
+            # accepted too. The payload is the last frame and the reply mirrors the
+            # request's framing. REP must answer every request, so nothing raised while
+            # handling one may end this loop (it would stop the service).
+            frames = await self._cmd.recv_multipart()
+            try:
+                reply = self.session.receive_command(frames[-1])
+            except Exception as exc:  # a bug must cost one reply, never the service
+                log.exception("command handling failed")
+                reply = P.Reply(
+                    stage=self.config.stage, id="", ok=False, error=f"internal error: {exc}"
+                )
+            payload = P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns())
+            if len(frames) > 1:
+                await self._cmd.send_multipart([P.topic_bytes(self.config.stage, "reply"), payload])
+            else:
+                await self._cmd.send(payload)
             self.dispatch(self.session.take_outgoing())
 
     # ------------------------------------------------------------------ MQTT
@@ -508,15 +522,26 @@ class Server:
                     sk = self.session.skeleton_message()
                     if sk is not None:
                         self._mqtt_put(
-                            P.topic(stage, "skeleton"), P.encode(sk, t_pub=time.time_ns()), 1, True
+                            P.topic(stage, "skeleton"),
+                            P.encode(sk, seq=self._seq.next("skeleton"), t_pub=time.time_ns()),
+                            1,
+                            True,
                         )
                     st = self.session.status_message()
                     self._mqtt_put(
-                        P.topic(stage, "status"), P.encode(st, t_pub=time.time_ns()), 1, True
+                        P.topic(stage, "status"),
+                        P.encode(st, seq=self._seq.next("status"), t_pub=time.time_ns()),
+                        1,
+                        True,
                     )
                     writer = asyncio.create_task(self._mqtt_writer(client))
                     try:
                         async for message in client.messages:
+                            if message.retain:
+                                # a command someone left retained would re-run on every
+                                # (re)connect: commands are acted on live only
+                                log.warning("ignoring a retained MQTT command")
+                                continue
                             payload = message.payload
                             if not isinstance(payload, bytes | bytearray):
                                 payload = str(payload).encode()

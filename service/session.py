@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
@@ -184,7 +185,9 @@ class SessionSettings:
     refit_every_s: float = 2.0
     min_seconds: float = 5.0
     rate: float = 120.0
-    status_interval_s: float = 1.0
+    # under a second: the server ticks every 0.2 s and PROTOCOL.md asks for a status at
+    # least once a second, so the longest gap is 0.8 s plus one tick
+    status_interval_s: float = 0.8
     state_dir: Path | None = None
     skeleton_id: str | None = None
     chunk_frames: int = 24
@@ -532,10 +535,11 @@ class Session:
             dst = np.array([b for _, b in pairs], np.intp)
             identity = tuple(self._cal.labels) == msg.ids
             lm = self._label_maps[msg.ids] = _LabelMap(src, dst, identity)
+        xyz = seen_xyz(msg)
         if lm.identity:
-            return msg.xyz.astype(np.float64)
+            return xyz.astype(np.float64)
         out = np.full((len(self._cal.labels), 3), np.nan)
-        out[lm.dst] = msg.xyz[lm.src]
+        out[lm.dst] = xyz[lm.src]
         return out
 
     def _calibrate(self, msg: P.Markers) -> None:
@@ -655,7 +659,7 @@ class Session:
     def _track(self, msg: P.Markers, now_ns: int) -> None:
         assert self._solver is not None and self.skeleton is not None
         try:
-            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(msg.xyz))
+            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(seen_xyz(msg)))
         except SolverError as exc:
             self.counters["solve_errors"] += 1
             self.last_error = f"frame {msg.frame}: {exc}"
@@ -678,7 +682,7 @@ class Session:
             return
         assert self._solver is not None
         try:
-            X = np.stack([self._reorder_for(m.ids)(m.xyz) for m, _ in batch])
+            X = np.stack([self._reorder_for(m.ids)(seen_xyz(m)) for m, _ in batch])
             poses = self._solver.solve_take(X)
         except (SolverError, ValueError):
             for m, now in batch:  # isolate the bad frame: one at a time
@@ -740,7 +744,21 @@ class Session:
                 cmd = P.decode_command(cmd)
             except P.ProtocolError as exc:
                 self.counters["commands_failed"] += 1
-                return P.Reply(stage=stage, id="", ok=False, error=f"malformed command: {exc}")
+                return P.Reply(
+                    stage=stage,
+                    id=_readable_id(cmd if isinstance(cmd, bytes) else b""),
+                    ok=False,
+                    error=f"malformed command: {exc}",
+                )
+        if cmd.stage != stage:
+            self.counters["commands_failed"] += 1
+            return P.Reply(
+                stage=stage,
+                id=cmd.id,
+                ok=False,
+                error=f"command for stage {cmd.stage!r}, but this service runs stage {stage!r}: "
+                "send it to that stage's service or set the command's stage",
+            )
         handler = getattr(self, f"_cmd_{cmd.cmd}", None)
         try:
             if handler is None:
@@ -812,3 +830,27 @@ class Session:
             raise CommandError(f"cannot load {path}: {exc}") from exc
         assert self.skeleton is not None
         return {"skel": self.skeleton.id, "sver": self.skeleton.skeleton_version}
+
+
+def seen_xyz(msg: P.Markers) -> NDArray[np.float32]:
+    """The frame's positions with markers the source flagged as not seen (``res < 0``,
+    PROTOCOL.md) set to NaN, like markers sent as NaN or left out of ``ids``."""
+    if msg.res is None:
+        return msg.xyz
+    bad = msg.res < 0
+    if not bad.any():
+        return msg.xyz
+    out = msg.xyz.copy()
+    out[bad] = np.nan
+    return out
+
+
+def _readable_id(payload: bytes) -> str:
+    """The ``id`` of a command that failed to decode, when it can still be read, so the
+    sender can match the error reply to its request (PROTOCOL.md: the same ``id``)."""
+    try:
+        doc = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # anything unreadable: no id to echo
+        return ""
+    ident = doc.get("id") if isinstance(doc, dict) else None
+    return ident if isinstance(ident, str) else ""

@@ -16,6 +16,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 import zmq
@@ -206,6 +207,45 @@ def test_malformed_input_is_counted_not_fatal() -> None:
                 push.close(0)
                 ctx.term()
                 c.close()
+
+    asyncio.run(main())
+
+
+def test_commands_in_either_framing_and_bad_ones_keep_the_service_up() -> None:
+    """PROTOCOL.md frames ZeroMQ messages as [topic, payload]: a command sent that way
+    gets a [topic, payload] reply; a bare payload a bare reply. A malformed command, or
+    one for another stage, gets an error reply with the sender's id, and the service
+    keeps answering."""
+
+    async def main() -> None:
+        async with running(config()) as server:
+            ctx = zmq.asyncio.Context()
+            req = ctx.socket(zmq.REQ)
+            req.setsockopt(zmq.LINGER, 0)
+            req.connect(server.endpoints["zmq_cmd"])
+            try:
+                topic = P.topic_bytes("default", "command")
+                cmd = P.encode(P.Command(cmd="status", args={}, id="framed"))
+                await req.send_multipart([topic, cmd])
+                frames = await asyncio.wait_for(req.recv_multipart(), 10)
+                assert len(frames) == 2 and frames[0] == P.topic_bytes("default", "reply")
+                r = P.decode_reply(frames[1])
+                assert r.ok and r.id == "framed" and r.result["state"] == "waiting"
+                # malformed (no cmd) but with a readable id: the id comes back
+                bad = msgpack.packb({"v": 1, "k": "command", "id": "x7", "stage": "default"})
+                await req.send(bad)
+                r = P.decode_reply(await asyncio.wait_for(req.recv(), 10))
+                assert not r.ok and r.id == "x7" and "malformed" in r.error
+                other = P.encode(P.Command(cmd="lock", args={}, id="s", stage="other"))
+                await req.send(other)
+                r = P.decode_reply(await asyncio.wait_for(req.recv(), 10))
+                assert not r.ok and r.id == "s" and "'other'" in r.error
+                await req.send(P.encode(P.Command(cmd="status", args={}, id="after")))
+                r = P.decode_reply(await asyncio.wait_for(req.recv(), 10))
+                assert r.ok and r.id == "after"
+            finally:
+                req.close(0)
+                ctx.term()
 
     asyncio.run(main())
 

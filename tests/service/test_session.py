@@ -173,6 +173,38 @@ def test_labels_in_another_order_are_matched(take) -> None:  # type: ignore[no-u
     np.testing.assert_array_equal(got, m.xyz.astype(np.float64))
 
 
+def test_negative_residual_means_not_seen(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """PROTOCOL.md: ``res`` negative = not seen. A marker sent at a bogus position with
+    ``res = -1`` must give the pose the frame gives with that marker NaN."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    m = next(frames(take, start=700, n=1, first_number=700))
+    hidden = [0, 5, 9]
+    xyz_nan = m.xyz.copy()
+    xyz_nan[hidden] = np.nan
+    xyz_junk = m.xyz.copy()
+    xyz_junk[hidden] = 0.0  # what some systems send for an unseen marker
+    res = np.full(m.n, 0.0005, np.float32)
+    res[hidden] = -1.0
+    poses = []
+    for xyz, r in ((xyz_nan, None), (xyz_junk, res), (xyz_junk, None)):
+        s = Session()
+        assert s.receive_command(cmd("load", path=str(src))).ok
+        msg = P.Markers(frame=m.frame, t_src=m.t_src, ids=m.ids, xyz=xyz, res=r)
+        poses += of(P.Pose, s.receive_frame(msg, NOW))
+    assert len(poses) == 3
+    np.testing.assert_array_equal(poses[1].joints, poses[0].joints)
+    # without the flag the zeros are taken as positions: the check above can fail
+    assert np.nanmax(np.abs(poses[2].joints - poses[0].joints)) > 1e-4
+
+
+def test_command_for_another_stage_is_refused_with_its_id() -> None:
+    s = Session()
+    r = s.receive_command(P.Command(cmd="lock", args={}, id="q1", stage="hall-b"))
+    assert not r.ok and r.id == "q1" and "'hall-b'" in r.error and "'default'" in r.error
+    assert s.state is State.WAITING
+
+
 # ---------------------------------------------------------------------- refits, lock
 
 
