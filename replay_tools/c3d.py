@@ -76,6 +76,12 @@ _UNIT_FACTORS: dict[str, float] = {
     "meters": 1.0,
     "metre": 1.0,
     "metres": 1.0,
+    "in": 0.0254,
+    "inch": 0.0254,
+    "inches": 0.0254,
+    "ft": 0.3048,
+    "foot": 0.3048,
+    "feet": 0.3048,
 }
 # Inference order: the most common unit of optical capture files first, so that an ambiguous
 # spread (500 file units: 0.5 m in mm or 5 m in cm) resolves the way most files are written.
@@ -85,6 +91,15 @@ _HUMAN_SPREAD_M = (0.2, 20.0)
 # Spreads beyond these are impossible for a capture volume whatever the units.
 _MIN_SPREAD_M, _MAX_SPREAD_M = 0.01, 100.0
 _SPREAD_SAMPLES = 200_000
+# Three or more markers on a performer always span more than this (metres).
+_MIN_BODY_SPREAD_M = 0.05
+
+
+def _n_seen_markers(xyz: NDArray[np.float64]) -> int:
+    """Markers seen at least once in a (T, M, 3) array (1 for other shapes)."""
+    if xyz.ndim != 3:
+        return 1
+    return int(np.any(np.all(np.isfinite(xyz), axis=2), axis=0).sum())
 
 
 def length_unit_factor(unit: str | None) -> float | None:
@@ -138,7 +153,11 @@ def resolve_length_scale(
         spread_m = spread * factor
         # Trust the declared unit unless it makes the capture absurdly large (the usual lie:
         # "m" or no unit on millimetres). A tiny spread is trusted: one still marker is real.
-        if spread_m <= _MAX_SPREAD_M:
+        # The other lie, "mm" kept as a default on data written in metres, shows as a
+        # whole set of markers packed into a few centimetres: three or more markers on a
+        # person span more than that, so then the spread decides.
+        packed = spread_m < _MIN_BODY_SPREAD_M and _n_seen_markers(xyz) >= 3
+        if spread_m <= _MAX_SPREAD_M and not (packed and _infer_unit(spread) is not None):
             return factor, []
         why = f"declared units {declared!r} give a marker spread of {spread_m:.3g} m"
     elif declared is None or not declared.strip():

@@ -197,6 +197,28 @@ def test_cm_units(tmp_path: Path) -> None:
     np.testing.assert_allclose(take.markers[0], [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
 
 
+def test_inch_units(tmp_path: Path) -> None:
+    take = read_trc(_trc(tmp_path / "i.trc", "1\t0\t10\t20\t30\t40\t50\t60\n", units="in"))
+    np.testing.assert_allclose(take.markers[0], [[0.254, 0.508, 0.762], [1.016, 1.27, 1.524]])
+
+
+def test_mm_declared_on_metre_data_is_caught(tmp_path: Path) -> None:
+    """A writer that keeps "mm" as a default while writing metres: taken at its word, a
+    whole body would fit in 4 mm; the spread decides and the note says so."""
+    markers = _walk(40, 5)
+    path = tmp_path / "lie.trc"
+    write_trc(path, markers, [f"M{i}" for i in range(5)], 100.0, units="m")
+    lines = path.read_text().splitlines(keepends=True)
+    fields = lines[2].split("\t")
+    assert fields[4] == "m"
+    fields[4] = "mm"
+    lines[2] = "\t".join(fields)
+    path.write_text("".join(lines))
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, markers, atol=1e-5)
+    assert any("inferred m" in n for n in take.notes), take.notes
+
+
 # --------------------------------------------------------------------------------------------
 # Bad files
 # --------------------------------------------------------------------------------------------
