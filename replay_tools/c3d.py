@@ -442,7 +442,12 @@ _PIG_SEGMENTS = (
 _PIG_SEGMENT_POINT = re.compile(rf"^(?:{'|'.join(_PIG_SEGMENTS)})[OALP]$")
 _POSITIONAL_OUTPUT = re.compile(r"^Cent(?:re|er)OfMass(?:Floor)?$")
 # Nexus names of non-positional outputs (camel case, so marker names in capitals never match).
-_KINETIC_OUTPUT = re.compile(r"(?:Angles?|Powers?|Forces?|Moments?|GRF|Reactions?|Scalars?)$")
+_KINETIC_OUTPUT = re.compile(
+    r"(?:Angles?|Powers?|Forces?|Moments?|GRF|Reactions?|Scalars?)$", re.IGNORECASE
+)
+# A segment exports all four of O/A/L/P; an A/L/P point without at least two of its
+# companions (a lone LTIA) is a marker (tibia anterior), not a model output.
+_PIG_MIN_COMPANIONS = 3
 _KINETIC_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
 _POSITIONAL_GROUPS = ("MODELED",)
 
@@ -732,15 +737,25 @@ def _classify(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.st
     listed_kinetic.discard("")
     listed_positional.discard("")
     kinds = np.full(len(labels), "marker", dtype="<U10")
-    for i, s in enumerate(labels):  # a loop over labels, once per file
-        base = s.split("#", 1)[0]
-        if base in listed_kinetic or _KINETIC_OUTPUT.search(base):
+    # name rules look past a "Subject:" prefix and a "#2" duplicate suffix
+    bases = [s.split("#", 1)[0] for s in labels]
+    names = [b.rsplit(":", 1)[-1] for b in bases]
+    prefixes = [b.rsplit(":", 1)[0] if ":" in b else "" for b in bases]
+    pig_count: dict[tuple[str, str], int] = {}
+    for pre, nm in set(zip(prefixes, names, strict=True)):
+        if _PIG_SEGMENT_POINT.match(nm):
+            pig_count[(pre, nm[:-1])] = pig_count.get((pre, nm[:-1]), 0) + 1
+    for i, (base, pre, name) in enumerate(zip(bases, prefixes, names, strict=True)):
+        pig = (
+            _PIG_SEGMENT_POINT.match(name) is not None
+            and (
+                name.endswith("O")  # the origin is the joint centre, often exported alone
+                or pig_count.get((pre, name[:-1]), 0) >= _PIG_MIN_COMPANIONS
+            )
+        )
+        if base in listed_kinetic or _KINETIC_OUTPUT.search(name):
             kinds[i] = "kinetic"
-        elif (
-            base in listed_positional
-            or _PIG_SEGMENT_POINT.match(base)
-            or _POSITIONAL_OUTPUT.match(base)
-        ):
+        elif base in listed_positional or pig or _POSITIONAL_OUTPUT.match(name):
             kinds[i] = "positional"
     return kinds
 

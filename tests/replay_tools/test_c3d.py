@@ -274,6 +274,22 @@ def test_model_outputs_are_sorted_out(tmp_path: Path) -> None:
     assert any("excluded 2" in n for n in take.notes)
 
 
+def test_model_outputs_by_name_past_prefixes_and_case(tmp_path: Path) -> None:
+    """With no POINT:ANGLES/MODELED lists (a file re-written by another tool), the name
+    rules still find subject-prefixed and upper-case outputs; a lone LTIA stays a marker
+    (tibia anterior), while a full set of LTIO/A/L/P is a model segment."""
+    labels = [
+        "S1:LASI", "S1:RFEO", "S1:LKNEEANGLES", "S1:LHIPMOMENT", "LTIA", "S1:RASI",
+        "S2:LTIO", "S2:LTIA", "S2:LTIL", "S2:LTIP",
+    ]  # fmt: skip
+    xyz = _walk(25, len(labels), scale=1000.0)
+    take = read_c3d(_raw_c3d(tmp_path / "p.c3d", xyz, labels))
+    assert take.labels == ("S1:LASI", "LTIA", "S1:RASI")
+    assert sorted(take.extra_points) == sorted(
+        ["S1:RFEO", "S2:LTIO", "S2:LTIA", "S2:LTIL", "S2:LTIP"]
+    )
+
+
 def test_never_seen_points_dropped_but_seen_once_kept(tmp_path: Path) -> None:
     xyz = _walk(20, 4, scale=1000.0)
     xyz[:, 1] = 0.0  # never seen: all zeros
