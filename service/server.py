@@ -13,11 +13,12 @@ Outputs
 
 Queues and drop policies (all bounded)
     * ingest: one deque of ``ingest_queue`` frames between the socket readers and the core.
-      When full the *oldest* frame is dropped (counted as ``queue_dropped``): for live
-      tracking the newest frame is the one worth solving, and calibration loses nothing
-      by missing a frame. While tracking, frames that waited longer than
-      ``max_backlog_ms`` are skipped too (oldest first, counted): a pose that is late by
-      more than a few frames is worth less than none. The limit is a time, not a count,
+      When full the *oldest* frame is dropped (counted as ``queue_dropped``, and in
+      ``dropped`` with every other lost frame): for live tracking the newest frame is the
+      one worth solving, and calibration loses nothing by missing a frame. While
+      tracking, frames that waited longer than ``max_backlog_ms`` are skipped too
+      (oldest first, counted): a pose that is late by more than a few frames is worth
+      less than none. The limit is a time, not a count,
       so it means the same at 120 Hz and at 1000 Hz. Skipped frames still count as
       ``received``. Below that, each socket has ZeroMQ's own RCVHWM.
     * ZeroMQ out: XPUB with ``SNDHWM`` per subscriber; a subscriber that stops reading
@@ -277,6 +278,7 @@ class Server:
         if len(self._queue) == self._queue.maxlen:
             self.session.count("queue_dropped")
             self.session.count("received")
+            self.session.count("dropped")  # status.counters.dropped counts every lost frame
         self._queue.append((payload, now_ns))
         self._wake.set()
 
@@ -309,6 +311,7 @@ class Server:
                     if skip:
                         session.count("queue_dropped", skip)
                         session.count("received", skip)
+                        session.count("dropped", skip)
                 before = session.counters["malformed"]
                 if session.state is State.TRACKING and len(q) > 1:
                     # a backlog: solve it as one batch (several times the throughput)

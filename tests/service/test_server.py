@@ -169,11 +169,11 @@ def test_commands_late_joiner_poses_and_a_stalled_subscriber(take, skeleton_file
                 assert counters["accepted"] >= 400
                 assert counters["poses"] == counters["accepted"]
                 # nothing late or malformed; frames skipped by the tracking backlog policy
-                # are received but never reach the core: counted as queue_dropped
-                assert counters["received"] == counters["accepted"] + counters.get(
-                    "queue_dropped", 0
-                )
-                assert counters["malformed"] == 0 and counters["dropped"] == 0
+                # are received but never reach the core: counted as queue_dropped, and in
+                # dropped (which counts every lost frame, PROTOCOL.md)
+                queued_out = counters.get("queue_dropped", 0)
+                assert counters["received"] == counters["accepted"] + queued_out
+                assert counters["malformed"] == 0 and counters["dropped"] == queued_out
                 print(
                     f"pose lat_ns p50 {np.percentile(lat, 50) / 1e6:.2f} ms, "
                     f"p99 {np.percentile(lat, 99) / 1e6:.2f} ms"
