@@ -486,6 +486,16 @@ def _string_param(params: Mapping[str, Any], group: str, name: str) -> str | Non
     return str(values[0]).strip()
 
 
+def _decoded_label(label: str) -> str:
+    """A label as its writer meant it. C3D strings carry no encoding; ezc3d hands bytes that
+    are not UTF-8 over as surrogate escapes, which cannot be printed or written. Those are
+    read as Windows-1252 (the code page of the Windows tools that write such labels)."""
+    if not any("\udc80" <= ch <= "\udcff" for ch in label):
+        return label
+    raw = label.encode("utf-8", "surrogateescape")
+    return raw.decode("cp1252", errors="replace")
+
+
 def _unique_labels(raw: Sequence[str], n_points: int) -> tuple[list[str], list[str]]:
     """Stripped labels made unique, one per point; notes for what had to change.
 
@@ -493,7 +503,7 @@ def _unique_labels(raw: Sequence[str], n_points: int) -> tuple[list[str], list[s
     is for the user to do, and other tools will show the file's names.
     """
     notes: list[str] = []
-    labels = [str(s).strip() for s in raw[:n_points]]
+    labels = [_decoded_label(str(s)).strip() for s in raw[:n_points]]
     empty = [i for i, s in enumerate(labels) if not s]
     if empty:
         notes.append(f"labels: {len(empty)} empty labels named *<index>")

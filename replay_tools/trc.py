@@ -47,10 +47,17 @@ _WRITE_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _WRITE_DECIMALS = {"mm": 5, "cm": 6, "m": 8}
 
 
+def _cells(line: str) -> list[str]:
+    """A header line's cells: tab separated as written by Vicon, Cortex and OpenSim; some
+    tools write spaces instead, so a line without any tab is split on runs of whitespace
+    (labels with spaces then cannot be told apart, which such files cannot express)."""
+    return line.split("\t") if "\t" in line else line.split()
+
+
 def _header_fields(path: Path, lines: list[str]) -> dict[str, str]:
     """The ``DataRate ... OrigNumFrames`` block (lines 2 and 3) as a key -> value map."""
-    keys = [k.strip() for k in lines[1].split("\t")]
-    values = [v.strip() for v in lines[2].split("\t")]
+    keys = [k.strip() for k in _cells(lines[1])]
+    values = [v.strip() for v in _cells(lines[2])]
     if "DataRate" not in keys and "CameraRate" not in keys:
         raise ReaderError(
             f"{path}: line 2 should name the header fields (DataRate CameraRate NumFrames "
@@ -107,7 +114,14 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         raw = raw[3:]
     raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
     parts = raw.split(b"\n", _HEADER_LINES)
-    head = [line.decode("utf-8", errors="replace") for line in parts[:_HEADER_LINES]]
+    encoding_note = None
+    try:
+        head = [line.decode("utf-8") for line in parts[:_HEADER_LINES]]
+    except UnicodeDecodeError:
+        # not UTF-8: labels written by a Windows tool in its code page; cp1252 maps every
+        # byte, so distinct labels stay distinct
+        head = [line.decode("cp1252", errors="replace") for line in parts[:_HEADER_LINES]]
+        encoding_note = "labels: the header is not UTF-8; read as Windows-1252"
     if not head[0].startswith("PathFileType"):
         raise ReaderError(
             f"{p}: not a TRC file: line 1 should start with 'PathFileType', got {head[0][:60]!r}"
@@ -137,7 +151,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     if not (np.isfinite(rate) and rate > 0):
         raise ReaderError(f"{p}: line 3: {rate_key} should be positive, got {rate}")
 
-    label_cells = head[3].split("\t")
+    label_cells = _cells(head[3])
     if [c.strip().lower() for c in label_cells[:2]] != ["frame#", "time"]:
         raise ReaderError(f"{p}: line 4 should start with 'Frame#<tab>Time', got {head[3][:40]!r}")
     labels = [c.strip() for c in label_cells[2:] if c.strip()]
@@ -145,7 +159,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         raise ReaderError(
             f"{p}: line 4 names {len(labels)} markers but line 3 says NumMarkers={n_markers}"
         )
-    n_coords = sum(1 for c in head[4].split("\t")[2:] if c.strip())
+    coord_cells = _cells(head[4])
+    # tab-separated files leave the Frame#/Time cells empty; whitespace splitting drops them
+    coord_cells = coord_cells[2:] if "\t" in head[4] else coord_cells
+    n_coords = sum(1 for c in coord_cells if c.strip())
     if n_coords != 3 * n_markers:
         raise ReaderError(
             f"{p}: line 5 names {n_coords} coordinates (X1 Y1 Z1 ...), expected "
@@ -154,7 +171,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
 
     width = 2 + 3 * n_markers
     data, line_no = _parse_rows(p, block, width, first_line=_HEADER_LINES + 1)
-    notes: list[str] = []
+    notes: list[str] = [encoding_note] if encoding_note else []
     frames_f, times, xyz = data[:, 0], data[:, 1], data[:, 2:].reshape(-1, n_markers, 3)
 
     bad_frame = np.isnan(frames_f) | (frames_f != np.round(frames_f))
@@ -171,7 +188,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         )
     if np.isnan(times).any():
         fill = np.isnan(times)
-        times = np.where(fill, (frames - frames[0]) / rate, times)
+        # on the file's own clock: from the first row that has a time, else from zero
+        known = np.flatnonzero(~fill)
+        t0, f0 = (times[known[0]], frames[known[0]]) if known.size else (0.0, frames[0])
+        times = np.where(fill, t0 + (frames - f0) / rate, times)
         notes.append(f"times: {int(fill.sum())} empty Time cells computed from Frame# and rate")
 
     nan = np.isnan(xyz)
@@ -215,6 +235,8 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
 
 _SPACES_AROUND_TABS = re.compile(rb"[ ]*\t[ ]*")
 _LINE_EDGE_SPACES = re.compile(rb"(?m)^[ ]+|[ ]+$")
+_RUN_OF_SPACES = re.compile(rb"[ ]+")
+_MSVC_NAN = re.compile(rb"(?i)[-+]?(?:nan\(ind\)|1\.#(?:QNAN|SNAN|IND|INF)0*)")
 
 
 def _parse_rows(
@@ -226,8 +248,28 @@ def _parse_rows(
     and run only when the file has spaces to trim). Raises :class:`ReaderError` on surplus
     cells, non-numeric cells or no rows at all.
     """
-    if b" " in block:
+    if b"\t" not in block and b" " in block.strip():
+        # Whitespace-separated rows. An empty cell cannot be written that way (two spaces
+        # are alignment, not a gap), so every row must have all its cells: a short row
+        # would shift its markers' coordinates silently.
+        block = _RUN_OF_SPACES.sub(b"\t", _LINE_EDGE_SPACES.sub(b"", block))
+        b = np.frombuffer(block + b"\n", dtype=np.uint8)
+        nl = np.flatnonzero(b == 0x0A)
+        line_start = np.r_[0, nl[:-1] + 1]
+        tabs_per_line = np.diff(np.r_[0, np.cumsum(b == 0x09)[nl]])
+        short = np.flatnonzero((nl > line_start) & (tabs_per_line + 1 != width))
+        if short.size:
+            k = int(short[0])
+            raise ReaderError(
+                f"{path}: line {k + first_line}: {int(tabs_per_line[k]) + 1} cells separated "
+                f"by spaces, expected {width}; a file separated by spaces cannot leave a "
+                "cell empty for a gap (write NaN, or separate the cells by tabs)"
+            )
+    elif b" " in block:
         block = _LINE_EDGE_SPACES.sub(b"", _SPACES_AROUND_TABS.sub(b"\t", block))
+    if b"#" in block or b"(ind)" in block.lower():
+        # Microsoft C runtimes print NaN as -nan(ind), 1.#QNAN0, -1.#IND00 (and 1.#INF00)
+        block = _MSVC_NAN.sub(b"nan", block)
     if not block.endswith(b"\n"):
         block += b"\n"
     buf = np.frombuffer(block, dtype=np.uint8)

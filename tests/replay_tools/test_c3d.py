@@ -536,3 +536,14 @@ def test_good_file_survives_the_checks(tmp_path: Path) -> None:
     copy = tmp_path / "copy.c3d"
     shutil.copyfile(good, copy)
     assert read_c3d(copy).markers.shape == (300, 6, 3)
+
+
+def test_labels_that_are_not_utf8_are_read_as_windows_1252() -> None:
+    """ezc3d hands non-UTF-8 label bytes over as surrogate escapes, which cannot be printed
+    or written to a TRC; they are decoded as the Windows code page instead."""
+    from replay_tools.c3d import _decoded_label
+
+    raw = "H\u00fcfte".encode("cp1252").decode("utf-8", "surrogateescape")
+    assert _decoded_label(raw) == "H\u00fcfte"
+    assert _decoded_label("LASI") == "LASI"
+    assert _decoded_label("H\u00fcfte") == "H\u00fcfte"  # real UTF-8 labels are untouched

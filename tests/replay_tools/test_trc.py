@@ -230,9 +230,45 @@ def test_non_numeric_cell_names_the_line(tmp_path: Path) -> None:
         read_trc(_trc(tmp_path / "b.trc", rows))
 
 
-def test_space_separated_rows_get_a_hint(tmp_path: Path) -> None:
-    with pytest.raises(ReaderError, match=r"line 7, cell 1 .*separated by tabs"):
-        read_trc(_trc(tmp_path / "s.trc", "1 0 1 2 3 4 5 6\n"))
+def test_space_separated_rows_are_read(tmp_path: Path) -> None:
+    take = read_trc(_trc(tmp_path / "s.trc", "1 0 1 2 3 4 5 6\n2  0.01  7 8 9 10 11 12\n"))
+    np.testing.assert_allclose(take.markers[1], [[0.007, 0.008, 0.009], [0.010, 0.011, 0.012]])
+
+
+def test_space_separated_row_with_a_gap_is_refused_not_shifted(tmp_path: Path) -> None:
+    # "2 0.01  4 5 6": the first marker's gap would shift the second marker's values
+    with pytest.raises(ReaderError, match=r"line 8: 5 cells separated by spaces, expected 8"):
+        read_trc(_trc(tmp_path / "g.trc", "1 0 1 2 3 4 5 6\n2 0.01   4 5 6\n"))
+
+
+def test_empty_time_cells_follow_the_file_clock(tmp_path: Path) -> None:
+    rows = "10\t2.0\t1\t2\t3\t4\t5\t6\n11\t\t1\t2\t3\t4\t5\t6\n12\t2.02\t1\t2\t3\t4\t5\t6\n"
+    take = read_trc(_trc(tmp_path / "t.trc", rows))
+    np.testing.assert_allclose(take.times, [2.0, 2.01, 2.02])
+
+
+def test_whitespace_separated_file_msvc_nan_and_windows_labels(tmp_path: Path) -> None:
+    """Some tools write the whole file with spaces, print NaN as the Microsoft C runtime
+    does, and write labels in the Windows code page."""
+    text = (
+        "PathFileType 4 (X/Y/Z) t.trc\n"
+        "DataRate CameraRate NumFrames NumMarkers Units OrigDataRate OrigDataStartFrame "
+        "OrigNumFrames\n"
+        "100 100 3 2 mm 100 1 3\n"
+        "Frame# Time H\xfcfte_L H\xe4fte_L\n"
+        "X1 Y1 Z1 X2 Y2 Z2\n"
+        "\n"
+        "1 0.00 10 20 30 40 50 60\n"
+        "2 0.01 -nan(ind) -nan(ind) -nan(ind) 41 51 61\n"
+        "3 0.02 1.#QNAN0 1.#QNAN0 1.#QNAN0 42 52 62\n"
+    )
+    path = tmp_path / "w.trc"
+    path.write_bytes(text.encode("cp1252"))
+    take = read_trc(path)
+    assert take.labels == ("H\u00fcfte_L", "H\u00e4fte_L")
+    assert np.isnan(take.markers[1:, 0]).all()
+    np.testing.assert_allclose(take.markers[:, 1, 2], [0.060, 0.061, 0.062])
+    assert any("Windows-1252" in n for n in take.notes), take.notes
 
 
 def test_too_many_cells_names_the_line(tmp_path: Path) -> None:
