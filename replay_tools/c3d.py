@@ -635,6 +635,20 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         raise ReaderError(
             f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
         )
+    # A take longer than the 16-bit header frame counter (65535 frames: 9 min at 120 Hz)
+    # whose parameters do not say so is read short by ezc3d; the data block then holds
+    # more whole frames than were read (beyond the last block's padding).
+    held = max(0, p.stat().st_size - (header.data_start_block - 1) * _BLOCK) // max(
+        header.frame_bytes, 1
+    )
+    if header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
+        header.frame_bytes, 1
+    ):
+        raise ReaderError(
+            f"{p}: the file holds about {held} frames but only {n_frames} could be read "
+            "(its header counts frames in 16 bits and its parameters give no larger count); "
+            "export the take as TRC or in parts of under 65535 frames"
+        )
     notes: list[str] = []
 
     labels, label_notes = _unique_labels(_param(params, "POINT", "LABELS") or [], n_points)

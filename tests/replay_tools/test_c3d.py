@@ -547,3 +547,22 @@ def test_labels_that_are_not_utf8_are_read_as_windows_1252() -> None:
     assert _decoded_label(raw) == "H\u00fcfte"
     assert _decoded_label("LASI") == "LASI"
     assert _decoded_label("H\u00fcfte") == "H\u00fcfte"  # real UTF-8 labels are untouched
+
+
+def test_take_longer_than_the_header_frame_counter_is_refused_not_cut(tmp_path: Path) -> None:
+    """ezc3d writes 70000 frames but reads back 65535 (16-bit header counter, no larger
+    count in the parameters): a clear error, not 4465 frames silently lost."""
+    import ezc3d
+
+    T = 70000
+    c = ezc3d.c3d()
+    x = np.ones((4, 2, T))
+    x[:3] = np.array([[100.0], [200.0]])[None] + np.arange(T)[None, None] * 0.001
+    c["parameters"]["POINT"]["RATE"]["value"] = [200.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = ("A", "B")
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["data"]["points"] = x
+    path = tmp_path / "long.c3d"
+    c.write(str(path))
+    with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 65535"):
+        read_c3d(path)
