@@ -35,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import ipaddress
 import logging
 import multiprocessing
 import os
@@ -203,8 +204,11 @@ class Server:
                 self._transports.append(tr)
                 self.endpoints["osc_in"] = tr.get_extra_info("sockname")[1]
             if cfg.osc_out:
+                # send-only; bound to loopback unless a destination is on another host,
+                # so the default set-up has nothing on a public interface
+                local = all(_is_loopback(h) for h, _ in cfg.osc_out)
                 tr, _ = await loop.create_datagram_endpoint(
-                    asyncio.DatagramProtocol, local_addr=("0.0.0.0", 0)
+                    asyncio.DatagramProtocol, local_addr=("127.0.0.1" if local else "0.0.0.0", 0)
                 )
                 self._transports.append(tr)
                 self._osc_out = tr
@@ -612,3 +616,13 @@ async def run_server(
     finally:
         for sig in installed:
             loop.remove_signal_handler(sig)
+
+
+def _is_loopback(host: str) -> bool:
+    """True for a loopback destination (``localhost``, ``127.x``, ``::1``)."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # another host name
+        return False
