@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import NotIdentifiableError, TooFewFramesError
-from solver.jointfit import DISTANCE_WEIGHT, fill_nan_time, fit_free_joints, pack_pairs
+from solver.ik import to_skeleton_order
+from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
 from solver.preprocess import trim_and_select, validate_markers
-from solver.rigid_frames import body_frames
+from solver.refine import refine_skeleton
 from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
 from solver.topology import (
@@ -49,7 +49,7 @@ class FitSettings:
     n_samplings: int = 5
     sample_interval_s: float = 0.5
     topology_frames: int = 300
-    refit_max_frames: int = 2400
+    refit_max_frames: int = 1200
     trim_frames: int = 2
     min_run_s: float = 0.5
     merge_factor: float = 2.5
@@ -70,6 +70,7 @@ class FitReport:
     pair_scores_m: list[list[float]] = field(default_factory=list)
     cut_edges: list[tuple[str, str]] = field(default_factory=list)
     joints: list[dict[str, Any]] = field(default_factory=list)
+    refinement: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         def clean(x: Any) -> Any:
@@ -93,6 +94,7 @@ class FitReport:
                 "pair_scores_m": self.pair_scores_m,
                 "cut_edges": self.cut_edges,
                 "joints": self.joints,
+                "refinement": self.refinement,
             }
         )
 
@@ -202,12 +204,24 @@ def _fit_from_stats(
     Yr = Y[ref_idx]
     start = _interpolated_starts(scores, tree, top_idx, ref_idx)
     joint_traj = _refit_joints(Yr, bodies, tree, step, start)
-    joint_traj = slide_hinges(Yr, bodies, tree, joint_traj)
     report.stage_seconds["joints"] = time.perf_counter() - t
     progress("rigid skeleton", 0.8)
     t = time.perf_counter()
     skel = _build_skeleton(Yr, labels, bodies, tree, joint_traj, scores, clus, report, ref_idx)
     report.stage_seconds["rigid_skeleton"] = time.perf_counter() - t
+    progress("refinement", 0.9)
+    t = time.perf_counter()
+    skel, refined = refine_skeleton(skel, to_skeleton_order(skel, Y, labels))
+    report.refinement = {
+        "kept": refined.kept,
+        "iterations": refined.iterations,
+        "marker_rms_before_m": refined.rms_before_m,
+        "marker_rms_after_m": refined.rms_after_m,
+        "last_change_m": refined.last_change_m,
+        "hinges_slid_m": refined.slid,
+        "note": refined.reason,
+    }
+    report.stage_seconds["refinement"] = time.perf_counter() - t
     progress("done", 1.0)
     return skel
 
@@ -260,82 +274,7 @@ def _refit_joints(
     return {e: centres[k] for k, e in enumerate(pairs)}
 
 
-HINGE_RATIO = 0.4
 REFIT_DISTANCE_WEIGHT = DISTANCE_WEIGHT
-
-
-def slide_hinges(
-    Y: Array, bodies: list[IntArray], tree: Tree, joint_traj: dict[tuple[int, int], Array]
-) -> dict[tuple[int, int], Array]:
-    """Put near-hinge joint centres on the bone line instead of wherever the fit slid.
-
-    A joint that rotates mostly about one axis (knee, elbow) fixes its centre only up to a
-    slide along that axis: the fit ends wherever noise and the small distance penalty
-    leave it (4-5 cm off on synthetic knees). Anatomically the centre lies where the
-    hinge axis passes closest to the line from the parent's other joint to the child's
-    other joint (hip-ankle for a knee), so each hinge-like joint is moved along its axis
-    to that point (median over frames, at most 15 cm). Ball joints, joints that barely
-    moved and joints of leaf bodies (no bone line beyond them) are left alone.
-    """
-    edges = list(tree.edges)
-    frames: dict[int, tuple[Array, Array, NDArray[np.bool_]] | None] = {}
-    for b in range(len(bodies)):
-        # markers and joints together: three nearly collinear skin markers alone give
-        # frames too noisy to tell a hinge (measured ratio 0.40-0.50 instead of 0.32-0.36)
-        mine = [joint_traj[e] for e in edges if b in e]
-        pts = np.concatenate([Y[:, bodies[b]], *(j[:, None] for j in mine)], axis=1)
-        R, t, ok, shape = body_frames(pts)
-        frames[b] = (R, t, ok) if shape is not None and ok.sum() >= 20 else None
-    out = dict(joint_traj)
-    for p, c in edges:
-        fp, fc = frames[p], frames[c]
-        if fp is None or fc is None:
-            continue
-        Rp, _, okp = fp
-        Rc, _, okc = fc
-        ok = okp & okc
-        if ok.sum() < 20:
-            continue
-        kids = [joint_traj[e] for e in edges if e[0] == c]
-        if not kids:
-            continue
-        J = joint_traj[(p, c)]
-        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", Rp[ok], Rc[ok]))
-        rv = (rel * rel.mean().inv()).as_rotvec()
-        w, vecs = np.linalg.eigh(np.cov(rv.T))
-        # A hinge turns about one axis: its second rotation spread is a small fraction of
-        # the first (ball joints >= 0.45 on synthetic takes, estimated hinges 0.3-0.36
-        # because skin wobble blurs the body frames).
-        if w[2] <= 0 or np.sqrt(max(w[1], 0.0) / w[2]) > HINGE_RATIO:
-            continue
-        axis_p = vecs[:, 2]
-        a = np.einsum("tij,j->ti", Rp, axis_p)
-        gp = int(tree.parent[p])
-        A = joint_traj[(gp, p)] if gp >= 0 else nan_centroid_points(Y[:, bodies[p]])
-        B = np.mean(kids, axis=0)
-        dvec = B - A
-        # closest point of line J + s a to line A + u d
-        w0 = J - A
-        aa = (a * a).sum(1)
-        ad = (a * dvec).sum(1)
-        dd = (dvec * dvec).sum(1)
-        aw = (a * w0).sum(1)
-        dw = (dvec * w0).sum(1)
-        den = aa * dd - ad**2
-        with np.errstate(all="ignore"):
-            sv = (ad * dw - dd * aw) / den
-        good = ok & np.isfinite(sv) & (den > 1e-8 * np.maximum(aa * dd, 1e-30))
-        if good.sum() < 20:
-            continue
-        shift = float(np.clip(np.median(sv[good]), -0.15, 0.15))
-        out[(p, c)] = J + shift * a
-    return out
-
-
-def nan_centroid_points(points: Array) -> Array:
-    from solver.jointfit import nan_centroid
-
-    return fill_nan_time(nan_centroid(points))
 
 
 def _build_skeleton(

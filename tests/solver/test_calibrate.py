@@ -33,21 +33,25 @@ def test_human_clusters_and_tree_exact(human) -> None:
     assert len(skel.roots) == 1
 
 
-def test_human_joint_centres_and_bones(human) -> None:
-    """What the solver reaches today (measured 10.4 mm median on seed 0); see xfails."""
-    _, _, _, m = human
+def test_human_joint_centres_median_within_5mm(human) -> None:
+    """The issue's median target (measured 3.4 mm on seed 0; 4.9 and 4.8 on seeds 1-2)."""
+    _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
     assert len(errs) == 17
-    assert np.median(errs) <= 12.0, m.joint_errors_mm
-    for name in ("hip_r", "lumbar", "thoracic", "neck"):
+    assert np.median(errs) <= 5.0, m.joint_errors_mm
+    for name in ("hip_l", "hip_r", "shoulder_l", "shoulder_r", "lumbar", "neck"):
         assert m.joint_errors_mm[name] <= 6.0, (name, m.joint_errors_mm[name])
-    assert np.median(m.bone_errors_mm) <= 15.0, m.bone_errors_mm
+    assert errs.max() <= 20.0, m.joint_errors_mm
+    assert np.median(m.bone_errors_mm) <= 5.0, m.bone_errors_mm
+    assert report.refinement["kept"]
+    slid = set(report.refinement["hinges_slid_m"])
+    assert len(slid) == 4, slid  # both knees and both elbows
 
 
 @pytest.mark.xfail(
-    reason="issue target not reached: median joint error 5.6 mm on seed 0, worst 41 mm "
-    "(targets 5 and 10 mm); knees/elbows slide along the hinge axis, clavicles have "
-    "small ROM",
+    reason="issue target not reached: worst joint 11 mm on seed 0 (14-16 on seeds 1-2: "
+    "knees 10-15 mm, lateral along the axis and distal; sternoclavicular 7-13 mm), bone "
+    "lengths 3.2 mm median (targets 10 mm worst, 3 mm bones)",
     strict=False,
 )
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
@@ -114,7 +118,7 @@ def test_sparse_tree_nearly_exact(sparse) -> None:
 
 @pytest.mark.xfail(
     reason="sparse: lumbar single marker merges with the thorax; joint centres "
-    "~75 mm median (target 10 mm)",
+    "~65 mm median (target 10 mm): chains of one-marker bodies do not fix a joint",
     strict=False,
 )
 def test_sparse_exact_and_joints_within_10mm(sparse) -> None:

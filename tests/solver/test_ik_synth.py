@@ -188,9 +188,8 @@ def test_fitted_skeleton_ik_adds_little_to_the_fit(fitted):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="calibration joint errors (knees and elbows slide along their hinge axis, "
-    "20-60 mm at the rest frame) dominate; the IK reproduces the fitted joints "
-    "(test_fitted_skeleton_ik_adds_little_to_the_fit)",
+    reason="fitted skeleton: joints 4.2 mm median and frame p99 5.5 mm meet the "
+    "targets; local rotations 2.7 deg median (target 2 deg)",
 )
 def test_fitted_skeleton_meets_the_targets(fitted):
     synth, skel, body_seg, jmap = fitted

@@ -1,0 +1,415 @@
+"""Step 4, refined: the rigid skeleton adjusted to every marker of every body at once.
+
+Theory of operation
+-------------------
+The method's steps 1-3 never use body rotations, which is what lets them work with one or
+two markers on a bone; step 4 then projects the joints and markers onto a rigid skeleton
+body by body. Body by body is where accuracy is lost: a thigh's three skin markers lie
+close to one line, so its own rigid frame is poorly determined about that line, and the
+knee located in that frame moves with it (measured on the synthetic human: ankles 40 mm
+and sternoclavicular joints 17-48 mm off while the same skeleton's markers fit within
+2 mm).
+
+Once a skeleton exists its *pose* in each frame is well determined: the inverse
+kinematics (:mod:`solver.ik`) solves all bodies together, each held to its neighbours by
+the joints. And with the rotations known, every marker is *linear* in the skeleton's
+offsets::
+
+    x_m(t) = p_root(t) + sum_{c on the path root->b} R_parent(c)(t) j_c + R_b(t) u_m
+
+(``j_c`` a joint's ``offset_in_parent``, ``u_m`` the marker's offset in its body ``b``,
+rotations from the rest pose). So we alternate, bundle-adjustment style: IK for the
+rotations of a frame subsample with the current skeleton, then one linear least-squares
+solve for all marker and joint offsets over those frames (the root origins eliminated
+frame by frame by subtracting each tree's mean), then IK again. Each solve uses every
+marker of every body, so a body's poorly determined directions are pinned by its
+neighbours. A small ridge towards the current offsets keeps directions the data cannot
+see where they are: above all the slide of a hinge's centre along its axis, which no
+amount of flexion determines and which :func:`_slide_hinges` sets by convention.
+
+The refined offsets are kept only when they lower the markers' RMS residual over the
+subsample; otherwise step 4's are. Either way hinges are then slid onto the bone line
+(:func:`_slide_hinges`), the one choice the data leaves to a convention.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from solver.ik import PoseSolver
+from solver.pose import HELD, Poses
+from solver.rotations import matrix_from_quat
+from solver.skeleton import Bone, Skeleton
+
+Array = NDArray[np.float64]
+
+HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations below which
+# it turned as a hinge: knees and elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68,
+# ball joints 0.43-0.90 (synthetic human, rotations from the refined skeleton's IK)
+MAX_SLIDE_M = 0.15
+MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
+REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
+REFINE_ITERATIONS = 8
+RIDGE = 1e-6  # relative to the mean diagonal of the normal matrix
+CONVERGED_M = 5e-4  # stop once no offset moved more than this (metres)
+
+
+@dataclass
+class RefineReport:
+    """What the refinement did: iterations run, marker RMS before and after (metres),
+    whether the result was kept, and the largest offset change of the last iteration."""
+
+    iterations: int = 0
+    rms_before_m: float = float("nan")
+    rms_after_m: float = float("nan")
+    kept: bool = False
+    last_change_m: float = float("nan")
+    reason: str = ""
+    slid: dict[str, float] = dataclasses.field(default_factory=dict)  # joint -> metres
+
+
+def refine_skeleton(
+    skel: Skeleton,
+    markers: Array,
+    n_frames: int = REFINE_FRAMES,
+    n_iter: int = REFINE_ITERATIONS,
+    ridge: float = RIDGE,
+) -> tuple[Skeleton, RefineReport]:
+    """Alternate IK and a linear least-squares solve of all offsets (module docstring).
+
+    Parameters
+    ----------
+    skel : a skeleton in the solver's convention (body frames world-aligned at rest,
+        ``offset_in_child`` zero); others are returned unchanged.
+    markers : (T, M, 3) metres in ``skel``'s marker order, NaN where not seen.
+
+    Returns the refined skeleton (same bodies, joints, markers and names; new offsets,
+    rest positions and bone lengths) and a :class:`RefineReport`.
+    """
+    rep = RefineReport()
+    if not _conventional(skel):
+        rep.reason = "skeleton not in the solver's convention"
+        return skel, rep
+    T = markers.shape[0]
+    idx = np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
+    X = markers[idx]
+    current = skel
+    poses = first = PoseSolver(current).solve_take(X)
+    rep.rms_before_m = _rms(current, X, poses)
+    for _ in range(n_iter):
+        o, j = _solve_offsets(current, X, poses, ridge)
+        change = max(
+            float(np.abs(o - current.marker_offsets).max(initial=0.0)),
+            float(np.abs(j - _joint_offsets(current)).max(initial=0.0)),
+        )
+        current = _with_offsets(current, o, j)
+        poses = PoseSolver(current).solve_take(X)
+        rep.iterations += 1
+        rep.last_change_m = change
+        if change < CONVERGED_M:
+            break
+    rep.rms_after_m = _rms(current, X, poses)
+    rep.kept = rep.rms_after_m < rep.rms_before_m
+    if not rep.kept:
+        rep.reason = "the offsets did not lower the marker residual: step 4's are kept"
+        current, poses = skel, first
+    current, rep.slid = _slide_hinges(current, poses, _usable(current, X, poses))
+    if rep.kept or rep.slid:
+        current = _rest_aligned(current, markers, skel.rest_frame)
+    return current, rep
+
+
+# --------------------------------------------------------------------------- internals
+
+
+def _conventional(skel: Skeleton) -> bool:
+    rest_identity = np.allclose(skel.rest_rotations, [0.0, 0.0, 0.0, 1.0], atol=1e-9)
+    child_zero = all(np.allclose(jt.offset_in_child, 0.0, atol=1e-12) for jt in skel.joints)
+    return bool(rest_identity and child_zero and skel.joints)
+
+
+def _joint_offsets(skel: Skeleton) -> Array:
+    """(B, 3) offset of each body's proximal joint in its parent (zero for roots)."""
+    pj = skel.proximal_joint_index
+    out = np.zeros((len(skel.bodies), 3))
+    for b, k in enumerate(pj):
+        if k >= 0:
+            out[b] = skel.joints[k].offset_in_parent
+    return out
+
+
+def _chain_matrix(skel: Skeleton) -> Array:
+    """(M, B): 1 where body ``c``'s proximal joint lies on the path from the marker's
+    root to the marker's body (the joint offsets that move the marker)."""
+    par = skel.parent_index
+    B = len(par)
+    on_path = np.zeros((B, B))  # on_path[b, c]: c is b or an ancestor of b, c not a root
+    for b in range(B):  # a loop over bodies, once per refinement
+        c = b
+        while par[c] >= 0:
+            on_path[b, c] = 1.0
+            c = par[c]
+    return on_path[skel.marker_body_index]
+
+
+def _tree_of(skel: Skeleton) -> NDArray[np.intp]:
+    par = skel.parent_index
+    tree = np.arange(len(par))
+    for b in range(len(par)):  # parents come first
+        if par[b] >= 0:
+            tree[b] = tree[par[b]]
+    _, inv = np.unique(tree, return_inverse=True)
+    return inv.astype(np.intp)
+
+
+def _usable(skel: Skeleton, X: Array, poses: Poses) -> NDArray[np.bool_]:
+    """(T, M) markers seen, not rejected by the IK, on a body the IK solved."""
+    seen = np.all(np.isfinite(X), axis=2) & ~np.asarray(poses.rejected, bool)
+    held = (np.asarray(poses.flags) & HELD) != 0  # (T, B)
+    return seen & ~held[:, skel.marker_body_index]
+
+
+def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tuple[Array, Array]:
+    """The linear least-squares step: new (M, 3) marker and (B, 3) joint offsets.
+
+    The normal equations are assembled block by block from the sparse structure (a
+    marker's equation touches its own offset and the joint offsets on its body's path),
+    and each tree's per-frame origin is eliminated by its Schur complement: the same
+    matrix as stacking every equation with the tree's mean subtracted, in O(T (M B + U^2/T))
+    instead of O(T M U^2).
+    """
+    M, B = len(skel.markers), len(skel.bodies)
+    U = 3 * M + 3 * B
+    mb = skel.marker_body_index
+    par = skel.parent_index
+    C = _chain_matrix(skel)  # (M, B)
+    tree = _tree_of(skel)[mb]  # (M,) tree of each marker
+    onehot = np.eye(int(tree.max()) + 1)[tree]  # (M, K)
+    R = matrix_from_quat(poses.body_rotations)  # (T, B, 3, 3)
+    Rm = R[:, mb]  # (T, M, 3, 3) rotation of each marker's body
+    Rp = np.where((par < 0)[None, :, None, None], 0.0, R[:, np.maximum(par, 0)])  # (T, B, 3, 3)
+    w = _usable(skel, X, poses).astype(np.float64)  # (T, M)
+    x = np.where(w[..., None] > 0, X, 0.0)
+    H = np.zeros((U, U))
+    g = np.zeros(U)
+    # marker-marker blocks: sum_t w I (rotations are orthonormal)
+    n_m = w.sum(axis=0)
+    H[: 3 * M, : 3 * M] = np.kron(np.diag(n_m), np.eye(3))
+    # marker-joint blocks: sum_t w_ti C_ic R_b(i)^T R_par(c)
+    mj = np.einsum("ti,ic,tiab,tcae->ibce", w, C, Rm, Rp, optimize=True)  # (M, 3, B, 3)
+    H[: 3 * M, 3 * M :] = mj.reshape(3 * M, 3 * B)
+    H[3 * M :, : 3 * M] = H[: 3 * M, 3 * M :].T
+    # joint-joint blocks: sum_t sum_i w_ti C_ic C_id R_par(c)^T R_par(d)
+    N = np.einsum("ti,ic,id->tcd", w, C, C, optimize=True)  # (T, B, B)
+    jj = np.einsum("tcd,tcab,tdae->cbde", N, Rp, Rp, optimize=True)
+    H[3 * M :, 3 * M :] = jj.reshape(3 * B, 3 * B)
+    g[: 3 * M] = np.einsum("ti,tiab,tia->ib", w, Rm, x, optimize=True).reshape(-1)
+    wx = np.einsum("ti,ic,tia->tca", w, C, x, optimize=True)  # (T, B, 3)
+    g[3 * M :] = np.einsum("tcab,tca->cb", Rp, wx, optimize=True).reshape(-1)
+    # Schur complement of each tree's per-frame origin
+    cnt = w @ onehot  # (T, K)
+    inv = np.where(cnt > 0, 1.0 / np.maximum(cnt, 1.0), 0.0)
+    S_m = np.einsum("ti,ik,tiab->tkaib", w, onehot, Rm, optimize=True)  # (T, K, 3, M, 3)
+    K_tc = np.einsum("ti,ik,ic->tkc", w, onehot, C, optimize=True)  # (T, K, B)
+    S_j = np.einsum("tkc,tcab->tkacb", K_tc, Rp, optimize=True)  # (T, K, 3, B, 3)
+    n_t, n_k = cnt.shape
+    S = np.concatenate(
+        [S_m.reshape(n_t, n_k, 3, 3 * M), S_j.reshape(n_t, n_k, 3, 3 * B)], axis=3
+    )  # (T, K, 3, U)
+    sx = np.einsum("ti,ik,tia->tka", w, onehot, x, optimize=True)  # (T, K, 3)
+    Sw = S * np.sqrt(inv)[:, :, None, None]
+    flat = Sw.reshape(-1, U)
+    H -= flat.T @ flat
+    g -= np.einsum("tkau,tka->u", S, sx * inv[:, :, None], optimize=True)
+    x0 = np.concatenate([skel.marker_offsets.reshape(-1), _joint_offsets(skel).reshape(-1)])
+    # Free: marker offsets and the joint offsets expressed in a body's frame, for bodies
+    # whose own markers fix their rotation (two or more: with the joints, a frame). A body
+    # with one marker gets its rotation from the IK's prior, so its marker's offset and its
+    # children's joints would trade off freely and drift (measured on a Plug-in Gait walk:
+    # ankles 4 -> 22 cm off); those keep step 4's values.
+    n_markers = np.bincount(mb, minlength=B)
+    framed = n_markers >= 2
+    free = np.ones(U, bool)
+    free[: 3 * M] = np.repeat(framed[mb], 3)
+    free[3 * M :] = np.repeat((par >= 0) & framed[np.maximum(par, 0)], 3)
+    scale = float(np.trace(H)) / max(int(free.sum()), 1)
+    lam = ridge * scale + 1e-12
+    # frozen parameters: move their known contribution to the right-hand side
+    fz = ~free
+    g_f = g[free] - H[np.ix_(free, fz)] @ x0[fz]
+    H_f = H[np.ix_(free, free)] + lam * np.eye(int(free.sum()))
+    sol = x0.copy()
+    sol[free] = np.linalg.solve(H_f, g_f + lam * x0[free])
+    sol[3 * M :][~np.repeat(par >= 0, 3)] = 0.0
+    return sol[: 3 * M].reshape(M, 3), sol[3 * M :].reshape(B, 3)
+
+
+def _rms(skel: Skeleton, X: Array, poses: Poses) -> float:
+    """RMS distance (metres) of the usable markers from where the pose puts them."""
+    pred = _predict(skel, poses)
+    w = _usable(skel, X, poses)
+    if not w.any():
+        return float("inf")
+    d2 = ((pred - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2)
+    return float(np.sqrt(d2[w].mean()))
+
+
+def _predict(skel: Skeleton, poses: Poses) -> Array:
+    """(T, M, 3) marker positions of the posed skeleton."""
+    R = matrix_from_quat(poses.body_rotations)
+    mb = skel.marker_body_index
+    origin = np.asarray(poses.body_positions)[:, mb]  # (T, M, 3)
+    return origin + np.einsum("tmab,mb->tma", R[:, mb], skel.marker_offsets)
+
+
+def _with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
+    """``skel`` with new marker and joint offsets (rest positions follow from the root's)."""
+    markers = tuple(
+        (lab, dataclasses.replace(m, offset=tuple(map(float, o[k]))))  # type: ignore[arg-type]
+        for k, (lab, m) in enumerate(skel.markers)
+    )
+    pj = skel.proximal_joint_index
+    joints = list(skel.joints)
+    for b, k in enumerate(pj):
+        if k >= 0:
+            off = (float(j[b, 0]), float(j[b, 1]), float(j[b, 2]))
+            joints[k] = dataclasses.replace(joints[k], offset_in_parent=off)
+    par = skel.parent_index
+    rest = np.array(skel.rest_positions, np.float64)
+    for b in range(len(par)):  # parents first
+        if par[b] >= 0:
+            rest[b] = rest[par[b]] + j[b]
+    bodies = tuple(
+        dataclasses.replace(bd, rest_position=tuple(map(float, rest[b])))  # type: ignore[arg-type]
+        for b, bd in enumerate(skel.bodies)
+    )
+    out = dataclasses.replace(skel, bodies=bodies, joints=tuple(joints), markers=markers)
+    return dataclasses.replace(out, bones=_bones(out))
+
+
+def _bones(skel: Skeleton) -> tuple[Bone, ...]:
+    """Bone lengths from the joint offsets (a joint sits at its child's origin)."""
+    where: dict[tuple[str, str], Array] = {}
+    for jt in skel.joints:
+        where[(jt.name, jt.parent)] = np.asarray(jt.offset_in_parent, np.float64)
+        where[(jt.name, jt.child)] = np.zeros(3)
+    out = []
+    for bone in skel.bones:
+        a = where.get((bone.start, bone.body))
+        b = where.get((bone.end, bone.body))
+        if a is None or b is None:
+            out.append(bone)
+            continue
+        out.append(dataclasses.replace(bone, length=float(np.linalg.norm(b - a))))
+    return tuple(out)
+
+
+def _slide_hinges(
+    skel: Skeleton, poses: Poses, usable: NDArray[np.bool_]
+) -> tuple[Skeleton, dict[str, float]]:
+    """Slide each hinge's centre along its axis to midway between its neighbours.
+
+    A joint that turns about one axis fixes its centre only up to a slide along that axis
+    (no marker distance changes); the fit leaves it wherever noise did (2-5 cm on
+    synthetic knees and elbows, towards the skin markers). Anatomically the centre lies
+    on the bone line, between the parent's origin (its proximal joint) and the child's
+    next joint (hip and ankle for a knee), so along the axis it is put midway between
+    them. The local rotations of the IK tell a hinge cleanly (see
+    :data:`HINGE_RATIO`): far more cleanly than the rigid frames of three skin markers.
+    The slide moves the joint and, by the same amount, the child's markers and distal
+    joints, so no marker moves in the world: the fit is unchanged. ``usable`` (T, M) marks
+    the markers the IK used in each frame.
+    """
+    moved: dict[str, float] = {}
+    pj = skel.proximal_joint_index
+    j = _joint_offsets(skel)
+    o = skel.marker_offsets.copy()
+    par = skel.parent_index
+    mb = skel.marker_body_index
+    L = np.asarray(poses.local_rotations)
+    # Frames where every marker of a body was used: there its rotation comes from its own
+    # markers, not from a neighbour's joint or the prior (under occlusion those blur the
+    # secondary spread: hinge ratios 0.2-0.4 instead of 0.1-0.16 with 15 % missing)
+    full = np.stack([usable[:, mb == b].all(axis=1) for b in range(len(par))], axis=1)
+    full &= (np.asarray(poses.flags) & HELD) == 0
+    n_markers = np.bincount(mb, minlength=len(par))
+    for c in range(len(par)):  # a loop over bodies, once per fit
+        if par[c] < 0 or par[par[c]] < 0:
+            continue  # no bone line above a root's joints (a hip has no joint above it)
+        kids = np.flatnonzero(par == c)
+        if min(n_markers[c], n_markers[par[c]]) < 3:
+            continue  # a body's own markers must fix its rotation, or the test sees the model
+        ok = full[:, c] & full[:, par[c]]
+        if kids.size == 0 or ok.sum() < 20:
+            continue
+        rot = Rotation.from_quat(L[ok, c])
+        rv = (rot * rot.mean().inv()).as_rotvec()
+        w, vecs = np.linalg.eigh(np.cov(rv.T))
+        if w[2] <= 0 or np.degrees(np.sqrt(w[2])) < MIN_HINGE_DEG:
+            continue
+        if np.sqrt(max(w[1], 0.0) / w[2]) > HINGE_RATIO:
+            continue
+        a = vecs[:, 2]  # the axis, in the parent's (rest-aligned) frame
+        J = j[c]
+        Rl = rot.as_matrix()  # (F, 3, 3) child in parent
+        B = np.einsum("fab,b->fa", Rl, j[kids].mean(axis=0)) + J  # child's next joint
+        # Along the axis, put the centre midway between the parent's origin (0 here) and
+        # the child's next joint: both turn about the axis, so their positions along it
+        # are constant, and a knee's lie between the hip's and the ankle's. (The point of
+        # the axis nearest the hip-ankle line says the same for an exact axis but moves
+        # 2-3 cm with flexion when the axis is a few degrees off.)
+        shift = float(np.clip(0.5 * np.median(B @ a) - J @ a, -MAX_SLIDE_M, MAX_SLIDE_M))
+        j[c] = J + shift * a
+        j[kids] -= shift * a
+        o[mb == c] -= shift * a
+        moved[skel.joints[pj[c]].name] = shift
+    if not moved:
+        return skel, moved
+    return _with_offsets(skel, o, j), moved
+
+
+def _rest_aligned(skel: Skeleton, markers: Array, rest_frame: int | None) -> Skeleton:
+    """Re-express the refined skeleton so its body frames are world-aligned in the rest
+    frame again (the convention of :mod:`solver.skeleton`): the IK pose of that frame,
+    with its rotations folded into the offsets and its positions as the rest positions."""
+    if rest_frame is None or not 0 <= rest_frame < markers.shape[0]:
+        return skel
+    pose = PoseSolver(skel).solve_take(markers[rest_frame : rest_frame + 1])
+    if np.all(np.asarray(pose.flags[0]) & HELD):
+        return skel
+    R = matrix_from_quat(pose.body_rotations[0])  # (B, 3, 3)
+    mb = skel.marker_body_index
+    o = np.einsum("mab,mb->ma", R[mb], skel.marker_offsets)
+    par = skel.parent_index
+    j = np.zeros((len(par), 3))
+    jo = _joint_offsets(skel)
+    for b in range(len(par)):
+        if par[b] >= 0:
+            j[b] = R[par[b]] @ jo[b]
+    # root rest positions from the pose; the rest follow from the rotated offsets
+    roots = [b for b in range(len(par)) if par[b] < 0]
+    bodies = list(skel.bodies)
+    for b in roots:
+        bodies[b] = dataclasses.replace(
+            bodies[b],
+            rest_position=tuple(map(float, pose.body_positions[0, b])),  # type: ignore[arg-type]
+        )
+    out = dataclasses.replace(skel, bodies=tuple(bodies))
+    out = _with_offsets(out, o, j)
+    joints = tuple(
+        jt
+        if jt.hinge_axis is None
+        else dataclasses.replace(
+            jt,
+            hinge_axis=tuple(  # type: ignore[arg-type]
+                map(float, R[skel.body_index[jt.parent]] @ np.asarray(jt.hinge_axis))
+            ),
+        )
+        for jt in out.joints
+    )
+    return dataclasses.replace(out, joints=joints)

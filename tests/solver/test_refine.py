@@ -1,0 +1,104 @@
+"""The skeleton refinement (IK <-> linear least squares of all offsets, then the hinge
+slide) against ground truth: start from the true skeleton with its offsets spoiled and
+check that the refinement brings them back."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from replay_tools.synth import make_case
+from solver.ik import PoseSolver, to_skeleton_order
+from solver.refine import refine_skeleton
+from solver.skeleton import Skeleton
+
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore:Mean of empty slice:RuntimeWarning"),
+]
+
+
+@pytest.fixture(scope="module")
+def human():  # type: ignore[no-untyped-def]
+    synth = make_case("human", seed=3, duration=30.0)
+    truth = synth.truth.to_skeleton()
+    X = to_skeleton_order(truth, synth.take.markers, synth.take.labels)
+    return synth, truth, X
+
+
+def _joint_offsets(s: Skeleton) -> np.ndarray:
+    return np.array([j.offset_in_parent for j in s.joints])
+
+
+def _joint_errors(s: Skeleton, synth, X: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Median over frames of each joint's world error when the skeleton is posed by the
+    IK: what a consumer gets, and blind to how each body frame is chosen."""
+    poses = PoseSolver(s).solve_take(X[::6])
+    tr = synth.truth
+    idx = [tr.joints.index(j) for j in s.joint_names]
+    err = np.linalg.norm(poses.joint_positions - tr.joint_centres[::6][:, idx], axis=-1)
+    return np.median(err, axis=0)
+
+
+def _spoil(s: Skeleton, joints: np.ndarray, markers: np.ndarray) -> Skeleton:
+    js = tuple(
+        dataclasses.replace(j, offset_in_parent=tuple(np.asarray(j.offset_in_parent) + d))
+        for j, d in zip(s.joints, joints, strict=True)
+    )
+    ms = tuple(
+        (lab, dataclasses.replace(m, offset=tuple(np.asarray(m.offset) + d)))
+        for (lab, m), d in zip(s.markers, markers, strict=True)
+    )
+    return dataclasses.replace(s, joints=js, markers=ms)
+
+
+def test_spoiled_offsets_come_back(human) -> None:  # type: ignore[no-untyped-def]
+    """Joints moved 15 mm and markers 5 mm at random (a step 4 body by body on skin
+    markers is off by that much): the refinement brings the joints back to a few mm."""
+    synth, truth, X = human
+    rng = np.random.default_rng(0)
+    dj = rng.normal(size=(len(truth.joints), 3))
+    dj *= 0.015 / np.linalg.norm(dj, axis=1, keepdims=True)
+    dm = rng.normal(scale=0.005 / np.sqrt(3), size=(len(truth.markers), 3))
+    spoiled = _spoil(truth, dj, dm)
+    refined, rep = refine_skeleton(spoiled, X)
+    assert rep.kept and rep.rms_after_m < rep.rms_before_m
+    before = _joint_errors(spoiled, synth, X)
+    after = _joint_errors(refined, synth, X)
+    assert np.median(after) < 0.5 * np.median(before), np.round(after * 1e3, 1)
+    assert np.median(after) < 5e-3, np.round(after * 1e3, 1)
+
+
+def test_hinge_slid_along_its_axis_goes_back_to_the_bone_line(human) -> None:  # type: ignore[no-untyped-def]
+    """Knees and elbows moved 30 mm along their axes, children compensated so that no
+    marker moves: the data cannot tell, the slide must put them back between their
+    neighbours (the true centres lie within a few mm of there)."""
+    _, truth, X = human
+    names = [j.name for j in truth.joints]
+    dj = np.zeros((len(truth.joints), 3))
+    dm = np.zeros((len(truth.markers), 3))
+    mb = truth.marker_body_index
+    moved = []
+    for k, jt in enumerate(truth.joints):
+        if jt.hinge_axis is None:
+            continue
+        shift = 0.03 * np.asarray(jt.hinge_axis)  # rest axes: the same in both bodies
+        c = truth.body_index[jt.child]
+        dj[k] += shift
+        dm[mb == c] -= shift
+        for q, kid in enumerate(truth.joints):
+            if kid.parent == jt.child:
+                dj[q] -= shift
+        moved.append(k)
+    assert {names[k] for k in moved} >= {"knee_l", "knee_r", "elbow_l", "elbow_r"}
+    spoiled = _spoil(truth, dj, dm)
+    refined, rep = refine_skeleton(spoiled, X)
+    assert {names[k] for k in moved} <= set(rep.slid), rep.slid
+    synth = human[0]
+    err = _joint_errors(refined, synth, X)[moved]
+    assert np.all(err < 0.010), np.round(err * 1e3, 1)
+    assert np.all(_joint_errors(spoiled, synth, X)[moved] > 0.025)  # the test can fail
+    # ball joints are not slid
+    assert not ({"hip_l", "hip_r", "shoulder_l", "shoulder_r"} & set(rep.slid))
