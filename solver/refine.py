@@ -349,14 +349,21 @@ def _slide_hinges(
             continue
         rot = Rotation.from_quat(L[ok, c])
         rv = (rot * rot.mean().inv()).as_rotvec()
-        w, vecs = np.linalg.eigh(np.cov(rv.T))
+        w = np.linalg.eigvalsh(np.cov(rv.T))
         if w[2] <= 0 or np.degrees(np.sqrt(w[2])) < MIN_HINGE_DEG:
             continue
         if np.sqrt(max(w[1], 0.0) / w[2]) > HINGE_RATIO:
             continue
-        a = vecs[:, 2]  # the axis, in the parent's (rest-aligned) frame
         J = j[c]
         Rl = rot.as_matrix()  # (F, 3, 3) child in parent
+        # The axis, in the parent's (rest-aligned) frame: the direction along which the
+        # child's points (markers, next joints) keep their position while they turn. The
+        # main direction of the rotation vectors says nearly the same but is pulled off by
+        # the secondary rotations (knees 2-4 mm worse).
+        pts = np.concatenate([o[mb == c], j[kids]])  # in the child's frame
+        traj = np.einsum("fab,nb->nfa", Rl, pts)  # (n, F, 3) in the parent's frame
+        dev = traj - traj.mean(axis=1, keepdims=True)
+        a = np.linalg.eigh(np.einsum("nfa,nfb->ab", dev, dev))[1][:, 0]
         B = np.einsum("fab,b->fa", Rl, j[kids].mean(axis=0)) + J  # child's next joint
         # Along the axis, put the centre midway between the parent's origin (0 here) and
         # the child's next joint: both turn about the axis, so their positions along it

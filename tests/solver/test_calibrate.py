@@ -34,7 +34,7 @@ def test_human_clusters_and_tree_exact(human) -> None:
 
 
 def test_human_joint_centres_median_within_5mm(human) -> None:
-    """The issue's median target (measured 3.4 mm on seed 0; 4.9 and 4.8 on seeds 1-2)."""
+    """The issue's median target (measured 3.4 mm on seed 0; 4.7 and 4.9 on seeds 1-2)."""
     _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
     assert len(errs) == 17
@@ -49,9 +49,9 @@ def test_human_joint_centres_median_within_5mm(human) -> None:
 
 
 @pytest.mark.xfail(
-    reason="issue target not reached: worst joint 11 mm on seed 0 (14-16 on seeds 1-2: "
-    "knees 10-15 mm, lateral along the axis and distal; sternoclavicular 7-13 mm), bone "
-    "lengths 3.2 mm median (targets 10 mm worst, 3 mm bones)",
+    reason="issue target not reached: worst joint 10.3 mm on seed 0 (12.9-13.3 on seeds "
+    "1-2: knees 8-13 mm, lateral along the axis and distal; sternoclavicular 7-13 mm), "
+    "bone lengths 3.2 mm median (targets 10 mm worst, 3 mm bones)",
     strict=False,
 )
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
