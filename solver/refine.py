@@ -28,8 +28,9 @@ see where they are: above all the slide of a hinge's centre along its axis, whic
 amount of flexion determines and which :func:`_slide_hinges` sets by convention.
 
 The refined offsets are kept only when they lower the markers' RMS residual over the
-subsample; otherwise step 4's are. Either way hinges are then slid onto the bone line
-(:func:`_slide_hinges`), the one choice the data leaves to a convention.
+subsample; otherwise step 4's are. Either way hinges are then slid along their axis to
+midway between their neighbouring joints (:func:`_slide_hinges`), the one choice the
+data leaves to a convention.
 """
 
 from __future__ import annotations
