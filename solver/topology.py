@@ -185,10 +185,11 @@ def relative_motion(sd: Array, bodies: list[IntArray]) -> Array:
 def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | None = None) -> Tree:
     """Minimum spanning tree of the pair scores, with implausible edges cut.
 
-    With ``motion`` (:func:`relative_motion`), edges are weighted by the geometric mean
-    of the joint score and the relative motion: the joint score is blind for pairs with
-    few markers (it can be driven to zero), the relative motion is blind to where a joint
-    is; together they rank true neighbours first on every synthetic case.
+    With ``motion`` (:func:`relative_motion`), edges are weighted by the relative motion,
+    over the pairs whose joint was fitted (the joint score alone is blind for pairs with
+    few markers: it can be driven to zero). The joint fit still decides which pairs are
+    candidates and which edges are cut. Without ``motion`` the joint scores weight the
+    edges, as in the paper.
     """
     B = scores.score.shape[0]
     if B == 1:
