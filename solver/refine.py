@@ -130,6 +130,8 @@ def refine_skeleton(
     if not rep.kept:
         rep.reason = "the offsets did not lower the marker residual: step 4's are kept"
         current, poses = skel, first
+    if rep.kept:  # the IK weights markers by these: step 4's included its frames' errors
+        current = _with_marker_sd(current, X, poses)
     current, rep.slid = _slide_hinges(current, poses, _usable(current, X, poses))
     if rep.kept or rep.slid:
         current = _rest_aligned(current, markers, skel.rest_frame)
@@ -302,6 +304,20 @@ def _with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
     )
     out = dataclasses.replace(skel, bodies=bodies, joints=tuple(joints), markers=markers)
     return dataclasses.replace(out, bones=_bones(out))
+
+
+def _with_marker_sd(skel: Skeleton, X: Array, poses: Poses) -> Skeleton:
+    """Each marker's ``sd`` from its residual under the refined skeleton's poses."""
+    pred = _predict(skel, poses)
+    w = _usable(skel, X, poses)
+    d2 = np.where(w, ((pred - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2), 0.0)
+    n = w.sum(axis=0)
+    sd = np.sqrt(d2.sum(axis=0) / np.maximum(n, 1))  # RMS distance, as step 4 measures it
+    markers = tuple(
+        (lab, dataclasses.replace(m, sd=float(max(sd[k], 5e-4))) if n[k] >= 20 else m)
+        for k, (lab, m) in enumerate(skel.markers)
+    )
+    return dataclasses.replace(skel, markers=markers)
 
 
 def _bones(skel: Skeleton) -> tuple[Bone, ...]:

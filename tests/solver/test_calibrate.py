@@ -34,8 +34,8 @@ def test_human_clusters_and_tree_exact(human) -> None:
 
 
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
-    """The issue's targets on seed 0: measured 3.4 mm median, 9.0 mm worst, bones 2.5 mm
-    median. (Seeds 1 and 2: 4.3 and 4.6 mm median but 12.7 and 11.8 mm worst, a knee and a
+    """The issue's targets on seed 0: measured 3.3 mm median, 8.8 mm worst, bones 2.5 mm
+    median. (Seeds 1 and 2: 4.2 and 4.4 mm median but 12.4 and 11.5 mm worst, a knee and a
     sternoclavicular joint: see test_human_other_seeds_joint_median_within_5mm.)"""
     _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
