@@ -248,23 +248,9 @@ def _parse_rows(
     and run only when the file has spaces to trim). Raises :class:`ReaderError` on surplus
     cells, non-numeric cells or no rows at all.
     """
-    if b"\t" not in block and b" " in block.strip():
-        # Whitespace-separated rows. An empty cell cannot be written that way (two spaces
-        # are alignment, not a gap), so every row must have all its cells: a short row
-        # would shift its markers' coordinates silently.
+    spaced = b"\t" not in block and b" " in block.strip()
+    if spaced:  # whitespace-separated rows: runs of spaces become tabs
         block = _RUN_OF_SPACES.sub(b"\t", _LINE_EDGE_SPACES.sub(b"", block))
-        b = np.frombuffer(block + b"\n", dtype=np.uint8)
-        nl = np.flatnonzero(b == 0x0A)
-        line_start = np.r_[0, nl[:-1] + 1]
-        tabs_per_line = np.diff(np.r_[0, np.cumsum(b == 0x09)[nl]])
-        short = np.flatnonzero((nl > line_start) & (tabs_per_line + 1 != width))
-        if short.size:
-            k = int(short[0])
-            raise ReaderError(
-                f"{path}: line {k + first_line}: {int(tabs_per_line[k]) + 1} cells separated "
-                f"by spaces, expected {width}; a file separated by spaces cannot leave a "
-                "cell empty for a gap (write NaN, or separate the cells by tabs)"
-            )
     elif b" " in block:
         block = _LINE_EDGE_SPACES.sub(b"", _SPACES_AROUND_TABS.sub(b"\t", block))
     if b"#" in block or b"(ind)" in block.lower():
@@ -282,6 +268,18 @@ def _parse_rows(
     blank = (ends - starts) == tabs  # nothing but tabs (spaces are trimmed above)
     keep = ~blank
     line_no = np.flatnonzero(keep) + first_line
+    if spaced:
+        # An empty cell cannot be written with spaces (two spaces are alignment, not a
+        # gap), so every row must have all its cells: a short row would shift its
+        # markers' coordinates silently.
+        short = np.flatnonzero(keep & (tabs + 1 != width))
+        if short.size:
+            k = int(short[0])
+            raise ReaderError(
+                f"{path}: line {k + first_line}: {int(tabs[k]) + 1} cells separated by "
+                f"spaces, expected {width}; a file separated by spaces cannot leave a cell "
+                "empty for a gap (write NaN, or separate the cells by tabs)"
+            )
     if line_no.size == 0:
         raise ReaderError(f"{path}: no data rows after the header (line {first_line} on)")
 

@@ -267,13 +267,10 @@ class _Model:
         R = len(roots)
         self.R = R
         self.P = 3 * R + 3 * B
-        tree = np.zeros(B, np.intp)
+        tree = np.asarray(skel.tree_index)
         depth = np.zeros(B, np.intp)
         for b in range(B):  # set-up only; parents precede children
-            if par[b] < 0:
-                tree[b] = int(np.flatnonzero(roots == b)[0])
-            else:
-                tree[b] = tree[par[b]]
+            if par[b] >= 0:
                 depth[b] = depth[par[b]] + 1
         self.tree, self.depth = tree, depth
         anc = np.zeros((B, B), bool)  # anc[b, a]: a is a strict ancestor of b
@@ -324,11 +321,7 @@ class _Model:
         self.off = off
         self.col_seg, self.col_marker, self.col_origin = col_seg, col_marker, col_origin
         # path[b, c]: the segment vector of c lies on the path root -> b's proximal joint.
-        path = np.zeros((B, B))
-        for b in range(B):
-            if par[b] >= 0:
-                path[b] = path[par[b]]
-                path[b, b] = 1.0
+        path = np.asarray(skel.path_matrix)
         nk = B * Kb
         npts = M + B + Jn
         pts = np.zeros((nk, npts))

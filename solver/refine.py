@@ -125,7 +125,7 @@ def refine_skeleton(
         rep.last_change_m = change
         if change < CONVERGED_M:
             break
-    rep.rms_after_m = _rms(current, X, poses)
+    rep.rms_after_m = rms
     rep.kept = rep.rms_after_m < rep.rms_before_m
     if not rep.kept:
         rep.reason = "the offsets did not lower the marker residual: step 4's are kept"
@@ -157,30 +157,6 @@ def _joint_offsets(skel: Skeleton) -> Array:
     return out
 
 
-def _chain_matrix(skel: Skeleton) -> Array:
-    """(M, B): 1 where body ``c``'s proximal joint lies on the path from the marker's
-    root to the marker's body (the joint offsets that move the marker)."""
-    par = skel.parent_index
-    B = len(par)
-    on_path = np.zeros((B, B))  # on_path[b, c]: c is b or an ancestor of b, c not a root
-    for b in range(B):  # a loop over bodies, once per refinement
-        c = b
-        while par[c] >= 0:
-            on_path[b, c] = 1.0
-            c = par[c]
-    return on_path[skel.marker_body_index]
-
-
-def _tree_of(skel: Skeleton) -> NDArray[np.intp]:
-    par = skel.parent_index
-    tree = np.arange(len(par))
-    for b in range(len(par)):  # parents come first
-        if par[b] >= 0:
-            tree[b] = tree[par[b]]
-    _, inv = np.unique(tree, return_inverse=True)
-    return inv.astype(np.intp)
-
-
 def _usable(skel: Skeleton, X: Array, poses: Poses) -> NDArray[np.bool_]:
     """(T, M) markers seen, not rejected by the IK, on a body the IK solved."""
     seen = np.all(np.isfinite(X), axis=2) & ~np.asarray(poses.rejected, bool)
@@ -201,8 +177,8 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
     U = 3 * M + 3 * B
     mb = skel.marker_body_index
     par = skel.parent_index
-    C = _chain_matrix(skel)  # (M, B)
-    tree = _tree_of(skel)[mb]  # (M,) tree of each marker
+    C = skel.path_matrix[mb]  # (M, B) the joint offsets that move each marker
+    tree = skel.tree_index[mb]  # (M,) tree of each marker
     onehot = np.eye(int(tree.max()) + 1)[tree]  # (M, K)
     R = matrix_from_quat(poses.body_rotations)  # (T, B, 3, 3)
     Rm = R[:, mb]  # (T, M, 3, 3) rotation of each marker's body

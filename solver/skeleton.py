@@ -149,6 +149,34 @@ class Skeleton:
         return out
 
     @cached_property
+    def tree_index(self) -> NDArray[np.intp]:
+        """(B,) the tree each body belongs to, as the position of its root in ``roots``."""
+        par = self.parent_index
+        tree = np.zeros(len(par), np.intp)
+        n_roots = 0
+        for b in range(len(par)):  # parents precede children
+            if par[b] < 0:
+                tree[b] = n_roots
+                n_roots += 1
+            else:
+                tree[b] = tree[par[b]]
+        tree.flags.writeable = False
+        return tree
+
+    @cached_property
+    def path_matrix(self) -> NDArray[np.float64]:
+        """(B, B): 1 at ``[b, c]`` where ``c`` is ``b`` or an ancestor of ``b`` and not a
+        root, i.e. the proximal joints (and their ``offset_in_parent``) on the way from
+        ``b``'s root to ``b``'s origin."""
+        par = self.parent_index
+        path = np.zeros((len(par), len(par)))
+        for b in range(len(par)):  # parents precede children
+            if par[b] >= 0:
+                path[b] = path[par[b]]
+                path[b, b] = 1.0
+        return _ro(path)
+
+    @cached_property
     def marker_body_index(self) -> NDArray[np.intp]:
         """(M,) body index of each marker in ``marker_labels`` order."""
         bi = self.body_index
