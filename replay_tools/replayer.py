@@ -337,13 +337,17 @@ class Replayer:
                         break
                 while clock() < deadline:
                     pass
-            now = clock()
-            self.sender.send(m, time.time_ns())
-            stats.deadlines.append(deadline if not self.fast else now)
-            stats.sent.append(now)
-            stats.frames_sent += 1
+            self._send(m, deadline, clock)
         stats.wall_s = clock() - t0
         return stats
+
+    def _send(self, m: Any, deadline: float, clock: Callable[[], float]) -> None:
+        """Send one frame now and record when, against its deadline (both run loops)."""
+        now = clock()
+        self.sender.send(m, time.time_ns())
+        self.stats.deadlines.append(deadline if not self.fast else now)
+        self.stats.sent.append(now)
+        self.stats.frames_sent += 1
 
     async def run_async(self, stop: asyncio.Event | None = None) -> ReplayStats:
         """:meth:`run` on an event loop: ``asyncio.sleep`` to each deadline, no spinning
@@ -360,10 +364,6 @@ class Replayer:
             # Yield to the loop every frame even when late, so a fast replay cannot
             # starve the tasks it is feeding.
             await asyncio.sleep(max(left, 0.0))
-            now = clock()
-            self.sender.send(m, time.time_ns())
-            stats.deadlines.append(deadline if not self.fast else now)
-            stats.sent.append(now)
-            stats.frames_sent += 1
+            self._send(m, deadline, clock)
         stats.wall_s = clock() - t0
         return stats
