@@ -131,7 +131,11 @@ class Server:
             maxlen=config.ingest_queue
         )
         self._wake = asyncio.Event()
-        self._seq = P.Sequencer()
+        self._seq = P.Sequencer()  # the ZeroMQ publisher's (PUB and REP)
+        # MQTT is a publisher of its own: PROTOCOL.md's seq is per publisher and kind, and
+        # not every message goes out on both (late-joiner repeats are ZeroMQ only, poses
+        # are decimated on MQTT), so one shared counter would show gaps on each.
+        self._mqtt_seq = P.Sequencer()
         self._transports: list[asyncio.DatagramTransport] = []
         self._osc_out: asyncio.DatagramTransport | None = None
         self._mqtt_q: asyncio.Queue[tuple[str, bytes, int, bool]] = asyncio.Queue(256)
@@ -250,7 +254,10 @@ class Server:
         if self._mqtt_connected:
             # A clean disconnect does not fire the last will: say goodbye ourselves.
             self._mqtt_put(
-                P.topic(self.config.stage, "status"), self._offline_payload("stopped"), 1, True
+                P.topic(self.config.stage, "status"),
+                self._offline_payload("stopped", self._mqtt_seq.next("status")),
+                1,
+                True,
             )
             try:
                 await asyncio.wait_for(self._mqtt_q.join(), 2.0)
@@ -357,14 +364,21 @@ class Server:
 
     def _publish(self, msg: P.SkeletonMessage | P.Status | P.Event) -> None:
         kind = msg.kind
-        payload = self._send_zmq(msg, kind)
+        self._send_zmq(msg, kind)
         if self.config.mqtt and kind in ("status", "skeleton"):
-            self._mqtt_put(P.topic(self.config.stage, kind), payload, 1, True)
+            self._mqtt_put(P.topic(self.config.stage, kind), self._mqtt_encode(msg), 1, True)
         elif self.config.mqtt and kind == "event":
-            self._mqtt_put(P.topic(self.config.stage, kind), payload, 1, False)
+            self._mqtt_put(P.topic(self.config.stage, kind), self._mqtt_encode(msg), 1, False)
+
+    def _mqtt_encode(self, msg: P.Message) -> bytes:
+        """Encode for MQTT with MQTT's own ``seq`` (only once connected, so a message
+        that is not sent does not use a number)."""
+        if not self._mqtt_connected:
+            return b""
+        return P.encode(msg, seq=self._mqtt_seq.next(msg.kind), t_pub=time.time_ns())
 
     def _publish_pose(self, pose: P.Pose) -> None:
-        payload = self._send_zmq(pose, "pose")
+        self._send_zmq(pose, "pose")
         skel = self.session.skeleton
         if self._osc_out is not None and skel is not None:
             try:
@@ -380,7 +394,9 @@ class Server:
             now = time.monotonic()
             if now - self._last_mqtt_pose >= 1.0 / hz:
                 self._last_mqtt_pose = now
-                self._mqtt_put(P.topic(self.config.stage, "pose"), payload, 0, False)
+                self._mqtt_put(
+                    P.topic(self.config.stage, "pose"), self._mqtt_encode(pose), 0, False
+                )
 
     async def _xpub_watch(self) -> None:
         """A new subscriber gets the current skeleton and status at once (sent to all
@@ -483,13 +499,20 @@ class Server:
             self.dispatch(self.session.take_outgoing())
 
     # ------------------------------------------------------------------ MQTT
-    def _offline_payload(self, why: str) -> bytes:
+    def _offline_payload(self, why: str, seq: int = 0) -> bytes:
+        """The ``offline`` status: every field a status carries (rates zero, the counters
+        as they stand), so a reader of ``counters``/``rates`` need not special-case it.
+        The last will is registered at connect time, so its counters, ``seq`` (0) and
+        ``t_pub`` are those of the connection, not of the moment it fires."""
+        now = self.session.status_message()
         st = P.Status(
             stage=self.config.stage,
             state="offline",
+            rates={k: 0.0 for k in now.rates},
+            counters=now.counters,
             extra={"message": f"bonestream service {why}", "pid": os.getpid()},
         )
-        return P.encode(st, t_pub=time.time_ns())
+        return P.encode(st, seq=seq, t_pub=time.time_ns())
 
     def _mqtt_put(self, topic: str, payload: bytes, qos: int, retain: bool) -> None:
         if not self._mqtt_connected:
@@ -530,14 +553,14 @@ class Server:
                     if sk is not None:
                         self._mqtt_put(
                             P.topic(stage, "skeleton"),
-                            P.encode(sk, seq=self._seq.next("skeleton"), t_pub=time.time_ns()),
+                            self._mqtt_encode(sk),
                             1,
                             True,
                         )
                     st = self.session.status_message()
                     self._mqtt_put(
                         P.topic(stage, "status"),
-                        P.encode(st, seq=self._seq.next("status"), t_pub=time.time_ns()),
+                        self._mqtt_encode(st),
                         1,
                         True,
                     )
@@ -555,7 +578,7 @@ class Server:
                             reply = self.session.receive_command(bytes(payload))
                             await client.publish(
                                 P.topic(stage, "reply"),
-                                P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns()),
+                                self._mqtt_encode(reply),
                                 qos=1,
                             )
                             self.dispatch(self.session.take_outgoing())

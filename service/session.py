@@ -362,8 +362,13 @@ class Session:
         elif self.state is State.CALIBRATING and st is not None:
             progress = float(min(max(st.progress, 0.0), 1.0))
             missing = {
-                j.name: float(j.coverage) for j in st.joints if not j.identified or j.coverage < 1.0
+                j.name: float(j.coverage)
+                for j in st.joints
+                if (not j.identified or j.coverage < 1.0) and not j.marker_limited
             }
+            limited = [j.name for j in st.joints if j.marker_limited]
+            if limited:  # no motion locates these: they are not "still missing"
+                extra["unlocatable_joints"] = limited
             extra["bodies_found"] = int(st.bodies_found)
             extra["joints_found"] = len(st.joints)
         if self.skeleton is not None:

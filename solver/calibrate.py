@@ -24,8 +24,14 @@ from solver.errors import NotIdentifiableError, TooFewFramesError
 from solver.ik import to_skeleton_order
 from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
 from solver.preprocess import trim_and_select, validate_markers
+from solver.reassign import Move, joint_line_moves
 from solver.refine import refine_skeleton
-from solver.rigid_skeleton import choose_rest_frame, fit_body_shape, joint_motion
+from solver.rigid_skeleton import (
+    choose_rest_frame,
+    fit_body_shape,
+    joint_motion,
+    too_few_markers,
+)
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
 from solver.topology import (
     PairScores,
@@ -54,6 +60,7 @@ class FitSettings:
     min_run_s: float = 0.5
     merge_factor: float = 2.5
     cluster_method: str = "rigid"
+    reassign_rounds: int = 2
     seed: int = 0
 
 
@@ -71,6 +78,7 @@ class FitReport:
     cut_edges: list[tuple[str, str]] = field(default_factory=list)
     joints: list[dict[str, Any]] = field(default_factory=list)
     refinement: dict[str, Any] = field(default_factory=dict)
+    reassigned: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         def clean(x: Any) -> Any:
@@ -95,6 +103,7 @@ class FitReport:
                 "cut_edges": self.cut_edges,
                 "joints": self.joints,
                 "refinement": self.refinement,
+                "reassigned": self.reassigned,
             }
         )
 
@@ -189,6 +198,63 @@ def _fit_from_stats(
             "any joint. Record a range-of-motion take (move every joint through its range).",
             which=("all joints",),
         )
+    skel = _fit_bodies(Y, labels, bodies, clus, settings, report, progress)
+    # A second look at joint-line and soft-tissue markers in the skeleton's own frames
+    # (solver.reassign); the fit is redone from step 2 when a marker changes body.
+    for _ in range(settings.reassign_rounds):
+        t = time.perf_counter()
+        moves = joint_line_moves(skel, to_skeleton_order(skel, Y, labels))
+        _add_time(report, "reassignment", t)
+        if not moves:
+            break
+        report.reassigned.extend(
+            {
+                "marker": m.label,
+                "from_body": m.from_body,
+                "to_body": m.to_body,
+                "from_motion_m": m.own_m,
+                "to_motion_m": m.new_m,
+            }
+            for m in moves
+        )
+        bodies = _moved(skel, labels, moves)
+        if len(bodies) == 1:
+            break
+        progress("topology", 0.5)
+        skel = _fit_bodies(Y, labels, bodies, clus, settings, report, progress)
+    progress("done", 1.0)
+    return skel
+
+
+def _add_time(report: FitReport, stage: str, since: float) -> None:
+    """Stage times add up over the passes a reassignment causes."""
+    report.stage_seconds[stage] = report.stage_seconds.get(stage, 0.0) + (
+        time.perf_counter() - since
+    )
+
+
+def _moved(skel: Skeleton, labels: list[str], moves: list[Move]) -> list[IntArray]:
+    """Bodies (column indices of ``labels``) after the moves; emptied bodies dropped."""
+    col = {lab: i for i, lab in enumerate(labels)}
+    where = {lab: skel.marker_map[lab].body for lab in skel.marker_labels}
+    for m in moves:
+        where[m.label] = m.to_body
+    groups: dict[str, list[int]] = {}
+    for lab in skel.marker_labels:
+        groups.setdefault(where[lab], []).append(col[lab])
+    return [np.array(sorted(g), np.intp) for g in groups.values() if g]
+
+
+def _fit_bodies(
+    Y: Array,
+    labels: list[str],
+    bodies: list[IntArray],
+    clus: Clustering,
+    settings: FitSettings,
+    report: FitReport,
+    progress: Progress,
+) -> Skeleton:
+    """Steps 2-4 and the refinement for given bodies (index arrays into ``Y``'s columns)."""
     t = time.perf_counter()
     T = Y.shape[0]
     ntop = min(T, settings.topology_frames)
@@ -196,7 +262,7 @@ def _fit_from_stats(
     scores = score_pairs(Y[top_idx], bodies)
     motion = relative_motion(clus.sd, bodies)
     tree = spanning_forest(scores, np.array([len(b) for b in bodies]), motion)
-    report.stage_seconds["topology"] = time.perf_counter() - t
+    _add_time(report, "topology", t)
     progress("joints", 0.5)
     t = time.perf_counter()
     step = max(1, int(np.ceil(T / settings.refit_max_frames)))
@@ -204,11 +270,11 @@ def _fit_from_stats(
     Yr = Y[ref_idx]
     start = _interpolated_starts(scores, tree, top_idx, ref_idx)
     joint_traj = _refit_joints(Yr, bodies, tree, step, start)
-    report.stage_seconds["joints"] = time.perf_counter() - t
+    _add_time(report, "joints", t)
     progress("rigid skeleton", 0.8)
     t = time.perf_counter()
     skel = _build_skeleton(Yr, labels, bodies, tree, joint_traj, scores, clus, report, ref_idx)
-    report.stage_seconds["rigid_skeleton"] = time.perf_counter() - t
+    _add_time(report, "rigid_skeleton", t)
     progress("refinement", 0.9)
     t = time.perf_counter()
     skel, refined = refine_skeleton(skel, to_skeleton_order(skel, Y, labels))
@@ -221,8 +287,7 @@ def _fit_from_stats(
         "hinges_slid_m": refined.slid,
         "note": refined.reason,
     }
-    report.stage_seconds["refinement"] = time.perf_counter() - t
-    progress("done", 1.0)
+    _add_time(report, "refinement", t)
     return skel
 
 
@@ -348,6 +413,11 @@ def _build_skeleton(
         )
         resid = float(scores.rms[p, c])
         name = f"{name_of[p]}-{name_of[c]}"
+        short = too_few_markers(len(bodies[p]), len(bodies[c]))
+        located = mot.identifiable and not short
+        why_not = short or (
+            "" if mot.identifiable else f"barely moved ({mot.primary_deg:.1f} deg of swing)"
+        )
         out_joints.append(
             Joint(
                 name=name,
@@ -356,7 +426,7 @@ def _build_skeleton(
                 offset_in_parent=tuple(map(float, off_p)),  # type: ignore[arg-type]
                 offset_in_child=tuple(map(float, off_c)),  # type: ignore[arg-type]
                 residual=resid,
-                identifiable=mot.identifiable,
+                identifiable=located,
                 coverage=mot.coverage,
                 hinge_axis=None if mot.hinge_axis is None else tuple(map(float, mot.hinge_axis)),  # type: ignore[arg-type]
             )
@@ -366,7 +436,8 @@ def _build_skeleton(
                 "name": name,
                 "residual_m": resid,
                 "score_m": float(scores.score[p, c]),
-                "identifiable": mot.identifiable,
+                "identifiable": located,
+                "why_not_identifiable": why_not,
                 "coverage": mot.coverage,
                 "primary_spread_deg": mot.primary_deg,
                 "secondary_spread_deg": mot.secondary_deg,
@@ -409,10 +480,14 @@ def _jname(e: tuple[int, int], name_of: dict[int, str]) -> str:
 # ---------------------------------------------------------------------- incremental
 @dataclass(frozen=True)
 class JointStatus:
+    """One joint as the calibrator sees it. ``marker_limited``: its two bodies carry too
+    few markers for any motion to locate it (more movement will not help)."""
+
     name: str
     identified: bool
     coverage: float
     residual: float
+    marker_limited: bool = False
 
 
 @dataclass(frozen=True)
@@ -527,9 +602,10 @@ class IncrementalCalibrator:
                 bodies = 0
         joints: tuple[JointStatus, ...] = ()
         if self.skeleton_ is not None:
+            sk = self.skeleton_
             joints = tuple(
-                JointStatus(j.name, j.identifiable, j.coverage, j.residual)
-                for j in self.skeleton_.joints
+                JointStatus(j.name, j.identifiable, j.coverage, j.residual, _marker_limited(sk, j))
+                for j in sk.joints
             )
         cover = np.mean([j.coverage for j in joints]) if joints else 0.0
         progress = (
@@ -539,7 +615,12 @@ class IncrementalCalibrator:
         )
         if self.converged_:
             progress = 1.0
-        missing = [j.name for j in joints if not j.identified or j.coverage < 1.0]
+        missing = [
+            j.name
+            for j in joints
+            if (not j.identified or j.coverage < 1.0) and not j.marker_limited
+        ]
+        limited = [j.name for j in joints if j.marker_limited]
         if self.converged_:
             msg = "fit converged"
         elif not joints:
@@ -548,6 +629,12 @@ class IncrementalCalibrator:
             msg = "keep moving: " + ", ".join(missing[:6]) + (" ..." if len(missing) > 6 else "")
         else:
             msg = "all joints identified; confirming the fit"
+        if limited:
+            msg += (
+                "; too few markers to locate "
+                + ", ".join(limited[:6])
+                + (" ..." if len(limited) > 6 else "")
+            )
         return CalibrationStatus(
             frames_seen=self.frames_seen_,
             seconds_seen=secs,
@@ -595,7 +682,11 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
     changes = []
     for j in a.joints:
         other = jb.get(frozenset((name_map[j.parent], name_map[j.child])))
-        if other is None or not (j.identifiable and other.identifiable):
+        if other is None:
+            return False
+        if _marker_limited(a, j):
+            continue  # no motion can locate it (too few markers): it must not hold the fit
+        if not (j.identifiable and other.identifiable):
             return False
         da = _joint_marker_distances(a, j)
         db = _joint_marker_distances(b, other)
@@ -604,6 +695,12 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
     if not changes:
         return True
     return float(np.median(changes)) <= tol and float(np.percentile(changes, 90)) <= 3 * tol
+
+
+def _marker_limited(s: Skeleton, j: Joint) -> bool:
+    """True when the joint's two bodies carry too few markers to locate it."""
+    n = [len(s.bodies[s.body_index[b]].markers) for b in (j.parent, j.child)]
+    return bool(too_few_markers(n[0], n[1]))
 
 
 def _joint_marker_distances(s: Skeleton, j: Joint) -> dict[str, Array]:

@@ -24,6 +24,21 @@ IntArray = NDArray[np.intp]
 IDENTIFIABLE_DEG = 4.0  # primary angular spread below which a joint is not located
 HINGE_DEG = 4.0  # secondary spread below which the joint moved as a hinge
 FULL_COVERAGE_DEG = 25.0  # primary spread counted as full coverage
+MIN_JOINT_MARKERS = 4
+"""Markers two bodies must carry between them for their joint to be located. The joint
+is a point per frame held at a constant distance from each of their markers: with three
+markers (2 + 1, 1 + 1 + nothing) three spheres meet in a point for *any* radii, so the
+data cannot tell one joint position from another however the subject moves."""
+
+
+def too_few_markers(n_parent: int, n_child: int) -> str:
+    """Why a joint between bodies of these marker counts cannot be located ("" if it can)."""
+    if n_parent + n_child >= MIN_JOINT_MARKERS:
+        return ""
+    return (
+        f"only {n_parent} + {n_child} markers on its two bodies: a joint needs "
+        f"{MIN_JOINT_MARKERS} between them to be located (add a marker to either body)"
+    )
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ from typing import Any
 
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, fit_with_report
+from solver.rigid_skeleton import too_few_markers
 from solver.skeleton import Skeleton
 
 
@@ -28,7 +29,10 @@ def summary(skel: Skeleton, report: FitReport) -> str:
     for j in weak:
         why = []
         if not j.identifiable:
-            why.append("not identifiable: the joint barely moved")
+            n = [len(skel.bodies[skel.body_index[b]].markers) for b in (j.parent, j.child)]
+            why.append(
+                "not identifiable: " + (too_few_markers(n[0], n[1]) or "the joint barely moved")
+            )
         elif j.coverage < 0.5:
             why.append(f"motion coverage only {j.coverage:.0%}")
         if j.hinge_axis is not None:

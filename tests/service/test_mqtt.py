@@ -121,10 +121,34 @@ def test_retained_status_commands_and_last_will(broker: int) -> None:
             r = await _next(c, reply_topic, lambda r, m: r.id == "")
             assert not r.ok and "malformed" in r.error
 
+            # seq is per publisher: ZeroMQ late joiners get status repeats on ZeroMQ
+            # only, and the MQTT statuses still run +1 (live ones, not the retained copy)
+            import zmq
+
+            ctx = zmq.Context()
+            subs = []
+            seqs: list[int] = []
+            try:
+                for _ in range(3):
+                    sub = ctx.socket(zmq.SUB)
+                    sub.connect(_ep["zmq_pub"])
+                    sub.setsockopt(zmq.SUBSCRIBE, b"")
+                    subs.append(sub)
+                    live = await _next(c, st_topic, lambda s, m: not m.retain)
+                    seqs.append(live.seq)
+            finally:
+                for sub in subs:
+                    sub.close(0)
+                ctx.term()
+            assert seqs == list(range(seqs[0], seqs[0] + 3)), seqs
+
             os.kill(proc.pid, signal.SIGKILL)  # no goodbye: the broker sends the last will
             proc.wait(10)
             gone = await _next(c, st_topic, lambda s, m: s.state == "offline", timeout=30)
             assert "went away" in gone.get("message")
+            # a full status: a reader of counters/rates need not special-case it
+            assert {"received", "dropped", "malformed"} <= set(gone.counters)
+            assert set(gone.rates) >= {"in", "out"} and gone.rates["in"] == 0.0
 
         # and the will is retained for whoever asks next
         async with aiomqtt.Client("127.0.0.1", broker, identifier=f"test2-{stage}") as c2:

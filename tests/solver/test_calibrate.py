@@ -115,9 +115,21 @@ def test_sparse_tree_nearly_exact(sparse) -> None:
     assert len(m.missing_edges) <= 2 and len(m.false_edges) <= 1
 
 
+def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
+    """A joint between bodies carrying fewer than 4 markers in all cannot be located
+    (three spheres meet for any radii): the skeleton must say so, not pass it off."""
+    _, skel, _ = sparse
+    n = {b.name: len(b.markers) for b in skel.bodies}
+    short = [j for j in skel.joints if n[j.parent] + n[j.child] < 4]
+    assert short, "the sparse case has one-marker bodies next to each other"
+    assert not any(j.identifiable for j in short)
+    assert any(j.identifiable for j in skel.joints if n[j.parent] + n[j.child] >= 4)
+
+
 @pytest.mark.xfail(
     reason="sparse: lumbar single marker merges with the thorax; joint centres "
-    "~65 mm median (target 10 mm): chains of one-marker bodies do not fix a joint",
+    "~65 mm median (target 10 mm): a joint between bodies with fewer than 4 markers in "
+    "all cannot be located (reported as not identifiable)",
     strict=False,
 )
 def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
@@ -155,8 +167,9 @@ def test_two_subjects_tree_exact() -> None:
 
 
 @pytest.mark.xfail(
-    reason="real-skin wobble (1-8 mm): thigh markers split off as singletons "
-    "and joint-line markers join the neighbour (ARI ~0.7)",
+    reason="real-skin wobble (1-8 mm): soft thigh and upper-arm markers split off as "
+    "one-marker bodies; the reassignment brings joint-line markers back up (ARI 0.70 -> "
+    "0.84 on seed 0) but not the soft ones whose neighbour frame moves > 1 cm",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:

@@ -68,8 +68,10 @@ def test_numediart_fits_without_error(numediart) -> None:
 
 
 @pytest.mark.xfail(
-    reason="measured: only 2 of 6 named multi-marker clusters kept whole "
-    "(long gaps over-split them)",
+    reason="measured: 2 of 6 named multi-marker clusters kept whole: the thigh clusters "
+    "deform 10-20 mm while the performer rolls on the floor (pair distances drift), more "
+    "than the knee-line markers move against the shank; LR_FM5 is seen only 2.4 s, while "
+    "that leg was still",
     strict=False,
 )
 def test_numediart_clusters_follow_segment_names(numediart) -> None:
