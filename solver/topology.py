@@ -33,6 +33,10 @@ IntArray = NDArray[np.intp]
 CUT_SCORE_FACTOR = 5.0
 CUT_DISTANCE_FACTOR = 3.0
 MIN_CUT_DISTANCE = 0.35
+TIE_PENALTY = 0.05
+"""Relative-motion edge weights are raised by ``TIE_PENALTY / sqrt(pairs)``: 1.8 % for a
+thorax-clavicle edge (8 marker pairs), 2.5 % for clavicle-clavicle (4). Only near-ties
+change; the smallest value that settled the measured one (0.3 % apart) with margin."""
 
 
 @dataclass(frozen=True)
@@ -196,7 +200,15 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
         return Tree(np.array([-1], np.intp), np.array([0], np.intp), (), ())
     # only pairs whose joint was fitted can be edges: the cut below needs their joint
     scored = np.isfinite(scores.score)
-    w = scores.score.copy() if motion is None else np.where(scored, motion, np.inf)
+    if motion is None:
+        w = scores.score.copy()
+    else:
+        # The weight is a median over n_a * n_b marker pairs: between near-equal weights
+        # (both clavicles meet the thorax at the sternum, so clavicle-clavicle moves as
+        # little as clavicle-thorax, within 0.5 %) prefer the edge measured over more
+        # pairs, as an upper confidence bound would (its error shrinks as 1/sqrt(pairs)).
+        n = n_markers.astype(np.float64)
+        w = np.where(scored, motion * (1.0 + TIE_PENALTY / np.sqrt(np.outer(n, n))), np.inf)
     finite = np.isfinite(w)
     big = (np.nanmax(w[finite]) if finite.any() else 1.0) * 1e3 + 1.0
     w[~finite] = big

@@ -43,6 +43,11 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             "markers set aside: "
             + ", ".join(f"{k} ({v})" for k, v in report.unused_markers.items())
         )
+    if report.reassigned:
+        lines.append(
+            "moved to a neighbouring body on a second look (joint-line / soft-tissue "
+            "markers): " + ", ".join(m["marker"] for m in report.reassigned)
+        )
     if report.cut_edges:
         lines.append(f"spanning-tree edges cut as implausible: {report.cut_edges}")
     return "\n".join(lines)

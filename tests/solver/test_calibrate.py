@@ -54,6 +54,9 @@ def test_human_other_seeds_joint_median_within_5mm(seed: int) -> None:
     synth = make_case("human", seed=seed)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
+    # seed 2 has the near-tie of clavicle-clavicle and clavicle-thorax (0.3 % apart)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
     errs = np.array(list(m.joint_errors_mm.values()))
     assert np.median(errs) <= 5.0, m.joint_errors_mm
     assert errs.max() <= 15.0, m.joint_errors_mm  # the 10 mm target is missed here

@@ -1,0 +1,27 @@
+"""Spanning-tree choices of solver.topology on hand-built weights."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solver.topology import PairScores, spanning_forest
+
+
+def _scores(n: int) -> PairScores:
+    s = np.full((n, n), 0.005)
+    np.fill_diagonal(s, np.inf)
+    return PairScores(score=s, rms=s.copy(), mean_distance=np.full((n, n), 0.15))
+
+
+def test_near_tie_goes_to_the_edge_measured_over_more_pairs() -> None:
+    # thorax (4 markers) and two clavicles (2 each): the measured near-tie of human seed 2
+    motion = np.array([[np.inf, 8.79, 8.61], [8.79, np.inf, 8.76], [8.61, 8.76, np.inf]]) * 1e-3
+    tree = spanning_forest(_scores(3), np.array([4, 2, 2]), motion)
+    assert {frozenset(e) for e in tree.edges} == {frozenset((0, 1)), frozenset((0, 2))}
+
+
+def test_a_clear_difference_is_not_overruled() -> None:
+    # clavicle-clavicle clearly stiller (16 %, as on two_subjects seed 0): kept
+    motion = np.array([[np.inf, 7.64, 8.01], [7.64, np.inf, 6.90], [8.01, 6.90, np.inf]]) * 1e-3
+    tree = spanning_forest(_scores(3), np.array([4, 2, 2]), motion)
+    assert frozenset((1, 2)) in {frozenset(e) for e in tree.edges}
