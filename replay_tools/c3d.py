@@ -12,8 +12,9 @@ What real files do, and what the reader does about it (each is recorded in ``Tak
   residual (the C3D standard). All three become NaN. Camera masks are not used: writers fill
   them inconsistently (the jointloc files have all-false masks on valid samples).
 * ``POINT:UNITS`` may be "mm", "cm", "m", missing, or wrong. Unknown or absurd units are
-  inferred from the spread of the markers (a human capture spans about 0.5-10 m); spreads no
-  length unit can make human-sized are refused.
+  inferred from the size of the subject (markers seen in one frame span about 0.3-2.5 m and
+  sit 5-50 cm from their nearest neighbour), not from the capture volume, which grows with
+  how far the subject moves; volumes no length unit can make plausible are refused.
 * Vicon Plug-in Gait stores its model among the points: segment points and joint centres
   (``LFEO``, ``PELP`` ..., which go to ``Take.extra_points``) and angles, forces, moments and
   powers (stored as points, angles scaled 1/1000, which are excluded). They are recognised by
@@ -36,7 +37,7 @@ import re
 import struct
 import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +94,14 @@ _MIN_SPREAD_M, _MAX_SPREAD_M = 0.01, 100.0
 _SPREAD_SAMPLES = 200_000
 # Three or more markers on a performer always span more than this (metres).
 _MIN_BODY_SPREAD_M = 0.05
+# A human subject in one frame, metres: the largest side of its markers' box (0.3 m for a
+# hand or an arm cluster up to 2.5 m for a person lying or reaching), and the distance from
+# a marker to its nearest neighbour on the body.
+_SUBJECT_EXTENT_M = (0.3, 2.5)
+_NEIGHBOUR_GAP_M = (0.05, 0.5)
+_EXTENT_PERCENTILE = 5.0  # the box spans percentiles 5-95 of the markers seen in a frame
+_SCALE_FRAMES = 400  # frames sampled to measure the subject
+_SCALE_PAIRS = 1_000_000  # marker pairs measured at most (memory: 8 bytes each, a few arrays)
 
 
 def _n_seen_markers(xyz: NDArray[np.float64]) -> int:
@@ -155,29 +164,135 @@ def resolve_length_scale(
         # "m" or no unit on millimetres). A tiny spread is trusted: one still marker is real.
         # The other lie, "mm" kept as a default on data written in metres, shows as a
         # whole set of markers packed into a few centimetres: three or more markers on a
-        # person span more than that, so then the spread decides.
+        # person span more than that, so then the data decide.
         packed = spread_m < _MIN_BODY_SPREAD_M and _n_seen_markers(xyz) >= 3
-        if spread_m <= _MAX_SPREAD_M and not (packed and _infer_unit(spread) is not None):
+        if spread_m <= _MAX_SPREAD_M and not packed:
+            return factor, []
+        inferred = _infer_unit(xyz, spread)
+        if spread_m <= _MAX_SPREAD_M and inferred is None:
             return factor, []
         why = f"declared units {declared!r} give a marker spread of {spread_m:.3g} m"
-    elif declared is None or not declared.strip():
-        why = "no length unit declared"
     else:
-        why = f"declared units {declared!r} are not a length unit"
-    inferred = _infer_unit(spread)
+        inferred = _infer_unit(xyz, spread)
+        no_unit = declared is None or not declared.strip()
+        why = (
+            "no length unit declared"
+            if no_unit
+            else f"declared units {declared!r} are not a length unit"
+        )
     if inferred is None:
         raise ReaderError(
             f"{source}: {why}, and the markers' spread of {spread:.3g} file units is not a "
             "plausible capture volume (about 0.2-20 m) in mm, cm or m; check the file's units"
         )
-    name, factor = inferred
-    return factor, [
-        f"units: {why}; inferred {name} from the marker spread "
-        f"({spread:.4g} file units = {spread * factor:.3g} m)"
+    name, factor, evidence = inferred
+    return factor, [f"units: {why}; inferred {name} from {evidence}"]
+
+
+def _infer_unit(xyz: NDArray[np.float64], spread: float) -> tuple[str, float, str] | None:
+    """The unit (mm, m, cm) the data are most plausibly in, with the evidence for a note.
+
+    The size of the subject decides when two markers are ever seen together: it does not
+    grow with how far the subject walks, which the capture volume does (a 4 m walk in cm
+    spans 450 units, a plausible 0.45 m in mm). A lone marker has no size: then the volume.
+    """
+    scale = _subject_scale(xyz)
+    if scale is None:
+        by_volume = _infer_unit_from_spread(spread)
+        if by_volume is None:
+            return None
+        name, factor = by_volume
+        evidence = f"the marker spread ({spread:.4g} file units = {spread * factor:.3g} m)"
+        return name, factor, evidence
+    by_subject = _infer_unit_from_subject(scale, spread)
+    if by_subject is None:
+        return None
+    name, factor = by_subject
+    evidence = (
+        f"the size of the subject (median extent {scale.extent:.4g} file units = "
+        f"{scale.extent * factor:.3g} m, median nearest-marker distance "
+        f"{scale.neighbour * factor:.3g} m)"
+    )
+    return name, factor, evidence
+
+
+@dataclass(frozen=True)
+class _SubjectScale:
+    """How big the subject is in file units, from markers seen in the same frame."""
+
+    extent: float  # median over frames of the largest side of the seen markers' 5-95 % box
+    neighbour: float  # median distance from a seen marker to its nearest seen neighbour
+
+
+def _sample_frames(seen: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """Frames with two or more markers seen, evenly thinned so the pairwise distances of
+    :func:`_subject_scale` stay within a fixed budget whatever the take's length."""
+    rows = np.flatnonzero(seen.sum(axis=1) >= 2)
+    budget = max(1, min(_SCALE_FRAMES, _SCALE_PAIRS // max(seen.shape[1] ** 2, 1)))
+    if rows.size > budget:
+        rows = rows[np.linspace(0, rows.size - 1, budget).astype(np.intp)]
+    return rows
+
+
+def _subject_scale(xyz: NDArray[np.float64]) -> _SubjectScale | None:
+    """Median per-frame extent and nearest-neighbour distance of the markers, or None when
+    no frame has two markers seen (so no size can be measured).
+
+    The extent is the largest side of the 5-95 percentile box of the markers seen in a
+    frame, so that a stray marker in the room (uqam static has two, 5 m away) does not make
+    the subject look huge; medians over frames so that a few frames with ghosts, or with most
+    markers hidden, cannot decide the units. Exact copies of a marker (distance 0, merged
+    later) are not neighbours.
+    """
+    if xyz.ndim != 3 or xyz.shape[1] < 2:
+        return None
+    seen: NDArray[np.bool_] = np.asarray(np.isfinite(xyz).all(axis=2))
+    rows = _sample_frames(seen)
+    if rows.size == 0:
+        return None
+    pts, ok = xyz[rows], seen[rows]
+    seen_pts = np.where(ok[..., None], pts, np.nan)
+    lo, hi = np.nanpercentile(seen_pts, [_EXTENT_PERCENTILE, 100 - _EXTENT_PERCENTILE], axis=1)
+    extent = float(np.median((hi - lo).max(axis=1)))
+    safe = np.where(ok[..., None], pts, 0.0)
+    d2 = sum((safe[:, :, None, k] - safe[:, None, :, k]) ** 2 for k in range(3))
+    pair = ok[:, :, None] & ok[:, None, :]
+    dist = np.where(pair & (d2 > 0), np.sqrt(d2), np.inf)
+    nearest = dist.min(axis=2)[ok]
+    nearest = nearest[np.isfinite(nearest)]
+    if nearest.size == 0 or not extent > 0:
+        return None
+    return _SubjectScale(extent=extent, neighbour=float(np.median(nearest)))
+
+
+def _window_miss(value: float, window: tuple[float, float]) -> float:
+    """How far ``value`` lies outside ``window``, as a log ratio (0 inside): a soft test, so
+    a tall subject in a T-pose or a tight marker cluster only costs a little."""
+    lo, hi = window
+    return float(abs(np.log(min(max(value, lo), hi) / value)))
+
+
+def _infer_unit_from_subject(scale: _SubjectScale, spread: float) -> tuple[str, float] | None:
+    """The unit that makes the subject most human-sized: extent 0.3-2.5 m and markers
+    5-50 cm from their nearest neighbour. Units that make the whole capture volume
+    impossible (under 1 cm or over 100 m) are not candidates; ties go to mm, m, cm."""
+    candidates = [
+        (name, factor)
+        for name, factor in _INFER_ORDER
+        if _MIN_SPREAD_M <= spread * factor <= _MAX_SPREAD_M
     ]
+    if not candidates:
+        return None
+    return min(
+        candidates,
+        key=lambda c: (
+            _window_miss(scale.extent * c[1], _SUBJECT_EXTENT_M)
+            + _window_miss(scale.neighbour * c[1], _NEIGHBOUR_GAP_M)
+        ),
+    )
 
 
-def _infer_unit(spread: float) -> tuple[str, float] | None:
+def _infer_unit_from_spread(spread: float) -> tuple[str, float] | None:
     """The first unit (mm, m, cm) that makes ``spread`` a human-sized capture, else None."""
     if not np.isfinite(spread) or spread <= 0:
         return None
@@ -214,9 +329,14 @@ class _RawHeader:
     last_frame: int
     is_float: bool
     data_start_block: int
+    # TRIAL:ACTUAL_START_FIELD/END_FIELD (1-based) when the take starts past what the 16-bit
+    # header words can hold: the header's frame range is then meaningless
+    trial_range: tuple[int, int] | None = None
 
     @property
     def n_frames(self) -> int:
+        if self.trial_range is not None:
+            return self.trial_range[1] - self.trial_range[0] + 1
         return self.last_frame - self.first_frame + 1
 
     @property
@@ -285,11 +405,6 @@ def _check_header(path: Path) -> _RawHeader:
     )
     if n_points == 0:
         raise ReaderError(f"{path}: the C3D holds no 3D points (header says 0 points)")
-    if hdr.n_frames <= 0:
-        raise ReaderError(
-            f"{path}: the C3D holds no frames (header frames {first}..{last}); "
-            "expected at least one"
-        )
     if data_start <= param_block:
         raise ReaderError(
             f"{path}: corrupt C3D: data section at block {data_start} does not follow the "
@@ -297,6 +412,12 @@ def _check_header(path: Path) -> _RawHeader:
         )
     section = section[: (data_start - param_block) * _BLOCK]
     params = _parameter_records(path, section, endian)
+    hdr = replace(hdr, trial_range=_long_trial_range(params))
+    if hdr.n_frames <= 0:
+        raise ReaderError(
+            f"{path}: the C3D holds no frames (header frames {first}..{last}); "
+            "expected at least one"
+        )
     used = params.get(("POINT", "USED"))
     if used is not None and used.kind == 2 and used.first_int != n_points:
         raise ReaderError(
@@ -319,6 +440,20 @@ def _check_header(path: Path) -> _RawHeader:
             f"(about {held} whole frames)"
         )
     return hdr
+
+
+def _long_trial_range(params: Mapping[tuple[str, str], _ParamRecord]) -> tuple[int, int] | None:
+    """Vicon's 32-bit ``TRIAL`` frame range (two 16-bit words each, low first), when it starts
+    past frame 65535: only then does it say more than the header, whose words it replaces."""
+    start = params.get(("TRIAL", "ACTUAL_START_FIELD"))
+    end = params.get(("TRIAL", "ACTUAL_END_FIELD"))
+    if start is None or end is None or len(start.words) != 2 or len(end.words) != 2:
+        return None
+    first = start.words[0] + (start.words[1] << 16)
+    last = end.words[0] + (end.words[1] << 16)
+    if first <= _MAX_HEADER_FRAME or last < first:
+        return None
+    return first, last
 
 
 _PARAM_SIZES = {-1: 1, 1: 1, 2: 2, 4: 4}  # C3D parameter types: char, byte, int16, float
@@ -347,6 +482,7 @@ class _ParamRecord:
     kind: int  # -1 char, 1 byte, 2 int16, 4 float
     count: int
     first_int: int | None  # the first value of an int16 parameter
+    words: tuple[int, ...] = ()  # its first two values as unsigned 16-bit words
 
 
 def _parameter_records(
@@ -404,9 +540,14 @@ def _parameter_records(
                 raise corrupt(pos, f"parameter {label} claims {count} values, past the end")
             desc_end = data_end + 1 + section[data_end]
             first = None
+            words: tuple[int, ...] = ()
             if kind == 2 and count >= 1:
-                first = struct.unpack(endian + "H", section[data_at : data_at + 2])[0]
-            params.append((group_id, name, _ParamRecord(kind, count, first)))
+                n_words = min(count, 2)
+                words = struct.unpack(
+                    f"{endian}{n_words}H", section[data_at : data_at + 2 * n_words]
+                )
+                first = words[0]
+            params.append((group_id, name, _ParamRecord(kind, count, first, words)))
         if desc_end > end:
             raise corrupt(pos, f"the description of {label} runs past the section's end")
         if offset == 0:
@@ -603,10 +744,12 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     -------
     Take
         ``markers`` ``(T, M, 3)`` float64 metres, Z up, NaN where not seen; ``labels`` as in
-        the file (stripped, made unique); ``frames`` from the header's first frame (as ezc3d
-        numbers it); ``times = (frames - frames[0]) / rate``; Plug-in Gait segment points and
-        joint centres (and other positional model outputs) in ``extra_points``; every
-        correction in ``notes`` (see the module docstring).
+        the file (stripped, made unique); ``frames`` counted from 0 as ezc3d numbers them
+        (the header's first frame, which counts from 1, minus one; 0 for a writer that
+        stored 0; ``TRIAL:ACTUAL_START_FIELD`` for a take starting past frame 65535);
+        ``times = (frames - frames[0]) / rate``, from 0 on the first frame read; Plug-in Gait
+        segment points and joint centres (and other positional model outputs) in
+        ``extra_points``; every correction in ``notes`` (see the module docstring).
 
     Raises
     ------
@@ -732,7 +875,8 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
     if not (np.isfinite(rate) and rate > 0):
         raise ReaderError(f"{p}: the C3D has no valid point rate (header and POINT:RATE)")
-    first = int(c3d["header"]["points"]["first_frame"])
+    first, frame_notes = _first_frame(header, params)
+    notes += frame_notes
     steps = np.arange(n_frames, dtype=np.int64)
     return Take(
         markers=np.ascontiguousarray(markers, dtype=np.float64),
@@ -744,6 +888,51 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         notes=tuple(notes),
         source=str(p),
     )
+
+
+def _trial_frame(params: Mapping[str, Any], name: str) -> int | None:
+    """A ``TRIAL`` frame number (Vicon): two unsigned 16-bit words, the low one first.
+
+    ezc3d may hand a word above 32767 over as a negative int16, hence the mask.
+    """
+    values = _param(params, "TRIAL", name)
+    if not values:
+        return None
+    words = [int(v) & 0xFFFF for v in values[:2]]
+    return words[0] + (words[1] << 16 if len(words) > 1 else 0)
+
+
+def _first_frame(header: _RawHeader, params: Mapping[str, Any]) -> tuple[int, list[str]]:
+    """The take's first frame number counted from 0, as ezc3d numbers it, and notes.
+
+    C3D counts frames from 1 (the header's first frame word), ezc3d and the take from 0, so a
+    take cropped to start at frame 261 reads as ``frames[0] == 260``; a writer that counted
+    from 0 stores 0 and reads as 0 too (not -1). The header word is 16 bits: a take that
+    starts past frame 65535 has its true start only in ``TRIAL:ACTUAL_START_FIELD``. A TRIAL
+    start that disagrees with a header that could hold it is stale (a tool cropped the take
+    and rewrote only the header) and is not used.
+    """
+    stored = header.first_frame
+    if header.trial_range is not None:
+        start = header.trial_range[0]
+        return start - 1, [
+            f"frames: first frame {start} (counted from 1) from TRIAL:ACTUAL_START_FIELD; "
+            f"the 16-bit header holds {stored}"
+        ]
+    notes = []
+    if stored == 0:
+        notes.append(
+            "frames: the header's first frame is 0 (a writer counting from 0; C3D counts "
+            "from 1); frames numbered from 0"
+        )
+    first = max(stored - 1, 0)
+    trial = _trial_frame(params, "ACTUAL_START_FIELD")
+    if trial is not None and max(trial - 1, 0) != first:
+        notes.append(
+            f"frames: TRIAL:ACTUAL_START_FIELD says the take starts at frame {trial}, the "
+            f"header at {stored} (both counted from 1); kept the header's"
+        )
+    return first, notes
 
 
 def _classify(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.str_]:

@@ -29,8 +29,11 @@ class Take:
     markers : (T, M, 3) float64, metres, NaN where not seen.
     labels : M marker labels, as in the source file.
     rate : nominal frame rate, Hz.
-    frames : (T,) int64 capture frame numbers.
-    times : (T,) float64 seconds (source clock; ``frames / rate`` when the file has none).
+    frames : (T,) int64 capture frame numbers as the source counts them: a TRC's ``Frame#``
+        column (usually from 1); for a C3D, from 0 as ezc3d counts them (the header's first
+        frame, which C3D counts from 1, minus one), so Nexus frame 261 is frame 260 here.
+    times : (T,) float64 seconds on the source clock (a TRC's ``Time`` column, a recording's
+        source times); ``(frames - frames[0]) / rate``, from 0, when the file has none (C3D).
     extra_points : model outputs found among the points (joint centres, segment points),
         label -> (T, 3) metres, NaN where absent. Never mixed into ``markers``.
     notes : what the reader changed or set aside, one line each.

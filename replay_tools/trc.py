@@ -12,8 +12,12 @@ The format, as written by Cortex, OpenSim, Vicon and others::
 
 with tabs between cells. Writers differ in the details, and the reader accepts what they do:
 empty cells (missing samples), trailing tabs, rows that stop early when their last markers are
-missing, blank lines, CRLF line ends, mm/cm/m. Anything else (a row with too many values, a
-cell that is not a number, a missing header line) is a :class:`ReaderError` naming the line.
+missing, blank lines, CRLF line ends, mm/cm/m, UTF-16 (as Windows tools write it) and byte-order
+marks. A missing or unknown ``Units`` is inferred from the size of the subject (see
+:func:`replay_tools.c3d.resolve_length_scale`). A last row cut mid-way, as a writer that was
+stopped leaves it, is dropped. Each of these is in ``Take.notes``. Anything else (a row with too
+many values, a cell that is not a number, a missing or cut header line) is a
+:class:`ReaderError` naming the line.
 
 TRC has no up-axis metadata: the axes are kept as stored (OpenSim's files are often Y up).
 
@@ -25,9 +29,11 @@ Only the error path walks the lines one by one, to name the first bad one.
 
 from __future__ import annotations
 
+import codecs
 import io
 import os
 import re
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -64,11 +70,10 @@ def _header_fields(path: Path, lines: list[str]) -> dict[str, str]:
             f"NumMarkers Units ...), got {lines[1][:80]!r}"
         )
     fields = {k: v for k, v in zip(keys, values, strict=False) if k}
-    for key in ("NumMarkers", "Units"):
-        if key not in keys:
-            raise ReaderError(f"{path}: line 2 has no {key} field")
-        if not fields.get(key):
-            raise ReaderError(f"{path}: line 3 gives no value for {key}")
+    if "NumMarkers" not in keys:
+        raise ReaderError(f"{path}: line 2 has no NumMarkers field")
+    if not fields.get("NumMarkers"):
+        raise ReaderError(f"{path}: line 3 gives no value for NumMarkers")
     return fields
 
 
@@ -79,6 +84,173 @@ def _number(path: Path, fields: dict[str, str], key: str, line: int) -> float:
         raise ReaderError(
             f"{path}: line {line}: {key} should be a number, got {fields.get(key)!r}"
         ) from exc
+
+
+# Byte-order marks, UTF-32 first: its little-endian mark starts with UTF-16's.
+_BOMS = (
+    (codecs.BOM_UTF32_LE, "utf-32-le", "UTF-32 LE"),
+    (codecs.BOM_UTF32_BE, "utf-32-be", "UTF-32 BE"),
+    (codecs.BOM_UTF16_LE, "utf-16-le", "UTF-16 LE"),
+    (codecs.BOM_UTF16_BE, "utf-16-be", "UTF-16 BE"),
+)
+_HEADER_CONTENT = (
+    "the PathFileType line",
+    "the DataRate ... field names",
+    "the header values",
+    "the Frame# Time <labels> line",
+    "the X1 Y1 Z1 ... line",
+)
+
+
+def _as_utf8(raw: bytes) -> tuple[bytes, str | None]:
+    """The file's bytes as UTF-8 (or as the single-byte text they were), and a note when
+    they had to be converted.
+
+    Windows tools (Notepad's "Unicode", .NET and PowerShell defaults) write UTF-16 with a
+    byte-order mark: every character is then two bytes, which the byte-level parsing below
+    cannot read. A UTF-8 mark is simply dropped. UTF-16 without a mark is recognised by the
+    "PathFileType" every TRC starts with.
+    """
+    if raw.startswith(codecs.BOM_UTF8):
+        return raw[len(codecs.BOM_UTF8) :], None
+    for bom, codec, name in _BOMS:
+        if raw.startswith(bom):
+            return _transcoded(raw[len(bom) :], codec), f"encoding: the file is {name} text"
+    for codec, name in (("utf-16-le", "UTF-16 LE"), ("utf-16-be", "UTF-16 BE")):
+        if raw.startswith("PathFileType".encode(codec)):
+            note = f"encoding: the file is {name} text (without a byte-order mark)"
+            return _transcoded(raw, codec), note
+    return raw, None
+
+
+def _transcoded(body: bytes, codec: str) -> bytes:
+    """``body`` re-encoded as UTF-8. A file cut mid-character (its writer killed) loses that
+    character (replaced, so the cut last row is recognised and dropped later), not the file."""
+    unit = 4 if "32" in codec else 2
+    body = body[: len(body) - len(body) % unit]
+    return body.decode(codec, errors="replace").encode("utf-8")
+
+
+def _split_header(path: Path, raw: bytes) -> tuple[list[str], bytes, str | None]:
+    """The five header lines as text, the data block after them, and a note when the labels
+    had to be read as Windows-1252.
+
+    Raises :class:`ReaderError` for a file that is not a TRC or whose header is cut short:
+    each of the five header lines must end with a line break, else the file was truncated
+    inside its header (a header line cut mid-way would otherwise be misread, e.g. as fewer
+    markers).
+    """
+    parts = raw.split(b"\n", _HEADER_LINES)
+    note = None
+    try:
+        head = [line.decode("utf-8") for line in parts[:_HEADER_LINES]]
+    except UnicodeDecodeError:
+        # not UTF-8: labels written by a Windows tool in its code page; cp1252 maps every
+        # byte, so distinct labels stay distinct
+        head = [line.decode("cp1252", errors="replace") for line in parts[:_HEADER_LINES]]
+        note = "labels: the header is not UTF-8; read as Windows-1252"
+    complete = len(parts) - 1  # lines ended by a line break
+    cut_in_first = complete == 0 and bool(head[0]) and "PathFileType".startswith(head[0])
+    if not (head[0].startswith("PathFileType") or cut_in_first):
+        raise ReaderError(
+            f"{path}: not a TRC file: line 1 should start with 'PathFileType', got {head[0][:60]!r}"
+        )
+    if complete < _HEADER_LINES:
+        cut = f", and line {complete + 1} is cut off" if parts[-1].strip() else ""
+        raise ReaderError(
+            f"{path}: truncated TRC header: {complete} of {_HEADER_LINES} header lines{cut} "
+            f"(line {complete + 1} should be {_HEADER_CONTENT[complete]}); the file was cut "
+            "short (its writer stopped early?): export or copy it again"
+        )
+    return head, parts[_HEADER_LINES], note
+
+
+_NUMBER_SHAPE = re.compile(rb"^[+-]?\d*(?:\.(\d*))?(?:[eE][+-]?(\d+))?$")
+_LOOK_BACK_ROWS = 20
+
+
+def _number_shape(cell: bytes) -> tuple[int, int] | None:
+    """(digits after the point, exponent digits) of a printed number; None for other text.
+
+    Writers print every coordinate with the same format, so a last number with fewer digits
+    than the others of its row (or its column above) was cut while being written.
+    """
+    m = _NUMBER_SHAPE.match(cell)
+    if m is None or not any(ch in b"0123456789" for ch in cell):
+        return None
+    return len(m.group(1) or b""), len(m.group(2) or b"")
+
+
+def _rows_above(block: bytes, end: int) -> list[bytes]:
+    """Up to a few non-blank lines before byte ``end``, nearest first (a short walk back
+    from the end of the block, not a split of the whole block)."""
+    rows: list[bytes] = []
+    while end > 0 and len(rows) < _LOOK_BACK_ROWS:
+        start = block.rfind(b"\n", 0, end - 1) + 1
+        line = block[start : end - 1]
+        if line.strip(b"\t"):
+            rows.append(line)
+        end = start
+    return rows
+
+
+def _cut_reason(last: bytes, above: list[bytes], width: int) -> str | None:
+    """Why an unterminated last line looks cut mid-row, or None when it looks whole."""
+    cells = last.split(b"\t")
+    j = max(k for k, c in enumerate(cells) if c)  # the last value written
+    value = cells[j].decode("latin-1")[:30]
+    try:
+        float(cells[j])
+    except ValueError:
+        return f"its last cell {value!r} is not a number"
+    if j >= 2 and (j - 2) % 3 != 2:
+        return f"stops inside marker {(j - 2) // 3 + 1} (after its {'XYZ'[(j - 2) % 3]})"
+    n_above = above[0].count(b"\t") + 1 if above else 0
+    if len(cells) < min(width, n_above):
+        return f"has {len(cells)} cells where the row above has {n_above}"
+    ref = _reference_shape(cells, j, above)
+    if ref is not None and _number_shape(cells[j]) != ref:
+        return f"its last number {value!r} has fewer digits than the numbers written before it"
+    return None
+
+
+def _reference_shape(cells: list[bytes], j: int, above: list[bytes]) -> tuple[int, int] | None:
+    """How cell ``j`` should look: as most other coordinates of its row (writers print every
+    coordinate alike), else as the same column in the nearest row above that has it."""
+    shapes = Counter(_number_shape(c) for c in cells[2:j] if c)
+    shapes.pop(None, None)
+    if shapes:
+        return shapes.most_common(1)[0][0]
+    for row in above:
+        ref = row.split(b"\t")
+        if j < len(ref) and ref[j]:
+            return _number_shape(ref[j])
+    return None
+
+
+def _drop_cut_row(block: bytes, width: int, first_line: int) -> tuple[bytes, str | None]:
+    """The normalised data block without a last row cut mid-way, and a note when dropped.
+
+    A writer that is killed leaves a file whose last line has no line break and may stop
+    inside a number ("612.34567" cut to "61"), which would read as a wrong coordinate, or
+    inside a row, which would read as missing markers. Such a line is dropped when it looks
+    cut: not a number at its end, fewer cells than the row above, or a last number printed
+    with fewer digits than its column above. An unterminated line that looks whole is kept.
+    """
+    if block.endswith(b"\n"):
+        return block, None
+    start = block.rfind(b"\n") + 1
+    last = block[start:]
+    if not last.strip(b"\t"):
+        return block, None
+    reason = _cut_reason(last, _rows_above(block, start), width)
+    if reason is None:
+        return block, None
+    line = first_line + block.count(b"\n")
+    return block[:start], (
+        f"truncated: dropped line {line}, the last, which ends without a line break and "
+        f"{reason}: the file was cut short mid-row (its writer stopped?)"
+    )
 
 
 def read_trc(path: str | os.PathLike[str]) -> Take:
@@ -100,9 +272,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     Raises
     ------
     ReaderError
-        Missing or malformed header lines, label and coordinate lines that disagree with
-        ``NumMarkers``, rows with too many cells or non-numeric cells, no data rows, or
-        units no length unit makes plausible. The message names the line.
+        Missing, malformed or cut-off (truncated file) header lines, label and coordinate
+        lines that disagree with ``NumMarkers``, rows with too many cells or non-numeric
+        cells, no data rows, or units no length unit makes plausible. The message names the
+        line. A last row cut mid-way is dropped with a note instead.
     """
     p = Path(path)
     if not p.is_file():
@@ -110,35 +283,9 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     raw = p.read_bytes()
     if not raw.strip():
         raise ReaderError(f"{p}: empty file; expected a TRC file")
-    if raw.startswith(b"\xef\xbb\xbf"):
-        raw = raw[3:]
+    raw, encoding_note = _as_utf8(raw)
     raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    parts = raw.split(b"\n", _HEADER_LINES)
-    encoding_note = None
-    try:
-        head = [line.decode("utf-8") for line in parts[:_HEADER_LINES]]
-    except UnicodeDecodeError:
-        # not UTF-8: labels written by a Windows tool in its code page; cp1252 maps every
-        # byte, so distinct labels stay distinct
-        head = [line.decode("cp1252", errors="replace") for line in parts[:_HEADER_LINES]]
-        encoding_note = "labels: the header is not UTF-8; read as Windows-1252"
-    if not head[0].startswith("PathFileType"):
-        raise ReaderError(
-            f"{p}: not a TRC file: line 1 should start with 'PathFileType', got {head[0][:60]!r}"
-        )
-    have = len(head) - (1 if len(parts) <= _HEADER_LINES and not head[-1] else 0)
-    if have < _HEADER_LINES:
-        expected = (
-            "the DataRate ... field names",
-            "the header values",
-            "the Frame# Time <labels> line",
-            "the X1 Y1 Z1 ... line",
-        )
-        raise ReaderError(
-            f"{p}: truncated TRC header: {have} of {_HEADER_LINES} header lines "
-            f"(line {have + 1} should be {expected[have - 1]})"
-        )
-    block = parts[_HEADER_LINES] if len(parts) > _HEADER_LINES else b""
+    head, block, label_note = _split_header(p, raw)
     fields = _header_fields(p, head)
     n_markers_f = _number(p, fields, "NumMarkers", 3)
     if n_markers_f != int(n_markers_f) or n_markers_f < 1:
@@ -170,8 +317,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         )
 
     width = 2 + 3 * n_markers
-    data, line_no = _parse_rows(p, block, width, first_line=_HEADER_LINES + 1)
-    notes: list[str] = [encoding_note] if encoding_note else []
+    block, spaced = _normalised(block)
+    block, cut_note = _drop_cut_row(block, width, first_line=_HEADER_LINES + 1)
+    data, line_no = _parse_rows(p, block, width, _HEADER_LINES + 1, spaced)
+    notes = [n for n in (encoding_note, label_note, cut_note) if n]
     frames_f, times, xyz = data[:, 0], data[:, 1], data[:, 2:].reshape(-1, n_markers, 3)
 
     bad_frame = np.isnan(frames_f) | (frames_f != np.round(frames_f))
@@ -217,7 +366,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         xyz = xyz[:, ~never]
         labels = [s for s, n in zip(labels, never, strict=True) if not n]
 
-    units = fields["Units"]
+    units = fields.get("Units") or None  # missing or empty: inferred from the data
     factor, unit_notes = resolve_length_scale(units, xyz, str(p))
     notes += unit_notes
     if not unit_notes and factor != 1.0:
@@ -239,14 +388,12 @@ _RUN_OF_SPACES = re.compile(rb"[ ]+")
 _MSVC_NAN = re.compile(rb"(?i)[-+]?(?:nan\(ind\)|1\.#(?:QNAN|SNAN|IND|INF)0*)")
 
 
-def _parse_rows(
-    path: Path, block: bytes, width: int, first_line: int
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Rows of the data block as ``(n_rows, width)`` floats (NaN = empty) and their line numbers.
+def _normalised(block: bytes) -> tuple[bytes, bool]:
+    """The data block with cells separated by single tabs and Microsoft NaNs spelled ``nan``,
+    and whether the file separated its cells by spaces.
 
-    Only ``bytes.replace`` and numpy touch every byte (regular expressions are ten times slower
-    and run only when the file has spaces to trim). Raises :class:`ReaderError` on surplus
-    cells, non-numeric cells or no rows at all.
+    Only ``bytes.replace`` and numpy touch every byte later (regular expressions are ten times
+    slower and run only when the file has spaces to trim or odd NaNs).
     """
     spaced = b"\t" not in block and b" " in block.strip()
     if spaced:  # whitespace-separated rows: runs of spaces become tabs
@@ -256,6 +403,17 @@ def _parse_rows(
     if b"#" in block or b"(ind)" in block.lower():
         # Microsoft C runtimes print NaN as -nan(ind), 1.#QNAN0, -1.#IND00 (and 1.#INF00)
         block = _MSVC_NAN.sub(b"nan", block)
+    return block, spaced
+
+
+def _parse_rows(
+    path: Path, block: bytes, width: int, first_line: int, spaced: bool
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Rows of the normalised data block as ``(n_rows, width)`` floats (NaN = empty) and
+    their line numbers.
+
+    Raises :class:`ReaderError` on surplus cells, non-numeric cells or no rows at all.
+    """
     if not block.endswith(b"\n"):
         block += b"\n"
     buf = np.frombuffer(block, dtype=np.uint8)
@@ -281,7 +439,10 @@ def _parse_rows(
                 "empty for a gap (write NaN, or separate the cells by tabs)"
             )
     if line_no.size == 0:
-        raise ReaderError(f"{path}: no data rows after the header (line {first_line} on)")
+        raise ReaderError(
+            f"{path}: no data rows after the header (line {first_line} on); if the take has "
+            "frames, the file was cut short: export or copy it again"
+        )
 
     # Cells past the last coordinate must be empty (trailing tabs are common, values are not).
     over = np.flatnonzero(keep & (tabs >= width))

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from replay_tools.c3d import read_c3d, write_c3d
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take, load_take
+from tests.replay_tools.human_fixtures import human_walk
 
 # --------------------------------------------------------------------------------------------
 # Helpers
@@ -566,3 +567,128 @@ def test_take_longer_than_the_header_frame_counter_is_refused_not_cut(tmp_path: 
     c.write(str(path))
     with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 65535"):
         read_c3d(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Units guessed from a human-sized subject
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("units", "factor"), [("mm", 1e-3), ("cm", 1e-2), ("m", 1.0)])
+@pytest.mark.parametrize("stated", ["", "units"])
+def test_units_not_stated_are_inferred_from_the_subject(
+    tmp_path: Path, units: str, factor: float, stated: str
+) -> None:
+    """A person walking 4 m spans 4.6 m: in cm that is 460 units, a plausible 0.46 m volume
+    if read as mm. The size of the person (1.7 m, markers 5-25 cm apart) tells them apart."""
+    markers, labels = human_walk()
+    file_units = np.where(np.isnan(markers), 0.0, markers / factor)  # gaps as (0,0,0)
+    take = read_c3d(_raw_c3d(tmp_path / "walk.c3d", file_units, labels, units=stated))
+    np.testing.assert_allclose(take.markers, markers, rtol=1e-6, atol=1e-7)
+    assert any(f"inferred {units} from the size of the subject" in n for n in take.notes), (
+        take.notes
+    )
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", sorted(REAL))
+@pytest.mark.parametrize("factor", [1e-3, 1e-2, 1.0])
+def test_real_subjects_are_recognised_in_every_unit(
+    real_data_dir: Path, name: str, factor: float
+) -> None:
+    """Each real take, its units forgotten, in mm, cm and m: the subject decides."""
+    from replay_tools.c3d import resolve_length_scale
+
+    markers = _real(str(real_data_dir / name)).markers
+    found, notes = resolve_length_scale(None, markers / factor, name)
+    assert found == factor, notes
+
+
+def test_a_lone_marker_falls_back_to_the_capture_volume(tmp_path: Path) -> None:
+    """One marker has no size: its path through the volume decides, as before."""
+    xyz = _walk(50, 1, scale=1000.0)
+    take = read_c3d(_raw_c3d(tmp_path / "one.c3d", xyz, ["A"], units=""))
+    np.testing.assert_allclose(take.markers, xyz / 1000.0, rtol=1e-6)
+    assert any("inferred mm from the marker spread" in n for n in take.notes), take.notes
+
+
+# --------------------------------------------------------------------------------------------
+# Frame numbering: header first frame 0, 1, 261 or past 65535 (TRIAL)
+# --------------------------------------------------------------------------------------------
+
+
+def _numbered_c3d(
+    path: Path,
+    first_frame: int,
+    *,
+    zero_based: bool = False,
+    trial: tuple[int, int] | None = None,
+    n_frames: int = 30,
+) -> Path:
+    """A C3D whose header first frame is ``first_frame`` + 1 (or as is when ``zero_based``),
+    with Vicon's TRIAL:ACTUAL_START/END_FIELD (two int16 words, low first) when given."""
+    c = ezc3d.c3d()
+    pts = np.ones((4, 3, n_frames))
+    pts[:3] = np.transpose(_walk(n_frames, 3, scale=1000.0), (2, 1, 0))
+    c["parameters"]["POINT"]["RATE"]["value"] = [100.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = ("A", "B", "C")
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["data"]["points"] = pts
+    names = ("ACTUAL_START_FIELD", "ACTUAL_END_FIELD") if trial else ()
+    for name, frame in zip(names, trial or (), strict=True):
+        c.add_parameter("TRIAL", name, [0, 0])
+        c["parameters"]["TRIAL"][name]["type"] = 2  # int16, as Vicon writes it
+        c["parameters"]["TRIAL"][name]["value"] = np.array([frame & 0xFFFF, frame >> 16])
+    c["header"]["points"]["first_frame"] = first_frame
+    c.write(str(path), first_frame_as_zero=zero_based)
+    return path
+
+
+def _header_first_frame(path: Path) -> int:
+    return int.from_bytes(path.read_bytes()[6:8], "little")
+
+
+@pytest.mark.parametrize(
+    ("first_frame", "zero_based", "stored", "expected", "note"),
+    [
+        (0, False, 1, 0, None),  # C3D counts from 1: the first frame is frame 0 in the take
+        (0, True, 0, 0, "header's first frame is 0"),  # a writer counting from 0: not -1
+        (260, False, 261, 260, None),  # a take cropped in Nexus to start at frame 261
+        (65534, False, 65535, 65534, None),  # the largest the header can hold
+    ],
+)
+def test_frames_and_times_follow_the_header(
+    tmp_path: Path,
+    first_frame: int,
+    zero_based: bool,
+    stored: int,
+    expected: int,
+    note: str | None,
+) -> None:
+    path = _numbered_c3d(tmp_path / "f.c3d", first_frame, zero_based=zero_based)
+    assert _header_first_frame(path) == stored
+    take = read_c3d(path)
+    np.testing.assert_array_equal(take.frames, expected + np.arange(30))
+    np.testing.assert_allclose(take.times, np.arange(30) / 100.0)  # from 0 on the first frame
+    frame_notes = [n for n in take.notes if n.startswith("frames:")]
+    assert len(frame_notes) == (note is not None), take.notes
+    assert note is None or note in frame_notes[0]
+
+
+def test_take_starting_past_the_16_bit_header_uses_trial(tmp_path: Path) -> None:
+    """A take starting at frame 100000 (counted from 1): the header holds only the low word
+    (34464) and a saturated last frame, which read as 31072 frames of a truncated file."""
+    path = _numbered_c3d(tmp_path / "late.c3d", 99999, trial=(100000, 100029))
+    assert _header_first_frame(path) == 100000 & 0xFFFF
+    take = read_c3d(path)
+    np.testing.assert_array_equal(take.frames, 99999 + np.arange(30))
+    np.testing.assert_allclose(take.times, np.arange(30) / 100.0)
+    assert any("100000" in n and "TRIAL:ACTUAL_START_FIELD" in n for n in take.notes)
+
+
+def test_stale_trial_start_is_noted_not_used(tmp_path: Path) -> None:
+    """A tool cropped the take and rewrote the header only: the header is the truth."""
+    path = _numbered_c3d(tmp_path / "crop.c3d", 5, trial=(1, 100))
+    take = read_c3d(path)
+    assert take.frames[0] == 5
+    assert any("TRIAL:ACTUAL_START_FIELD says" in n and "kept the header" in n for n in take.notes)

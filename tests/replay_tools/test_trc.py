@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from replay_tools.errors import ReaderError
 from replay_tools.take import load_take
 from replay_tools.trc import read_trc, write_trc
+from tests.replay_tools.human_fixtures import human_walk
 
 HEADER = (
     "PathFileType\t4\t(X/Y/Z)\tt.trc\n"
@@ -317,3 +318,149 @@ def test_empty_file(tmp_path: Path) -> None:
     (tmp_path / "e.trc").write_text("")
     with pytest.raises(ReaderError, match="empty file"):
         read_trc(tmp_path / "e.trc")
+
+
+# --------------------------------------------------------------------------------------------
+# Truncated files (a writer killed mid-file)
+# --------------------------------------------------------------------------------------------
+
+
+def _complete_trc(path: Path, n_frames: int = 6) -> tuple[bytes, np.ndarray]:
+    """A small TRC without gaps (so every row has all its cells) and the metres written."""
+    markers = _walk(n_frames, 3, seed=2)
+    write_trc(path, markers, ["A", "B", "C"], 100.0, units="mm")
+    return path.read_bytes(), markers
+
+
+def test_row_cut_anywhere_is_dropped_with_a_note(tmp_path: Path) -> None:
+    """Every cut inside the last row (mid-number, mid-row, after a tab, inside Frame#) loses
+    that row, with a note, and never reads as a wrong coordinate or a gap."""
+    data, markers = _complete_trc(tmp_path / "full.trc")
+    start = data.rstrip(b"\n").rfind(b"\n") + 1
+    path = tmp_path / "cut.trc"
+    for cut in range(start + 1, len(data) - 1):
+        path.write_bytes(data[:cut])
+        take = read_trc(path)
+        assert take.n_frames == 5, (cut, data[start:cut])
+        np.testing.assert_allclose(take.markers, markers[:5], atol=1e-7, rtol=0)
+        assert any(n.startswith("truncated: dropped line 12") for n in take.notes), take.notes
+
+
+def test_whole_last_row_without_line_break_is_kept(tmp_path: Path) -> None:
+    data, markers = _complete_trc(tmp_path / "full.trc")
+    path = tmp_path / "no_eol.trc"
+    path.write_bytes(data.rstrip(b"\n"))
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, markers, atol=1e-7, rtol=0)
+    assert not any("truncated" in n for n in take.notes), take.notes
+
+
+def test_cut_row_of_a_space_separated_file_is_dropped(tmp_path: Path) -> None:
+    rows = "1 0.00 10.500 20.500 30.500 40.500 50.500 60.500\n2 0.01 11.500 21.500 31.5"
+    take = read_trc(_trc(tmp_path / "s.trc", rows))
+    assert take.n_frames == 1
+    assert any("truncated" in n and "line 8" in n for n in take.notes), take.notes
+
+
+def test_only_row_cut_mid_number_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ReaderError, match=r"no data rows after the header.*cut short"):
+        read_trc(_trc(tmp_path / "one.trc", "1\t0.00\t1.5\t2.5\t3.5\t4.5\t5.5\t6."))
+
+
+def test_file_cut_inside_the_header_is_a_clear_error(tmp_path: Path) -> None:
+    data, _ = _complete_trc(tmp_path / "full.trc")
+    end_of_header = [i for i, b in enumerate(data) if b == 0x0A][4]  # the 5th line break
+    path = tmp_path / "cut.trc"
+    for cut in range(1, end_of_header + 1):
+        path.write_bytes(data[:cut])
+        with pytest.raises(ReaderError, match=r"cut\.trc: truncated TRC header: \d of 5.*again"):
+            read_trc(path)
+    path.write_bytes(data[: end_of_header + 1])  # the header, then nothing
+    with pytest.raises(ReaderError, match=r"no data rows after the header.*cut short"):
+        read_trc(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Text encodings
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("codec", "bom", "note"),
+    [
+        ("utf-16-le", b"\xff\xfe", "UTF-16 LE"),
+        ("utf-16-be", b"\xfe\xff", "UTF-16 BE"),
+        ("utf-16-le", b"", "UTF-16 LE"),
+        ("utf-32-le", b"\xff\xfe\x00\x00", "UTF-32 LE"),
+        ("utf-8", b"\xef\xbb\xbf", None),
+    ],
+)
+def test_unicode_files_with_and_without_byte_order_mark(
+    tmp_path: Path, codec: str, bom: bytes, note: str | None
+) -> None:
+    """Windows tools write UTF-16 with a byte-order mark (and CRLF line ends)."""
+    markers = _walk(20, 3, seed=4)
+    markers[3:6, 1] = np.nan
+    labels = ["H\u00fcfte_L", "LASI", "Knie \u2116"]
+    plain = tmp_path / "plain.trc"
+    write_trc(plain, markers, labels, 120.0, units="mm")
+    text = plain.read_text(encoding="utf-8").replace("\n", "\r\n")
+    path = tmp_path / "wide.trc"
+    path.write_bytes(bom + text.encode(codec))
+    take = read_trc(path)
+    expected = read_trc(plain)
+    assert take.labels == tuple(labels)
+    np.testing.assert_array_equal(take.markers, expected.markers)
+    np.testing.assert_array_equal(take.frames, expected.frames)
+    np.testing.assert_array_equal(take.times, expected.times)
+    if note is None:
+        assert take.notes == expected.notes
+    else:
+        assert any(note in n for n in take.notes), take.notes
+
+
+def test_utf16_file_cut_mid_character_drops_the_cut_row(tmp_path: Path) -> None:
+    data, markers = _complete_trc(tmp_path / "full.trc")
+    path = tmp_path / "wide.trc"
+    wide = b"\xff\xfe" + data.decode().encode("utf-16-le")
+    path.write_bytes(wide[:-7])  # an odd byte count: half a character at the end
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, markers[:5], atol=1e-7, rtol=0)
+    assert any("truncated" in n for n in take.notes) and any("UTF-16" in n for n in take.notes)
+
+
+# --------------------------------------------------------------------------------------------
+# Units guessed from a human-sized subject
+# --------------------------------------------------------------------------------------------
+
+
+def _set_units(path: Path, units: str | None) -> None:
+    """Rewrite the Units cell of line 3 (None: drop the field from lines 2 and 3)."""
+    lines = path.read_text().split("\n")
+    keys, values = lines[1].split("\t"), lines[2].split("\t")
+    at = keys.index("Units")
+    if units is None:
+        del keys[at], values[at]
+    else:
+        values[at] = units
+    lines[1], lines[2] = "\t".join(keys), "\t".join(values)
+    path.write_text("\n".join(lines))
+
+
+@pytest.mark.parametrize("units", ["mm", "cm", "m"])
+@pytest.mark.parametrize("stated", ["", None, "units"])
+def test_units_not_stated_are_inferred_from_the_subject(
+    tmp_path: Path, units: str, stated: str | None
+) -> None:
+    """A person walking 4 m spans 4.6 m: in cm, 460 units, which as mm would be a plausible
+    0.46 m capture volume. The size of the person (1.7 m tall, markers 5-25 cm apart)
+    tells the units apart."""
+    markers, labels = human_walk()
+    path = tmp_path / "walk.trc"
+    write_trc(path, markers, labels, 120.0, units=units)
+    _set_units(path, stated)
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, markers, atol=1e-7, rtol=0)
+    assert any(f"inferred {units} from the size of the subject" in n for n in take.notes), (
+        take.notes
+    )
