@@ -81,18 +81,31 @@ class Cleaned:
     unused: dict[int, str]  # column -> why it was set aside
 
 
-def trim_and_select(X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5) -> Cleaned:
-    """Trim ``trim`` frames at both ends of every visible stretch; drop rarely-seen markers."""
+SHORT_GAP_S = 0.05
+"""Gaps up to this long (6 frames at 120 Hz) are flicker: a marker that drops out for a
+frame or two is not at the edge of an occlusion (whose first and last samples are often
+poorly reconstructed), so they neither trim their neighbours nor end a run."""
+
+
+def trim_and_select(
+    X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5, short_gap_s: float = SHORT_GAP_S
+) -> Cleaned:
+    """Trim ``trim`` frames on both sides of every gap longer than ``short_gap_s``; set
+    aside markers never seen for ``min_run_s`` in a row (short gaps do not break a row).
+
+    Why: samples next to an occlusion are often half-reconstructed (a marker re-entering a
+    camera's view), while a marker that flickers (10 % of frames dropped one at a time, as
+    some systems do) is as good as a steady one and must not be set aside for it.
+    """
     seen = np.all(np.isfinite(X), axis=2)
-    T = seen.shape[0]
-    keep = seen.copy()
+    gap = _run_lengths(~seen)
+    long_gap = gap > max(0, round(short_gap_s * rate))
+    near = long_gap.copy()
     for k in range(1, trim + 1):  # loop over the trim width, not over frames
-        keep[k:] &= seen[:-k]
-        keep[:-k] &= seen[k:]
-    # the take's own first/last frames are not stretch ends
-    keep[:trim] |= seen[:trim] & keep[trim : 2 * trim].any(axis=0)
-    keep[T - trim :] |= seen[T - trim :] & keep[T - 2 * trim : T - trim].any(axis=0)
-    longest = _longest_run(keep)
+        near[k:] |= long_gap[:-k]
+        near[:-k] |= long_gap[k:]
+    keep = seen & ~near
+    longest = _longest_run(~long_gap & ~near | keep)
     need = max(3, int(min_run_s * rate))
     unused: dict[int, str] = {}
     for j in np.flatnonzero(~seen.any(axis=0)):
@@ -102,6 +115,26 @@ def trim_and_select(X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5
     used = np.array([j for j in range(X.shape[1]) if j not in unused], np.intp)
     Y = np.where(keep[..., None], X, np.nan)[:, used]
     return Cleaned(Y, used, unused)
+
+
+def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """(T, M): for each True cell the length of the run of True it belongs to, else 0."""
+    T, M = mask.shape
+    out = np.zeros((T, M), np.intp)
+    padded = np.zeros((T + 2, M), np.int8)
+    padded[1:-1] = mask
+    d = np.diff(padded, axis=0)
+    sr, sc = np.nonzero(d.T == 1)  # column-major: runs of one column in time order
+    _, ec = np.nonzero(d.T == -1)
+    lengths = ec - sc
+    if lengths.size == 0:
+        return out
+    # fill each run with its length: one repeat over all runs, no loop
+    cols = np.repeat(sr, lengths)
+    starts = np.repeat(sc, lengths)
+    offs = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    out[starts + offs, cols] = np.repeat(lengths, lengths)
+    return out
 
 
 def _longest_run(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
