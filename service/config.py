@@ -151,7 +151,14 @@ def _coerce(key: str, v: Any) -> Any:
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"stage: {exc}") from exc
         return str(v)
-    if key in ("window", "rate", "status_interval", "refit_every"):
+    if key == "window":
+        from solver.calibrate import MAX_WINDOW_S
+
+        w = _pos_float(v, key)
+        if w > MAX_WINDOW_S:  # the calibrator allocates its whole window up front
+            raise ConfigError(f"window must be at most {MAX_WINDOW_S:g} s, got {v!r}")
+        return w
+    if key in ("rate", "status_interval", "refit_every"):
         return _pos_float(v, key)
     if key in ("min_seconds", "mqtt_pose_hz"):
         return _pos_float(v, key, zero_ok=True)

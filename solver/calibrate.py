@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
-from solver.errors import NotIdentifiableError, TooFewFramesError
+from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
 from solver.ik import to_skeleton_order
 from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
-from solver.preprocess import trim_and_select, validate_markers
+from solver.preprocess import check_labels, check_rate, trim_and_select, validate_markers
 from solver.reassign import Move, joint_line_moves
 from solver.refine import refine_skeleton
 from solver.rigid_skeleton import (
@@ -45,6 +45,7 @@ from solver.topology import (
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 Progress = Callable[[str, float], None]
+MAX_WINDOW_S = 600.0  # the buffer is allocated up front: 10 min of 100 markers at 1 kHz is 1.4 GB
 
 
 @dataclass(frozen=True)
@@ -523,9 +524,16 @@ class IncrementalCalibrator:
         tolerance_m: float = 0.004,
         min_seconds: float = 5.0,
     ) -> None:
-        self.labels = list(labels)
-        self.rate = float(rate)
-        self.window = int(window_s * rate)
+        self.labels = check_labels(labels)
+        if len(self.labels) < 2:
+            raise BadInputError(f"a skeleton needs at least two markers; got {len(self.labels)}")
+        self.rate = check_rate(rate)
+        w = float(window_s) if isinstance(window_s, int | float | np.number) else float("nan")
+        if not 0 < w <= MAX_WINDOW_S:  # also refuses NaN
+            raise BadInputError(
+                f"calibration window must be 0-{MAX_WINDOW_S:g} s, got {window_s!r}"
+            )
+        self.window = max(1, int(w * self.rate))
         self.settings = settings or FitSettings()
         self.tolerance_m = tolerance_m
         self.min_seconds = min_seconds
@@ -545,12 +553,15 @@ class IncrementalCalibrator:
 
     def partial_fit(self, chunk: Array) -> IncrementalCalibrator:
         """Add frames ``(F, M, 3)`` (metres, NaN = not seen) in this calibrator's label order."""
-        chunk = np.asarray(chunk, np.float64)
+        try:
+            chunk = np.asarray(chunk, np.float64)
+        except (TypeError, ValueError) as exc:
+            raise BadInputError(
+                f"chunk must be a numeric (frames, markers, 3) array: {exc}"
+            ) from exc
         if chunk.ndim == 2:
             chunk = chunk[None]
         if chunk.ndim != 3 or chunk.shape[1:] != (len(self.labels), 3):
-            from solver.errors import BadInputError
-
             raise BadInputError(f"chunk must be (frames, {len(self.labels)}, 3), got {chunk.shape}")
         chunk = np.where(np.isfinite(chunk), chunk, np.nan)
         F = chunk.shape[0]

@@ -8,6 +8,8 @@ row are set aside (reported, not used).
 
 from __future__ import annotations
 
+import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,13 +23,42 @@ MIN_SECONDS = 2.0
 MIN_FRAMES = 60
 
 
+def check_rate(rate: object) -> float:
+    """The frame rate as a float; any real number type (rates read from file headers are
+    often numpy scalars), finite and positive."""
+    if isinstance(rate, bool) or not isinstance(rate, numbers.Real):
+        raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
+    r = float(rate)
+    if not (np.isfinite(r) and r > 0):
+        raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
+    return r
+
+
+def check_labels(labels: Sequence[object]) -> list[str]:
+    """Marker labels: strings, each naming one column (a label twice would merge two
+    trajectories into one marker of the skeleton)."""
+    out = []
+    for k, lab in enumerate(labels):
+        if not isinstance(lab, str):
+            raise BadInputError(f"marker label {k} must be a string, got {lab!r}")
+        out.append(lab)
+    uniq, counts = np.unique(np.array(out, dtype=object), return_counts=True)
+    twice = sorted(str(u) for u in uniq[counts > 1])
+    if twice:
+        raise BadInputError(
+            f"marker labels must be unique; used for more than one column: {twice[:5]}"
+        )
+    return out
+
+
 def validate_markers(markers: object, rate: float, labels: object = None) -> Array:
     """Check shape, dtype, finiteness, units and length; return a float64 copy.
 
     Raises :class:`BadInputError` or :class:`TooFewFramesError` with an actionable message.
     """
-    if not (isinstance(rate, int | float) and np.isfinite(rate) and rate > 0):
-        raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
+    rate = check_rate(rate)
+    if labels is not None:
+        labels = check_labels(labels)  # type: ignore[arg-type]
     try:
         X = np.array(markers, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -40,8 +71,8 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
             f"markers contain {n} infinite samples; use NaN for markers that were not seen"
         )
     T, M, _ = X.shape
-    if labels is not None and len(labels) != M:  # type: ignore[arg-type]
-        raise BadInputError(f"{len(labels)} labels for {M} marker columns")  # type: ignore[arg-type]
+    if labels is not None and len(labels) != M:
+        raise BadInputError(f"{len(labels)} labels for {M} marker columns")
     if M < 2:
         raise BadInputError(f"a skeleton needs at least two markers; this take has {M}")
     need = max(MIN_FRAMES, int(MIN_SECONDS * rate))
@@ -56,9 +87,9 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
     X[~seen] = np.nan
     # Units: a capture volume spans metres. Per-frame extents of thousands of "metres" are
     # millimetres; extents of a few thousandths are kilometres or a broken export.
-    with np.errstate(all="ignore"):
-        ext = np.nanmax(X, axis=1) - np.nanmin(X, axis=1)
-    spread = float(np.nanmedian(np.nanmax(ext, axis=1)))
+    Xs = X[seen.any(axis=1)]  # frames with something seen (a take may start empty)
+    ext = np.nanmax(Xs, axis=1) - np.nanmin(Xs, axis=1)
+    spread = float(np.median(ext.max(axis=1)))
     if spread > 50.0:
         raise BadInputError(
             f"markers span {spread:.0f} units per frame: these look like millimetres; "

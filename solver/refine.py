@@ -161,7 +161,13 @@ def _usable(skel: Skeleton, X: Array, poses: Poses) -> NDArray[np.bool_]:
     """(T, M) markers seen, not rejected by the IK, on a body the IK solved."""
     seen = np.all(np.isfinite(X), axis=2) & ~np.asarray(poses.rejected, bool)
     held = (np.asarray(poses.flags) & HELD) != 0  # (T, B)
-    return seen & ~held[:, skel.marker_body_index]
+    # a body with no pose at all (a frame before any of its tree's markers was seen, so
+    # the IK had nothing to hold) is as unusable as a held one
+    posed = np.isfinite(np.asarray(poses.body_rotations)).all(axis=2) & np.isfinite(
+        np.asarray(poses.body_positions)
+    ).all(axis=2)
+    ok = ~held & posed
+    return seen & ok[:, skel.marker_body_index]
 
 
 def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tuple[Array, Array]:
@@ -181,6 +187,9 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
     tree = skel.tree_index[mb]  # (M,) tree of each marker
     onehot = np.eye(int(tree.max()) + 1)[tree]  # (M, K)
     R = matrix_from_quat(poses.body_rotations)  # (T, B, 3, 3)
+    # unposed bodies (weight 0 below) must not turn the sums into NaN: identity there
+    finite = np.asarray(np.isfinite(R).all(axis=(2, 3)))
+    R = np.where(finite[..., None, None], R, np.eye(3))
     Rm = R[:, mb]  # (T, M, 3, 3) rotation of each marker's body
     Rp = np.where((par < 0)[None, :, None, None], 0.0, R[:, np.maximum(par, 0)])  # (T, B, 3, 3)
     w = _usable(skel, X, poses).astype(np.float64)  # (T, M)

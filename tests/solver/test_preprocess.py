@@ -44,3 +44,67 @@ def test_fit_survives_flickering_markers() -> None:
     assert not report.unused_markers
     m = match(skel, synth)
     assert m.ari == pytest.approx(1.0)
+
+
+def test_a_performer_out_of_view_at_the_start_is_fitted() -> None:
+    """The stream (or take) starts before the performer is seen: the IK has no pose for
+    those frames, which must not reach the refinement's sums as NaN."""
+    synth = make_case("chain", seed=0, duration=6.0)
+    X = synth.take.markers.copy()
+    X[:30] = np.nan
+    skel, _ = fit_with_report(X, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert max(m.joint_errors_mm.values()) < 5.0, m.joint_errors_mm
+
+
+def test_second_performer_entering_late_is_fitted() -> None:
+    synth = make_case("two_subjects", seed=0, duration=10.0)
+    X = synth.take.markers.copy()
+    b = [k for k, lab in enumerate(synth.take.labels) if lab.startswith("B:")]
+    X[:60, b] = np.nan  # performer B walks in after 0.5 s
+    skel, _ = fit_with_report(X, synth.take.rate, synth.take.labels)
+    assert len(skel.roots) == 2 and match(skel, synth).ari == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("rate", "window", "words"),
+    [
+        (float("nan"), 60.0, "frame rate"),
+        (0.0, 60.0, "frame rate"),
+        (-120.0, 60.0, "frame rate"),
+        ("120", 60.0, "frame rate"),
+        (120.0, float("nan"), "window"),
+        (120.0, 1e7, "window"),
+    ],
+)
+def test_calibrator_arguments_are_checked(rate, window, words) -> None:
+    from solver.calibrate import IncrementalCalibrator
+    from solver.errors import BadInputError
+
+    with pytest.raises(BadInputError) as info:
+        IncrementalCalibrator(["a", "b"], rate, window_s=window)
+    assert words in str(info.value)
+
+
+def test_numpy_rates_are_rates_and_duplicate_labels_are_named() -> None:
+    from solver.errors import BadInputError
+
+    synth = make_case("chain", seed=0, duration=6.0)
+    tk = synth.take
+    skel, _ = fit_with_report(tk.markers, np.float32(tk.rate), tk.labels)
+    assert len(skel.bodies) == 3
+    labels = list(tk.labels)
+    labels[1] = labels[0]
+    with pytest.raises(BadInputError) as info:
+        fit_with_report(tk.markers, tk.rate, labels)
+    assert labels[0] in str(info.value) and "unique" in str(info.value)
+
+
+def test_calibrator_refuses_a_non_numeric_chunk() -> None:
+    from solver.calibrate import IncrementalCalibrator
+    from solver.errors import BadInputError
+
+    cal = IncrementalCalibrator(["a", "b"], 120.0)
+    with pytest.raises(BadInputError):
+        cal.partial_fit("abc")  # type: ignore[arg-type]
