@@ -45,6 +45,7 @@ from solver.topology import (
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 Progress = Callable[[str, float], None]
+NOISY_FLOOR_M = 0.010  # noise floor above which one body means noise, not stillness
 MAX_WINDOW_S = 600.0  # the buffer is allocated up front: 10 min of 100 markers at 1 kHz is 1.4 GB
 
 
@@ -193,6 +194,13 @@ def _fit_from_stats(
     report.stage_seconds["clustering"] = time.perf_counter() - t
     progress("topology", 0.2)
     bodies = [np.flatnonzero(clus.labels == k) for k in range(clus.labels.max() + 1)]
+    if len(bodies) == 1 and clus.floor > NOISY_FLOOR_M:
+        raise NotIdentifiableError(
+            f"the markers are too noisy to tell rigid bodies apart: even the steadiest "
+            f"pairs vary by {clus.floor * 1e3:.0f} mm (s.d.); check the capture's "
+            "calibration and labelling (marker swaps), or filter the take",
+            which=("all joints",),
+        )
     if len(bodies) == 1:
         raise NotIdentifiableError(
             "all markers stayed rigid relative to each other: the performer did not move "

@@ -91,9 +91,11 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
     ext = np.nanmax(Xs, axis=1) - np.nanmin(Xs, axis=1)
     spread = float(np.median(ext.max(axis=1)))
     if spread > 50.0:
+        # a person spans 0.3-2.5 m: 30-250 units in cm, 300-2500 in mm
+        unit = "centimetres (divide by 100)" if spread < 280.0 else "millimetres (divide by 1000)"
         raise BadInputError(
-            f"markers span {spread:.0f} units per frame: these look like millimetres; "
-            "positions must be in metres (divide by 1000)"
+            f"markers span {spread:.0f} units per frame: these look like {unit}; "
+            "positions must be in metres"
         )
     if np.isfinite(spread) and M >= 3 and spread < 0.01:
         raise BadInputError(

@@ -205,6 +205,17 @@ def test_still_subject_is_not_identifiable() -> None:
             BadInputError,
             "millimetres",
         ),
+        (
+            np.random.default_rng(0).normal(scale=40, size=(500, 5, 3)),
+            BadInputError,
+            "centimetres",
+        ),
+        (  # five markers 30 cm apart, each jittering 3 cm: noise, not a subject
+            np.eye(5, 3)[None] * 0.3
+            + np.random.default_rng(0).normal(scale=0.03, size=(500, 5, 3)),
+            NotIdentifiableError,
+            "too noisy",
+        ),
     ],
 )
 def test_bad_input_is_named(markers, err, words) -> None:
