@@ -114,10 +114,12 @@ class Cleaned:
     unused: dict[int, str]  # column -> why it was set aside
 
 
-SHORT_GAP_S = 0.05
-"""Gaps up to this long (6 frames at 120 Hz) are flicker: a marker that drops out for a
+SHORT_GAP_S = 0.02
+"""Gaps up to this long (2 frames at 120 Hz) are flicker: a marker that drops out for a
 frame or two is not at the edge of an occlusion (whose first and last samples are often
-poorly reconstructed), so they neither trim their neighbours nor end a run."""
+poorly reconstructed), so they neither trim their neighbours nor end a run. Measured on
+the occluded human (bursts from 0.05 s): 0.05 s here took its worst joint from 12.6 to
+18.6 mm on seed 1, 0.02 s left it at 12.6."""
 
 
 def trim_and_select(

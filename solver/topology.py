@@ -33,6 +33,13 @@ IntArray = NDArray[np.intp]
 CUT_SCORE_FACTOR = 5.0
 CUT_DISTANCE_FACTOR = 3.0
 MIN_CUT_DISTANCE = 0.35
+SCORE_EXPONENT = 0.5
+"""Weight of the joint-fit residual (relative to the tree's median) in an edge's weight:
+relative motion times sqrt(residual ratio). Measured on seeds 0-3 of the synthetic cases:
+three clavicle-clavicle edges became clavicle-thorax, no other edge changed."""
+TRUSTED_JOINT_MARKERS = 5
+"""Markers a pair needs for its joint residual to count: with 4 or fewer the fit has at
+most one spare equation per frame and can drive its residual below the noise."""
 TIE_PENALTY = 0.05
 """Relative-motion edge weights are raised by ``TIE_PENALTY / sqrt(pairs)``: 1.8 % for a
 thorax-clavicle edge (8 marker pairs), 2.5 % for clavicle-clavicle (4). Only near-ties
@@ -191,9 +198,11 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
 
     With ``motion`` (:func:`relative_motion`), edges are weighted by the relative motion,
     over the pairs whose joint was fitted (the joint score alone is blind for pairs with
-    few markers: it can be driven to zero). The joint fit still decides which pairs are
-    candidates and which edges are cut. Without ``motion`` the joint scores weight the
-    edges, as in the paper.
+    few markers: it can be driven to zero), scaled by the joint score where the pair has
+    enough markers to trust it (``SCORE_EXPONENT``) and by a small penalty for weights
+    measured over few marker pairs (``TIE_PENALTY``). The joint fit still decides which
+    pairs are candidates and which edges are cut. Without ``motion`` the joint scores
+    weight the edges, as in the paper.
     """
     B = scores.score.shape[0]
     if B == 1:
@@ -209,6 +218,18 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
         # pairs, as an upper confidence bound would (its error shrinks as 1/sqrt(pairs)).
         n = n_markers.astype(np.float64)
         w = np.where(scored, motion * (1.0 + TIE_PENALTY / np.sqrt(np.outer(n, n))), np.inf)
+        # Where the joint fit is over-determined enough to trust (5 markers or more on
+        # the pair), its residual also weighs in, as the paper's only weight, relative to
+        # the median over trusted pairs: a pair whose joint fits well earns a discount
+        # that a pair too small to be judged (two clavicles, 2 + 2 markers) cannot. The
+        # clavicles meet the thorax at the sternum and can move less against each other
+        # than against the thorax (16 % less on two_subjects seed 0).
+        tot = n[:, None] + n[None, :]
+        rel = scored & (tot >= TRUSTED_JOINT_MARKERS)
+        if rel.any():
+            med = float(np.median(scores.score[rel]))
+            ratio = np.where(rel, scores.score, med) / max(med, 1e-12)
+            w = np.where(rel, w * ratio**SCORE_EXPONENT, w)
     finite = np.isfinite(w)
     big = (np.nanmax(w[finite]) if finite.any() else 1.0) * 1e3 + 1.0
     w[~finite] = big

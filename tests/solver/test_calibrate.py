@@ -157,12 +157,9 @@ def test_two_subjects_make_a_forest() -> None:
     assert len(m.missing_edges) <= 1 and len(m.false_edges) <= 1
 
 
-@pytest.mark.xfail(
-    reason="two subjects: one clavicle attaches to the other clavicle (both "
-    "SC joints sit at the sternum)",
-    strict=False,
-)
 def test_two_subjects_tree_exact() -> None:
+    """Seed 0 has performer B's clavicles 16 % stiller to each other than to the thorax:
+    relative motion alone joined them; the joint residual tells them apart."""
     synth = make_case("two_subjects", seed=0)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)

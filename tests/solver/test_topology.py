@@ -20,8 +20,8 @@ def test_near_tie_goes_to_the_edge_measured_over_more_pairs() -> None:
     assert {frozenset(e) for e in tree.edges} == {frozenset((0, 1)), frozenset((0, 2))}
 
 
-def test_a_clear_difference_is_not_overruled() -> None:
-    # clavicle-clavicle clearly stiller (16 %, as on two_subjects seed 0): kept
+def test_a_clear_difference_in_motion_alone_is_not_overruled() -> None:
+    # clavicle-clavicle clearly stiller (16 %) and every joint fit alike: kept
     motion = np.array([[np.inf, 7.64, 8.01], [7.64, np.inf, 6.90], [8.01, 6.90, np.inf]]) * 1e-3
     tree = spanning_forest(_scores(3), np.array([4, 2, 2]), motion)
     assert frozenset((1, 2)) in {frozenset(e) for e in tree.edges}
