@@ -193,6 +193,68 @@ def relative_motion(sd: Array, bodies: list[IntArray]) -> Array:
     return out
 
 
+SHARED_JOINT_M = 0.06
+"""Two joints of one body closer than this (median over frames) are the same place on it,
+within what a joint estimate can tell on a skin-marker take."""
+REATTACH_RATIO = 1.25
+"""How much worse (relative weight) the edge to the hub may be and still be preferred."""
+
+
+def _reattach_at_shared_joints(
+    edges: list[tuple[int, int]],
+    w: Array,
+    big: float,
+    centres: dict[tuple[int, int], Array],
+    n_markers: IntArray,
+) -> list[tuple[int, int]]:
+    """Hang a body from the hub rather than from a sibling that meets the hub where it does.
+
+    The two clavicles both meet the thorax at the sternum: the tree thorax - clavicle_r -
+    clavicle_l puts the clavicle_l joint where clavicle_r's own joint to the thorax is, and
+    the data cannot tell it from thorax - clavicle_l (weights within a few per cent, and
+    the choice flips between refits of a live calibration). When body C hangs from P at a
+    joint within ``SHARED_JOINT_M`` of P's joint to a neighbour G that carries more
+    markers (the trunk), and the edge C - G was fitted and is nearly as good
+    (``REATTACH_RATIO``), C hangs from G. Replacing C - P by C - G keeps a tree: G is on
+    P's side of the cut.
+    """
+    cur = [tuple(e) for e in edges]
+
+    def joint(a: int, b: int) -> Array | None:
+        return centres.get((min(a, b), max(a, b)))
+
+    for _ in range(len(cur)):
+        changed = False
+        nbr: dict[int, set[int]] = {}
+        for a, b in cur:
+            nbr.setdefault(a, set()).add(b)
+            nbr.setdefault(b, set()).add(a)
+        for k, (a, b) in enumerate(cur):
+            for c, p in ((a, b), (b, a)):
+                for g in sorted(nbr.get(p, set()) - {c}):
+                    if n_markers[g] <= n_markers[p] or not w[g, c] < big:
+                        continue
+                    if w[g, c] > REATTACH_RATIO * w[p, c]:
+                        continue
+                    j_cp, j_pg = joint(c, p), joint(p, g)
+                    if j_cp is None or j_pg is None:
+                        continue
+                    with np.errstate(invalid="ignore"):
+                        d = np.linalg.norm(j_cp - j_pg, axis=1)
+                    d = d[np.isfinite(d)]
+                    if d.size and float(np.median(d)) < SHARED_JOINT_M:
+                        cur[k] = (g, c)
+                        changed = True
+                        break
+                if changed:
+                    break
+            if changed:
+                break
+        if not changed:
+            break
+    return [(int(a), int(b)) for a, b in cur]
+
+
 def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | None = None) -> Tree:
     """Minimum spanning tree of the pair scores, with implausible edges cut.
 
@@ -236,6 +298,8 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
     np.fill_diagonal(w, 0.0)
     mst = minimum_spanning_tree(w + 1e-12 * (1 - np.eye(B))).toarray()
     edges = [(int(a), int(b)) for a, b in zip(*np.nonzero(mst), strict=True)]
+    if motion is not None:
+        edges = _reattach_at_shared_joints(edges, w, big, scores.centres, n_markers)
     e_w = np.array([w[a, b] for a, b in edges])
     e_dist = np.array([scores.mean_distance[a, b] for a, b in edges])
     ok_w = e_w < big

@@ -25,3 +25,29 @@ def test_a_clear_difference_in_motion_alone_is_not_overruled() -> None:
     motion = np.array([[np.inf, 7.64, 8.01], [7.64, np.inf, 6.90], [8.01, 6.90, np.inf]]) * 1e-3
     tree = spanning_forest(_scores(3), np.array([4, 2, 2]), motion)
     assert frozenset((1, 2)) in {frozenset(e) for e in tree.edges}
+
+
+def _clavicles(gap_m: float) -> PairScores:
+    """Thorax (0) and two clavicles (1, 2); the clavicle-clavicle joint ``gap_m`` from
+    clavicle_r's joint to the thorax."""
+    s = _scores(3)
+    F = 50
+    j_tr = np.tile([0.0, -0.02, 0.0], (F, 1))
+    j_tl = np.tile([0.0, 0.02, 0.0], (F, 1))
+    j_rl = j_tr + np.array([gap_m, 0.0, 0.0])
+    return PairScores(s.score, s.rms, s.mean_distance, {(0, 1): j_tr, (0, 2): j_tl, (1, 2): j_rl})
+
+
+# clavicle-clavicle 3 % stiller than clavicle_l-thorax (human seed 3, measured)
+_MOTION = np.array([[np.inf, 6.98, 8.51], [6.98, np.inf, 8.26], [8.51, 8.26, np.inf]]) * 1e-3
+
+
+def test_a_sibling_meeting_the_hub_at_the_same_joint_hangs_from_the_hub() -> None:
+    tree = spanning_forest(_clavicles(0.03), np.array([4, 2, 2]), _MOTION)
+    assert {frozenset(e) for e in tree.edges} == {frozenset((0, 1)), frozenset((0, 2))}
+
+
+def test_a_joint_elsewhere_on_the_sibling_keeps_the_chain() -> None:
+    # an upper arm hangs from its clavicle 15 cm from the clavicle's thorax joint: kept
+    tree = spanning_forest(_clavicles(0.15), np.array([4, 2, 2]), _MOTION)
+    assert frozenset((1, 2)) in {frozenset(e) for e in tree.edges}
