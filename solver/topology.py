@@ -34,9 +34,10 @@ CUT_SCORE_FACTOR = 5.0
 CUT_DISTANCE_FACTOR = 3.0
 MIN_CUT_DISTANCE = 0.35
 SCORE_EXPONENT = 0.5
-"""Weight of the joint-fit residual (relative to the tree's median) in an edge's weight:
-relative motion times sqrt(residual ratio). Measured on seeds 0-3 of the synthetic cases:
-three clavicle-clavicle edges became clavicle-thorax, no other edge changed."""
+"""Weight of the joint-fit residual (relative to the median over trusted pairs) in an
+edge's weight: relative motion times sqrt(residual ratio). Measured on seeds 0-3 of the
+synthetic cases: three clavicle-clavicle edges became clavicle-thorax, no other edge
+changed. A move of an edge only ever goes to a body with more markers, so it ends."""
 TRUSTED_JOINT_MARKERS = 5
 """Markers a pair needs for its joint residual to count: with 4 or fewer the fit has at
 most one spare equation per frame and can drive its residual below the noise."""
