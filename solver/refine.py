@@ -53,6 +53,7 @@ HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations belo
 # it turned as a hinge: knees and elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68,
 # ball joints 0.43-0.90 (synthetic human, rotations from the refined skeleton's IK)
 MAX_SLIDE_M = 0.15
+POST_SLIDE_ITERATIONS = 2  # plain refinement steps after the hinge slide
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
 REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
 REFINE_ITERATIONS = 8
@@ -133,6 +134,14 @@ def refine_skeleton(
     if rep.kept:  # the IK weights markers by these: step 4's included its frames' errors
         current = _with_marker_sd(current, X, poses)
     current, rep.slid = _slide_hinges(current, poses, _usable(current, X, poses))
+    if rep.slid:
+        # The slide follows an estimated axis: a few degrees off, a 5 cm slide puts the
+        # centre 1-2 cm off the true axis, which only the data can pull back (the slide
+        # direction itself is nearly free, so it stays). Measured on human seeds 0-3:
+        # median joint error 4.5 -> 4.25 mm, seed 3's worst 15.9 -> 11.3 mm.
+        for _ in range(POST_SLIDE_ITERATIONS):
+            o2, j2 = _solve_offsets(current, X, PoseSolver(current).solve_take(X), ridge)
+            current = _with_offsets(current, o2, j2)
     if rep.kept or rep.slid:
         current = _rest_aligned(current, markers, skel.rest_frame)
     return current, rep

@@ -34,8 +34,8 @@ def test_human_clusters_and_tree_exact(human) -> None:
 
 
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
-    """The issue's targets on seed 0: measured 3.3 mm median, 8.8 mm worst, bones 2.5 mm
-    median. (Seeds 1 and 2: 4.2 and 4.4 mm median but 12.4 and 11.5 mm worst, a knee and a
+    """The issue's targets on seed 0: measured 3.2 mm median, 9.8 mm worst, bones 2.3 mm
+    median. (Seeds 1 and 2: 4.0 and 4.2 mm median but 11.7 mm worst, a knee and a
     sternoclavicular joint: see test_human_other_seeds_joint_median_within_5mm.)"""
     _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
@@ -169,7 +169,7 @@ def test_two_subjects_tree_exact() -> None:
 @pytest.mark.xfail(
     reason="real-skin wobble (1-8 mm): soft thigh and upper-arm markers split off as "
     "one-marker bodies; the reassignment brings joint-line markers back up (ARI 0.70 -> "
-    "0.84 on seed 0) but not the soft ones whose neighbour frame moves > 1 cm",
+    "0.80-0.84 on seed 0) but not the soft ones whose neighbour frame moves > 1 cm",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:
