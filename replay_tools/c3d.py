@@ -329,9 +329,18 @@ class _RawHeader:
     last_frame: int
     is_float: bool
     data_start_block: int
-    # TRIAL:ACTUAL_START_FIELD/END_FIELD (1-based) when the take starts past what the 16-bit
-    # header words can hold: the header's frame range is then meaningless
-    trial_range: tuple[int, int] | None = None
+    # TRIAL:ACTUAL_START_FIELD/END_FIELD (Vicon, 1-based, 32 bits), when the file has them
+    trial_start: int | None = None
+    trial_end: int | None = None
+
+    @property
+    def trial_range(self) -> tuple[int, int] | None:
+        """The TRIAL range when the take starts past what the 16-bit header words can hold:
+        the header's frame range is then meaningless."""
+        first, last = self.trial_start, self.trial_end
+        if first is None or last is None or first <= _MAX_HEADER_FRAME or last < first:
+            return None
+        return first, last
 
     @property
     def n_frames(self) -> int:
@@ -412,7 +421,11 @@ def _check_header(path: Path) -> _RawHeader:
         )
     section = section[: (data_start - param_block) * _BLOCK]
     params = _parameter_records(path, section, endian)
-    hdr = replace(hdr, trial_range=_long_trial_range(params))
+    hdr = replace(
+        hdr,
+        trial_start=_trial_frame(params, "ACTUAL_START_FIELD"),
+        trial_end=_trial_frame(params, "ACTUAL_END_FIELD"),
+    )
     if hdr.n_frames <= 0:
         raise ReaderError(
             f"{path}: the C3D holds no frames (header frames {first}..{last}); "
@@ -442,18 +455,12 @@ def _check_header(path: Path) -> _RawHeader:
     return hdr
 
 
-def _long_trial_range(params: Mapping[tuple[str, str], _ParamRecord]) -> tuple[int, int] | None:
-    """Vicon's 32-bit ``TRIAL`` frame range (two 16-bit words each, low first), when it starts
-    past frame 65535: only then does it say more than the header, whose words it replaces."""
-    start = params.get(("TRIAL", "ACTUAL_START_FIELD"))
-    end = params.get(("TRIAL", "ACTUAL_END_FIELD"))
-    if start is None or end is None or len(start.words) != 2 or len(end.words) != 2:
+def _trial_frame(params: Mapping[tuple[str, str], _ParamRecord], name: str) -> int | None:
+    """A ``TRIAL`` frame number (Vicon): up to two unsigned 16-bit words, the low one first."""
+    rec = params.get(("TRIAL", name))
+    if rec is None or not rec.words:
         return None
-    first = start.words[0] + (start.words[1] << 16)
-    last = end.words[0] + (end.words[1] << 16)
-    if first <= _MAX_HEADER_FRAME or last < first:
-        return None
-    return first, last
+    return rec.words[0] + (rec.words[1] << 16 if len(rec.words) > 1 else 0)
 
 
 _PARAM_SIZES = {-1: 1, 1: 1, 2: 2, 4: 4}  # C3D parameter types: char, byte, int16, float
@@ -875,7 +882,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
     if not (np.isfinite(rate) and rate > 0):
         raise ReaderError(f"{p}: the C3D has no valid point rate (header and POINT:RATE)")
-    first, frame_notes = _first_frame(header, params)
+    first, frame_notes = _first_frame(header)
     notes += frame_notes
     steps = np.arange(n_frames, dtype=np.int64)
     return Take(
@@ -890,19 +897,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     )
 
 
-def _trial_frame(params: Mapping[str, Any], name: str) -> int | None:
-    """A ``TRIAL`` frame number (Vicon): two unsigned 16-bit words, the low one first.
-
-    ezc3d may hand a word above 32767 over as a negative int16, hence the mask.
-    """
-    values = _param(params, "TRIAL", name)
-    if not values:
-        return None
-    words = [int(v) & 0xFFFF for v in values[:2]]
-    return words[0] + (words[1] << 16 if len(words) > 1 else 0)
-
-
-def _first_frame(header: _RawHeader, params: Mapping[str, Any]) -> tuple[int, list[str]]:
+def _first_frame(header: _RawHeader) -> tuple[int, list[str]]:
     """The take's first frame number counted from 0, as ezc3d numbers it, and notes.
 
     C3D counts frames from 1 (the header's first frame word), ezc3d and the take from 0, so a
@@ -926,7 +921,7 @@ def _first_frame(header: _RawHeader, params: Mapping[str, Any]) -> tuple[int, li
             "from 1); frames numbered from 0"
         )
     first = max(stored - 1, 0)
-    trial = _trial_frame(params, "ACTUAL_START_FIELD")
+    trial = header.trial_start
     if trial is not None and max(trial - 1, 0) != first:
         notes.append(
             f"frames: TRIAL:ACTUAL_START_FIELD says the take starts at frame {trial}, the "

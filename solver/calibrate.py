@@ -30,6 +30,7 @@ from solver.rigid_skeleton import (
     choose_rest_frame,
     fit_body_shape,
     joint_motion,
+    joint_too_few_markers,
     too_few_markers,
 )
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
@@ -718,8 +719,7 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
 
 def _marker_limited(s: Skeleton, j: Joint) -> bool:
     """True when the joint's two bodies carry too few markers to locate it."""
-    n = [len(s.bodies[s.body_index[b]].markers) for b in (j.parent, j.child)]
-    return bool(too_few_markers(n[0], n[1]))
+    return bool(joint_too_few_markers(s, j))
 
 
 def _joint_marker_distances(s: Skeleton, j: Joint) -> dict[str, Array]:

@@ -140,7 +140,8 @@ def trim_and_select(
         near[k:] |= long_gap[:-k]
         near[:-k] |= long_gap[k:]
     keep = seen & ~near
-    longest = _longest_run(~long_gap & ~near | keep)
+    # a run is any stretch not at an occlusion (``near`` covers the long gaps themselves)
+    longest = _run_lengths(~near).max(axis=0, initial=0)
     need = max(3, int(min_run_s * rate))
     unused: dict[int, str] = {}
     for j in np.flatnonzero(~seen.any(axis=0)):
@@ -169,20 +170,4 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
     starts = np.repeat(sc, lengths)
     offs = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     out[starts + offs, cols] = np.repeat(lengths, lengths)
-    return out
-
-
-def _longest_run(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
-    """Longest run of True along axis 0, per column (vectorised)."""
-    T, M = mask.shape
-    padded = np.zeros((T + 2, M), np.int8)
-    padded[1:-1] = mask
-    d = np.diff(padded, axis=0)
-    out = np.zeros(M, np.intp)
-    starts_r, starts_c = np.nonzero(d == 1)
-    ends_r, ends_c = np.nonzero(d == -1)
-    o1 = np.lexsort((starts_r, starts_c))
-    o2 = np.lexsort((ends_r, ends_c))
-    lengths = ends_r[o2] - starts_r[o1]
-    np.maximum.at(out, starts_c[o1], lengths)
     return out

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.rigid_frames import kabsch, reference_shape
+from solver.skeleton import Joint, Skeleton
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -39,6 +40,12 @@ def too_few_markers(n_parent: int, n_child: int) -> str:
         f"only {n_parent} + {n_child} markers on its two bodies: a joint needs "
         f"{MIN_JOINT_MARKERS} between them to be located (add a marker to either body)"
     )
+
+
+def joint_too_few_markers(skel: Skeleton, joint: Joint) -> str:
+    """:func:`too_few_markers` for a joint of a skeleton ("" when it can be located)."""
+    n = [len(skel.bodies[skel.body_index[b]].markers) for b in (joint.parent, joint.child)]
+    return too_few_markers(n[0], n[1])
 
 
 @dataclass(frozen=True)

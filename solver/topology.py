@@ -219,41 +219,45 @@ def _reattach_at_shared_joints(
     (``REATTACH_RATIO``), C hangs from G. Replacing C - P by C - G keeps a tree: G is on
     P's side of the cut.
     """
-    cur = [tuple(e) for e in edges]
-
-    def joint(a: int, b: int) -> Array | None:
-        return centres.get((min(a, b), max(a, b)))
-
-    for _ in range(len(cur)):
-        changed = False
-        nbr: dict[int, set[int]] = {}
-        for a, b in cur:
-            nbr.setdefault(a, set()).add(b)
-            nbr.setdefault(b, set()).add(a)
-        for k, (a, b) in enumerate(cur):
-            for c, p in ((a, b), (b, a)):
-                for g in sorted(nbr.get(p, set()) - {c}):
-                    if n_markers[g] <= n_markers[p] or not w[g, c] < big:
-                        continue
-                    if w[g, c] > REATTACH_RATIO * w[p, c]:
-                        continue
-                    j_cp, j_pg = joint(c, p), joint(p, g)
-                    if j_cp is None or j_pg is None:
-                        continue
-                    with np.errstate(invalid="ignore"):
-                        d = np.linalg.norm(j_cp - j_pg, axis=1)
-                    d = d[np.isfinite(d)]
-                    if d.size and float(np.median(d)) < SHARED_JOINT_M:
-                        cur[k] = (g, c)
-                        changed = True
-                        break
-                if changed:
-                    break
-            if changed:
-                break
-        if not changed:
+    cur = [(int(a), int(b)) for a, b in edges]
+    for _ in range(len(cur)):  # each move goes to a body with more markers: a few at most
+        move = _first_reattachment(cur, w, big, centres, n_markers)
+        if move is None:
             break
-    return [(int(a), int(b)) for a, b in cur]
+        cur[move[0]] = move[1]
+    return cur
+
+
+def _first_reattachment(
+    edges: list[tuple[int, int]],
+    w: Array,
+    big: float,
+    centres: dict[tuple[int, int], Array],
+    n_markers: IntArray,
+) -> tuple[int, tuple[int, int]] | None:
+    """The first edge C - P that should become C - G (see the caller), as (index, (G, C))."""
+    nbr: dict[int, set[int]] = {}
+    for a, b in edges:
+        nbr.setdefault(a, set()).add(b)
+        nbr.setdefault(b, set()).add(a)
+    for k, (a, b) in enumerate(edges):
+        for c, p in ((a, b), (b, a)):
+            for g in sorted(nbr[p] - {c}):
+                hub = n_markers[g] > n_markers[p] and w[g, c] < big
+                if hub and w[g, c] <= REATTACH_RATIO * w[p, c] and _same_place(centres, c, p, g):
+                    return k, (g, c)
+    return None
+
+
+def _same_place(centres: dict[tuple[int, int], Array], c: int, p: int, g: int) -> bool:
+    """Is joint C - P where joint P - G is (median over frames within SHARED_JOINT_M)?"""
+    j_cp, j_pg = centres.get((min(c, p), max(c, p))), centres.get((min(p, g), max(p, g)))
+    if j_cp is None or j_pg is None:
+        return False
+    with np.errstate(invalid="ignore"):
+        d = np.linalg.norm(j_cp - j_pg, axis=1)
+    d = d[np.isfinite(d)]
+    return bool(d.size) and float(np.median(d)) < SHARED_JOINT_M
 
 
 def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | None = None) -> Tree:

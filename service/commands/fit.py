@@ -9,7 +9,7 @@ from typing import Any
 
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, fit_with_report
-from solver.rigid_skeleton import too_few_markers
+from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
 
 
@@ -29,9 +29,8 @@ def summary(skel: Skeleton, report: FitReport) -> str:
     for j in weak:
         why = []
         if not j.identifiable:
-            n = [len(skel.bodies[skel.body_index[b]].markers) for b in (j.parent, j.child)]
             why.append(
-                "not identifiable: " + (too_few_markers(n[0], n[1]) or "the joint barely moved")
+                "not identifiable: " + (joint_too_few_markers(skel, j) or "the joint barely moved")
             )
         elif j.coverage < 0.5:
             why.append(f"motion coverage only {j.coverage:.0%}")
