@@ -19,7 +19,17 @@ go proximal because the anatomical landmarks on a joint line belong to the dista
 the proximal bone (epicondyles to the femur and humerus, malleoli to the shank), which is
 how every marker set labels them. A one-marker body whose marker moves up disappears: its
 joint was the marker's wobble. A marker moves to a **child** only when it is clearly
-stiller there (:data:`DOWN_RATIO`). The caller refits from step 2 with the new bodies.
+stiller there (:data:`DOWN_RATIO`).
+
+A **one-marker body** has no figure of its own to compare with (its frame is turned to
+fit its marker, so its own motion is near zero by construction), and real skin makes
+many of them: two thigh markers wobbling 8 mm each drift 11-16 mm apart, which no
+rigidity test can tell from a slow joint. So it is judged against its tree neighbours
+alone: it joins the neighbour (parent or child) in whose frame its marker stays within
+:data:`SINGLE_SKIN_M`, provided that neighbour is clearly the one it rides on (every other
+neighbour at least :data:`SINGLE_CONTRAST` times further). A true one-marker segment is
+articulated, so its marker moves centimetres in every neighbour's frame. The caller
+refits from step 2 with the new bodies.
 """
 
 from __future__ import annotations
@@ -46,6 +56,15 @@ SKIN_M = 0.010
 """Largest RMS motion (metres) of a marker in a body frame that still counts as riding on
 it: real soft-tissue artefact is 1-8 mm RMS per marker; articulation moves a marker
 centimetres."""
+
+SINGLE_SKIN_M = 0.0125
+"""Largest RMS motion of a one-marker body's marker in a neighbour's frame that still
+counts as skin on that neighbour: two 8 mm wobbles (marker and the neighbour's frame,
+itself set by wobbling markers) add to about 11 mm; an articulated one-marker segment was
+measured at 18 mm and more (a finger marker 8 cm past the wrist) on the sparse takes."""
+
+SINGLE_CONTRAST = 3.0
+"""A one-marker body joins a neighbour only if every other neighbour is this much further."""
 
 FRAMES = 600
 MIN_SEEN = 20
@@ -99,23 +118,63 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
             children.setdefault(int(p), []).append(b)
     names = skel.body_names
     count = np.bincount(mb, minlength=len(par))
-    moves = []
+    single = count == 1
+    moves, gone = _singleton_moves(skel, r, children)
     for k, lab in enumerate(skel.marker_labels):
         b = int(mb[k])
         own = r[k, b]
-        if not np.isfinite(own):
-            continue
+        if not np.isfinite(own) or single[b]:
+            continue  # one-marker bodies were judged above
         p = int(par[b])
-        if p >= 0 and r[k, p] <= min(UP_RATIO * own, SKIN_M):
+        if p >= 0 and p not in gone and r[k, p] <= min(UP_RATIO * own, SKIN_M):
             moves.append(Move(lab, names[b], names[p], float(own), float(r[k, p])))
             count[b] -= 1
             continue
         if count[b] <= 1:
             continue  # a body's last marker only ever goes up
-        kids = [c for c in children.get(b, []) if np.isfinite(r[k, c])]
+        kids = [c for c in children.get(b, []) if np.isfinite(r[k, c]) and c not in gone]
         if kids:
             c = min(kids, key=lambda c: r[k, c])
             if r[k, c] < DOWN_RATIO * own and r[k, c] <= SKIN_M:
                 moves.append(Move(lab, names[b], names[c], float(own), float(r[k, c])))
                 count[b] -= 1
     return moves
+
+
+def _singleton_moves(
+    skel: Skeleton, r: Array, children: dict[int, list[int]]
+) -> tuple[list[Move], set[int]]:
+    """One-marker bodies absorbed by the neighbour they ride on (module docstring).
+
+    Taken stillest first; a body that has just lost its marker cannot take one, and a body
+    that has just taken one is not dissolved in turn, so two one-marker neighbours merge
+    instead of swapping.
+    """
+    par = skel.parent_index
+    mb = skel.marker_body_index
+    names = skel.body_names
+    count = np.bincount(mb, minlength=len(par))
+    cands: list[tuple[float, int, int, int]] = []
+    for k in map(int, np.flatnonzero(count[mb] == 1)):
+        b = int(mb[k])
+        hood = ([int(par[b])] if par[b] >= 0 else []) + children.get(b, [])
+        hood = [n for n in hood if np.isfinite(r[k, n])]
+        if not hood:
+            continue
+        hood.sort(key=lambda n: r[k, n])
+        best = hood[0]
+        if r[k, best] > SINGLE_SKIN_M:
+            continue
+        if len(hood) > 1 and r[k, hood[1]] < SINGLE_CONTRAST * r[k, best]:
+            continue
+        cands.append((float(r[k, best]), k, b, best))
+    moves: list[Move] = []
+    gone: set[int] = set()
+    took: set[int] = set()
+    for motion, k, b, to in sorted(cands):
+        if to in gone or b in took:
+            continue
+        moves.append(Move(skel.marker_labels[k], names[b], names[to], float(r[k, b]), motion))
+        gone.add(b)
+        took.add(to)
+    return moves, gone

@@ -44,8 +44,9 @@ from scipy.spatial.transform import Rotation
 
 from solver.ik import PoseSolver
 from solver.pose import HELD, Poses
+from solver.rigid_skeleton import joint_too_few_markers
 from solver.rotations import matrix_from_quat
-from solver.skeleton import Bone, Skeleton
+from solver.skeleton import Bone, Joint, Skeleton
 
 Array = NDArray[np.float64]
 
@@ -244,7 +245,15 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
     framed = n_markers >= 2
     free = np.ones(U, bool)
     free[: 3 * M] = np.repeat(framed[mb], 3)
-    free[3 * M :] = np.repeat((par >= 0) & framed[np.maximum(par, 0)], 3)
+    # A joint that barely moved is not fixed by these data either: freed, the tiny ridge is
+    # all that holds it and it drifts (measured on a 5 s walk: an ankle that swung 3 deg
+    # ran 1.2 m from its shank). One short of markers stays free: the joints around it
+    # and the IK's rotations are what locate it at all (held too, the real-skin seed 1
+    # went from 19 to 28 mm median joint error).
+    still = np.array(
+        [k >= 0 and _barely_moved(skel, skel.joints[k]) for k in skel.proximal_joint_index]
+    )
+    free[3 * M :] = np.repeat((par >= 0) & framed[np.maximum(par, 0)] & ~still, 3)
     scale = float(np.trace(H)) / max(int(free.sum()), 1)
     lam = ridge * scale + 1e-12
     # frozen parameters: move their known contribution to the right-hand side
@@ -255,6 +264,11 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
     sol[free] = np.linalg.solve(H_f, g_f + lam * x0[free])
     sol[3 * M :][~np.repeat(par >= 0, 3)] = 0.0
     return sol[: 3 * M].reshape(M, 3), sol[3 * M :].reshape(B, 3)
+
+
+def _barely_moved(skel: Skeleton, joint: Joint) -> bool:
+    """Not identifiable for want of motion, not for want of markers."""
+    return not joint.identifiable and not joint_too_few_markers(skel, joint)
 
 
 def _rms(skel: Skeleton, X: Array, poses: Poses) -> float:

@@ -167,9 +167,10 @@ def test_two_subjects_tree_exact() -> None:
 
 
 @pytest.mark.xfail(
-    reason="real-skin wobble (1-8 mm): soft thigh and upper-arm markers split off as "
-    "one-marker bodies; the reassignment brings joint-line markers back up (ARI 0.70 -> "
-    "0.80-0.84 on seed 0) but not the soft ones whose neighbour frame moves > 1 cm",
+    reason="real-skin wobble (1-8 mm): step 1 splits soft thigh and upper-arm markers off "
+    "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
+    "up (ARI 0.70 -> 0.86 on seed 0), but the abdomen merges with the thorax, a knee-line "
+    "marker stays on the shank and joints are 13 mm median",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:
@@ -179,6 +180,17 @@ def test_realskin_clusters_and_tree_exact() -> None:
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
+def test_realskin_soft_markers_rejoin_their_segment() -> None:
+    """Thigh and upper-arm skin markers that step 1 leaves as one-marker bodies (their
+    pair distances drift 11-16 mm) end on a body with another marker of their segment."""
+    synth = make_case("human_realskin", seed=0)
+    skel, rep = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    seg = synth.truth.marker_segment
+    for lab in ("LTHI1", "LTHI2", "RTHI1", "RTHI2", "LUPA1", "RUPA1"):
+        mates = skel.bodies[skel.body_index[skel.marker_map[lab].body]].markers
+        assert any(seg[m] == seg[lab] for m in mates if m != lab), (lab, mates, rep.reassigned)
 
 
 def test_still_subject_is_not_identifiable() -> None:

@@ -11,7 +11,7 @@ import pytest
 from replay_tools.synth import make_case
 from solver.ik import to_skeleton_order
 from solver.reassign import joint_line_moves
-from solver.skeleton import MarkerModel, Skeleton
+from solver.skeleton import Body, Joint, MarkerModel, Skeleton
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore:All-NaN slice:RuntimeWarning"),
@@ -73,3 +73,103 @@ def test_true_skeleton_keeps_its_markers(case) -> None:
     blend = dict(zip(tr.marker_labels, tr.marker_blend_segment, strict=True))
     wrong = [m for m in moves if m.to_body != blend[m.label]]
     assert not wrong, wrong
+
+
+def _split_off(skel: Skeleton, synth, label: str) -> Skeleton:  # type: ignore[no-untyped-def]
+    """``skel`` with ``label`` on a one-marker body of its own, jointed to the segment it
+    rides on at that segment's origin: what step 1 makes of a soft-tissue marker on real
+    skin. The new body turns freely about that joint, so it follows its marker's wobble
+    and its own residual is near zero (only the radial part is left)."""
+    tr = synth.truth
+    seg = tr.marker_segment[label]
+    origin = tr.rest_segment_positions[tr.segment_index[seg]]
+    off = tuple(map(float, tr.rest_markers[tr.marker_labels.index(label)] - origin))
+    lone = Body(name="lone", parent=seg, markers=(label,), rest_position=tuple(map(float, origin)))  # type: ignore[arg-type]
+    rest = [
+        dataclasses.replace(bd, markers=tuple(x for x in bd.markers if x != label))
+        for bd in skel.bodies
+    ]
+    bodies = (*rest, lone)
+    joint = Joint(
+        name=f"{seg}-lone",
+        parent=seg,
+        child="lone",
+        offset_in_parent=(0.0, 0.0, 0.0),
+        offset_in_child=(0.0, 0.0, 0.0),
+    )
+    markers = tuple(
+        (lab, MarkerModel("lone", off, mk.sd) if lab == label else mk)  # type: ignore[arg-type]
+        for lab, mk in skel.markers
+    )
+    return dataclasses.replace(skel, bodies=bodies, joints=(*skel.joints, joint), markers=markers)
+
+
+@pytest.mark.parametrize("label", ["RTHI1", "LUPA2"])
+def test_one_marker_body_of_skin_rejoins_its_segment(realskin, label) -> None:
+    truth = realskin.truth.to_skeleton()
+    spoiled = _split_off(truth, realskin, label)
+    X = to_skeleton_order(spoiled, realskin.take.markers, realskin.take.labels)
+    moves = {m.label: m for m in joint_line_moves(spoiled, X)}
+    assert label in moves, moves
+    assert moves[label].to_body == realskin.truth.marker_segment[label]
+
+
+def test_articulated_one_marker_bodies_stay() -> None:
+    """The sparse take's one-marker segments (arms, shanks) move centimetres in every
+    neighbour's frame: none is absorbed."""
+    synth = make_case("sparse", seed=0, duration=30.0)
+    truth = synth.truth.to_skeleton()
+    X = to_skeleton_order(truth, synth.take.markers, synth.take.labels)
+    moves = joint_line_moves(truth, X)
+    tr = synth.truth
+    assert all(m.to_body == tr.marker_segment[m.label] for m in moves), moves
+    assert not [m for m in moves if m.from_body == tr.marker_segment[m.label]], moves
+
+
+def _chain(n_markers: tuple[int, ...]) -> Skeleton:
+    """A chain b0 -> b1 -> ... with the given number of markers per body."""
+    bodies, joints, markers = [], [], []
+    for b, n in enumerate(n_markers):
+        labs = tuple(f"m{b}_{k}" for k in range(n))
+        bodies.append(Body(name=f"b{b}", parent=f"b{b - 1}" if b else None, markers=labs))
+        markers += [(lab, MarkerModel(f"b{b}", (0.0, 0.0, 0.1 * k))) for k, lab in enumerate(labs)]
+        if b:
+            joints.append(Joint(f"b{b - 1}-b{b}", f"b{b - 1}", f"b{b}", (0, 0, 0.3), (0, 0, 0)))  # type: ignore[arg-type]
+    return Skeleton(bodies=tuple(bodies), joints=tuple(joints), markers=tuple(markers))
+
+
+def _moves_for(monkeypatch, skel: Skeleton, motion_mm: dict[tuple[str, str], float]):  # type: ignore[no-untyped-def]
+    """Run the decision rule on a given motion table (mm; other entries 100 mm)."""
+    import numpy as np
+
+    import solver.reassign as ra
+
+    r = np.full((len(skel.marker_labels), len(skel.bodies)), 0.1)
+    for (lab, body), mm in motion_mm.items():
+        r[skel.marker_labels.index(lab), skel.body_names.index(body)] = mm / 1e3
+    monkeypatch.setattr(ra, "marker_motion_in_bodies", lambda s, x: r)
+    return {m.label: m.to_body for m in ra.joint_line_moves(skel, np.zeros((1, r.shape[0], 3)))}
+
+
+def test_one_marker_body_rule(monkeypatch) -> None:
+    """A one-marker body's own figure is ~0 by construction and is not the yardstick; it
+    joins the neighbour it clearly rides on; two such neighbours merge, never swap."""
+    skel = _chain((3, 1, 1, 3))
+    # b1's marker: 0.3 mm "own", 6 mm on b0, far elsewhere -> joins b0
+    got = _moves_for(monkeypatch, skel, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 6.0})
+    assert got == {"m1_0": "b0"}
+    # b1 and b2 each ride on the other: one move, into the one that stays
+    got = _moves_for(
+        monkeypatch,
+        skel,
+        {("m1_0", "b1"): 0.3, ("m1_0", "b2"): 9.0, ("m2_0", "b2"): 0.3, ("m2_0", "b1"): 7.0},
+    )
+    assert got == {"m2_0": "b1"}
+    # still on two neighbours alike: ambiguous, stays
+    got = _moves_for(
+        monkeypatch, skel, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 6.0, ("m1_0", "b2"): 9.0}
+    )
+    assert got == {}
+    # articulated: centimetres in every neighbour's frame, stays
+    got = _moves_for(monkeypatch, skel, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 18.0})
+    assert got == {}
