@@ -23,7 +23,13 @@ from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sa
 from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
 from solver.ik import to_skeleton_order
 from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
-from solver.preprocess import check_labels, check_rate, trim_and_select, validate_markers
+from solver.preprocess import (
+    check_labels,
+    check_rate,
+    trim_and_select,
+    unlabelled_columns,
+    validate_markers,
+)
 from solver.reassign import Move, joint_line_moves
 from solver.refine import refine_skeleton
 from solver.rigid_skeleton import (
@@ -64,6 +70,7 @@ class FitSettings:
     merge_factor: float = 2.5
     cluster_method: str = "rigid"
     reassign_rounds: int = 2
+    use_unlabelled: bool = False  # fit Vicon's unlabelled ``*N`` trajectories too
     seed: int = 0
 
 
@@ -155,7 +162,13 @@ def fit_with_report(
     labels = list(labels) if labels is not None else [f"M{i:03d}" for i in range(X.shape[1])]
     report = FitReport(n_frames=X.shape[0], rate=float(rate))
     t0 = time.perf_counter()
-    cleaned = trim_and_select(X, rate, settings.trim_frames, settings.min_run_s)
+    cleaned = trim_and_select(
+        X,
+        rate,
+        settings.trim_frames,
+        settings.min_run_s,
+        exclude=None if settings.use_unlabelled else unlabelled_columns(labels),
+    )
     report.unused_markers = {labels[j]: why for j, why in cleaned.unused.items()}
     if cleaned.used.size < 2:
         raise TooFewFramesError(

@@ -3,13 +3,14 @@
 Bad input must produce an error naming the problem, never a traceback or a silently
 wrong skeleton. Labelling systems are least reliable at the ends of each visible stretch
 of a marker, so those frames are trimmed, and markers never seen for half a second in a
-row are set aside (reported, not used).
+row are set aside (reported, not used), as are unlabelled trajectories.
 """
 
 from __future__ import annotations
 
 import numbers
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,11 +123,30 @@ the occluded human (bursts from 0.05 s): 0.05 s here took its worst joint from 1
 18.6 mm on seed 1, 0.02 s left it at 12.6."""
 
 
+UNLABELLED = re.compile(r"^\*\d+$")
+"""Vicon's name for an unlabelled trajectory (``*113``): a fragment the labeller could not
+name, numbered per take, which may be a ghost, a stray reflection or pieces of several
+markers: not an identity a skeleton can be built on (or tracked by, take after take)."""
+
+
+def unlabelled_columns(labels: Sequence[str]) -> dict[int, str]:
+    """Columns to set aside as unlabelled trajectories; none when fewer than two labelled
+    markers would be left (an unlabelled take is all there is)."""
+    out = {j: "unlabelled trajectory" for j, lab in enumerate(labels) if UNLABELLED.match(lab)}
+    return out if len(labels) - len(out) >= 2 else {}
+
+
 def trim_and_select(
-    X: Array, rate: float, trim: int = 2, min_run_s: float = 0.5, short_gap_s: float = SHORT_GAP_S
+    X: Array,
+    rate: float,
+    trim: int = 2,
+    min_run_s: float = 0.5,
+    short_gap_s: float = SHORT_GAP_S,
+    exclude: Mapping[int, str] | None = None,
 ) -> Cleaned:
     """Trim ``trim`` frames on both sides of every gap longer than ``short_gap_s``; set
-    aside markers never seen for ``min_run_s`` in a row (short gaps do not break a row).
+    aside markers never seen for ``min_run_s`` in a row (short gaps do not break a row)
+    and the columns in ``exclude`` (column -> why).
 
     Why: samples next to an occlusion are often half-reconstructed (a marker re-entering a
     camera's view), while a marker that flickers (10 % of frames dropped one at a time, as
@@ -143,11 +163,11 @@ def trim_and_select(
     # a run is any stretch not at an occlusion (``near`` covers the long gaps themselves)
     longest = _run_lengths(~near).max(axis=0, initial=0)
     need = max(3, int(min_run_s * rate))
-    unused: dict[int, str] = {}
+    unused: dict[int, str] = dict(exclude or {})
     for j in np.flatnonzero(~seen.any(axis=0)):
-        unused[int(j)] = "never seen"
+        unused.setdefault(int(j), "never seen")
     for j in np.flatnonzero(seen.any(axis=0) & (longest < need)):
-        unused[int(j)] = f"never seen for {min_run_s:g} s in a row"
+        unused.setdefault(int(j), f"never seen for {min_run_s:g} s in a row")
     used = np.array([j for j in range(X.shape[1]) if j not in unused], np.intp)
     Y = np.where(keep[..., None], X, np.nan)[:, used]
     return Cleaned(Y, used, unused)

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from service.commands.progress import ProgressBar
-from solver.calibrate import FitReport, fit_with_report
+from solver.calibrate import FitReport, FitSettings, fit_with_report
 from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
 
@@ -58,7 +58,10 @@ def run(args: argparse.Namespace) -> int:
     take = load_take(args.recording)
     bar = ProgressBar()
     bar.stage("reading", 0.0)
-    skel, report = fit_with_report(take.markers, take.rate, take.labels, progress=bar.stage)
+    settings = FitSettings(use_unlabelled=bool(getattr(args, "use_unlabelled", False)))
+    skel, report = fit_with_report(
+        take.markers, take.rate, take.labels, settings=settings, progress=bar.stage
+    )
     out = Path(args.out)
     skel.save(out)
     doc: dict[str, Any] = report.to_dict()
@@ -87,4 +90,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="skeleton JSON to write")
     p.add_argument("--report", help="also write a JSON report (stage times, residuals)")
     p.add_argument("--solve", metavar="POSES", help="also solve poses into this .npz/.csv")
+    p.add_argument(
+        "--use-unlabelled",
+        action="store_true",
+        help="also fit unlabelled trajectories (Vicon's *N); by default they are set aside, "
+        "as their numbers do not follow one marker",
+    )
     p.set_defaults(func=run)

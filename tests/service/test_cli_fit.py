@@ -65,3 +65,25 @@ def test_fit_still_subject_names_the_problem(tmp_path, capsys) -> None:
     rc = main(["fit", str(still), "--out", str(tmp_path / "s.json")])
     assert rc == 1
     assert "did not move" in capsys.readouterr().err
+
+
+def test_fit_sets_unlabelled_trajectories_aside_unless_asked(chain_c3d, tmp_path, capsys) -> None:
+    """A take with a Vicon ``*N`` fragment (here a ghost that jumps between rods): the
+    summary names it as set aside; ``--use-unlabelled`` fits it."""
+    import numpy as np
+
+    from replay_tools.take import load_take
+    from replay_tools.trc import write_trc
+
+    take = load_take(chain_c3d)
+    X = take.markers
+    T = X.shape[0]
+    ghost = np.where(np.arange(T)[:, None] < T // 2, X[:, 0], X[:, -1])[:, None]
+    trc = tmp_path / "with_ghost.trc"
+    write_trc(trc, np.concatenate([X, ghost], axis=1), [*take.labels, "*7"], take.rate)
+    assert main(["fit", str(trc), "--out", str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert "*7 (unlabelled trajectory)" in out and "3 bodies" in out
+    assert "*7" not in Skeleton.load(tmp_path / "a.json").marker_labels
+    assert main(["fit", str(trc), "--out", str(tmp_path / "b.json"), "--use-unlabelled"]) == 0
+    assert "*7" in Skeleton.load(tmp_path / "b.json").marker_labels

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
-from solver.calibrate import fit_with_report
-from solver.preprocess import trim_and_select
+from solver.calibrate import FitSettings, fit_with_report
+from solver.preprocess import trim_and_select, unlabelled_columns
 from tests.solver.truth_match import match
 
 
@@ -108,3 +108,37 @@ def test_calibrator_refuses_a_non_numeric_chunk() -> None:
     cal = IncrementalCalibrator(["a", "b"], 120.0)
     with pytest.raises(BadInputError):
         cal.partial_fit("abc")  # type: ignore[arg-type]
+
+
+def test_unlabelled_trajectories_are_set_aside() -> None:
+    """Vicon's ``*N`` fragments are not one marker each: a fragment that is one marker
+    for a while and a ghost for the rest must not become a body (nor join one)."""
+    synth = make_case("chain", seed=0, duration=8.0)
+    X = synth.take.markers
+    T = X.shape[0]
+    frag = np.full((T, 2, 3), np.nan)
+    frag[: T // 2, 0] = X[: T // 2, 0]  # first half: a copy of a real marker
+    frag[T // 2 :, 0] = X[T // 2 :, -1] + 0.3  # then somewhere else entirely
+    frag[:, 1] = X[:, 1] + 0.05  # a steady one riding on a rod
+    labels = [*synth.take.labels, "*113", "*114"]
+    skel, report = fit_with_report(np.concatenate([X, frag], axis=1), synth.take.rate, labels)
+    assert report.unused_markers == {
+        "*113": "unlabelled trajectory",
+        "*114": "unlabelled trajectory",
+    }
+    assert set(skel.marker_labels) == set(synth.take.labels)
+    assert match(skel, synth).ari == pytest.approx(1.0)
+    # asked for, they are fitted (the steady one joins the rod it rides on)
+    skel, report = fit_with_report(
+        np.concatenate([X, frag], axis=1),
+        synth.take.rate,
+        labels,
+        settings=FitSettings(use_unlabelled=True),
+    )
+    assert "*114" in skel.marker_labels and "*114" not in report.unused_markers
+
+
+def test_an_all_unlabelled_take_is_fitted_as_it_is() -> None:
+    assert unlabelled_columns(["*1", "*2", "*3"]) == {}
+    assert unlabelled_columns(["A", "*2", "B"]) == {1: "unlabelled trajectory"}
+    assert unlabelled_columns(["A*2", "*x", "*"]) == {}

@@ -102,3 +102,31 @@ def test_hinge_slid_along_its_axis_goes_back_to_the_bone_line(human) -> None:  #
     assert np.all(_joint_errors(spoiled, synth, X)[moved] > 0.025)  # the test can fail
     # ball joints are not slid
     assert not ({"hip_l", "hip_r", "shoulder_l", "shoulder_r"} & set(rep.slid))
+
+
+def test_a_joint_that_barely_moved_is_held(human) -> None:  # type: ignore[no-untyped-def]
+    """A joint step 4 reports not identifiable for want of motion keeps its offset (the
+    data do not fix it; freed, it once drifted 1.2 m on a walk); a located one, spoiled
+    the same way, comes back."""
+    _synth, truth, X = human
+    k_held = truth.joint_names.index("knee_l")
+    k_free = truth.joint_names.index("knee_r")
+    dj = np.zeros((len(truth.joints), 3))
+    dj[[k_held, k_free]] = [0.0, 0.02, 0.0]
+    spoiled = _spoil(truth, dj, np.zeros((len(truth.markers), 3)))
+    joints = list(spoiled.joints)
+    joints[k_held] = dataclasses.replace(joints[k_held], identifiable=False)
+    spoiled = dataclasses.replace(spoiled, joints=tuple(joints))
+    refined, rep = refine_skeleton(spoiled, X)
+    assert rep.kept
+    slid = rep.slid.get("knee_l", 0.0)
+    moved = np.linalg.norm(
+        np.subtract(
+            refined.joints[k_held].offset_in_parent, spoiled.joints[k_held].offset_in_parent
+        )
+    )
+    assert moved <= abs(slid) + 1e-9, (moved, slid)
+    back = np.linalg.norm(
+        np.subtract(refined.joints[k_free].offset_in_parent, truth.joints[k_free].offset_in_parent)
+    )
+    assert back < 0.01, back
