@@ -350,10 +350,15 @@ def _refit_joints(
     if start is not None:
         groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
         X, W, _ = pack_pairs(Y, groups)
-        # more iterations than the default: from one start the result must not depend on
-        # where the subsample grid fell (refits of a sliding window have to agree)
+        # from one start the result must not depend on where the subsample grid fell
+        # (refits of a sliding window have to agree): see REFIT_ITERATIONS
         centres = fit_free_joints(
-            X, W, start, n_iter=40, smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
+            X,
+            W,
+            start,
+            n_iter=REFIT_ITERATIONS,
+            smooth=smooth,
+            distance_weight=REFIT_DISTANCE_WEIGHT,
         ).centres
     else:
         centres, _, _, _, _ = best_start_fit(
@@ -363,6 +368,12 @@ def _refit_joints(
 
 
 REFIT_DISTANCE_WEIGHT = DISTANCE_WEIGHT
+REFIT_ITERATIONS = 20
+"""Gauss-Newton iterations of the step-3 refit. The loop never meets its own stopping test
+here (a few ill-seen frames keep wandering), so this is its cost: 40 took 1.2 s of a 60 s
+human fit, 20 take 0.6 s. Measured on human seeds 0-3 and occluded seeds 0-1, 20 against
+40: median joint error 3.2-5.3 mm against 3.2-5.6, worst joints within 0.6 mm either way,
+and fits of consecutive 12-23 s prefixes agree (the live convergence test) with both."""
 
 
 def _build_skeleton(

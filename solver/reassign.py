@@ -17,8 +17,7 @@ still? A marker moves to its **parent** when it stays nearly as still there as i
 body (within :data:`UP_RATIO`) and at skin level in absolute terms (:data:`SKIN_M`): ties
 go proximal because the anatomical landmarks on a joint line belong to the distal end of
 the proximal bone (epicondyles to the femur and humerus, malleoli to the shank), which is
-how every marker set labels them. A one-marker body whose marker moves up disappears: its
-joint was the marker's wobble. A marker moves to a **child** only when it is clearly
+how every marker set labels them. A marker moves to a **child** only when it is clearly
 stiller there (:data:`DOWN_RATIO`).
 
 A **one-marker body** has no figure of its own to compare with (its frame is turned to
@@ -27,9 +26,14 @@ many of them: two thigh markers wobbling 8 mm each drift 11-16 mm apart, which n
 rigidity test can tell from a slow joint. So it is judged against its tree neighbours
 alone: it joins the neighbour (parent or child) in whose frame its marker stays within
 :data:`SINGLE_SKIN_M`, provided that neighbour is clearly the one it rides on (every other
-neighbour at least :data:`SINGLE_CONTRAST` times further). A true one-marker segment is
-articulated, so its marker moves centimetres in every neighbour's frame. The caller
-refits from step 2 with the new bodies.
+neighbour at least :data:`SINGLE_CONTRAST` times further). With one neighbour only (the
+end of a chain) there is nothing to contrast with, and it must stay within the plain
+skin level :data:`SKIN_M`: a hand's one marker moved 10.5 mm in its forearm's frame when
+the wrist barely turned, a wobbling thigh marker 6-12 mm in its thigh's. A true
+one-marker segment is articulated, so its marker moves centimetres in every neighbour's
+frame. A body whose
+marker leaves disappears: its joint was the marker's wobble. The caller refits from
+step 2 with the new bodies.
 """
 
 from __future__ import annotations
@@ -163,10 +167,11 @@ def _singleton_moves(
             continue
         hood.sort(key=lambda n: r[k, n])
         best = hood[0]
-        if r[k, best] > SINGLE_SKIN_M:
-            continue
-        if len(hood) > 1 and r[k, hood[1]] < SINGLE_CONTRAST * r[k, best]:
-            continue
+        if len(hood) > 1:
+            if r[k, best] > SINGLE_SKIN_M or r[k, hood[1]] < SINGLE_CONTRAST * r[k, best]:
+                continue
+        elif r[k, best] > SKIN_M:
+            continue  # nothing to contrast with: the plain skin level
         cands.append((float(r[k, best]), k, b, best))
     moves: list[Move] = []
     gone: set[int] = set()

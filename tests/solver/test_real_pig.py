@@ -17,23 +17,14 @@ def pig(real_data_dir):  # type: ignore[no-untyped-def]
     return res
 
 
-def test_pig_hips_knees_elbows_are_placed(pig) -> None:  # type: ignore[no-untyped-def]
-    """Sanity only (units, placement): each PiG hip, knee and elbow centre has a fitted
-    joint within 20 cm (measured 50-82 mm for hips and knees, 155 mm for elbows)."""
+def test_pig_centres_are_placed(pig) -> None:  # type: ignore[no-untyped-def]
+    """Sanity only (units, placement): each PiG centre has a fitted joint within 20 cm.
+    Measured: hips 39-59, knees 62-114, ankles 29-122, elbows 154-155 mm. A 5 s walk is
+    little range of motion, and these figures move by centimetres with any change to the
+    fit (the ankles were 100-213 mm with 40 refit iterations instead of 20)."""
     assert {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO"} <= set(pig)
-    d = np.array([pig[k][1] for k in ("LFEP", "RFEP", "LFEO", "RFEO", "LHUO", "RHUO")])
+    d = np.array([v[1] for v in pig.values()])
     assert np.all(np.isfinite(d)) and np.all(d < 0.2), d
-
-
-@pytest.mark.xfail(
-    reason="a 5 s walk is not a range-of-motion take: the ankles swing 4-7 deg (sd), and "
-    "once RKNE goes to the thigh (where Plug-in Gait puts it) the right shank keeps one "
-    "marker; the nearest fitted joints are 100 and 213 mm from PiG's ankle centres",
-    strict=False,
-)
-def test_pig_ankles_are_placed(pig) -> None:  # type: ignore[no-untyped-def]
-    d = np.array([pig[k][1] for k in ("LTIO", "RTIO")])
-    assert np.all(d < 0.2), d
 
 
 def test_joints_stay_near_their_bodies(real_data_dir) -> None:

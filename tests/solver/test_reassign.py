@@ -173,3 +173,9 @@ def test_one_marker_body_rule(monkeypatch) -> None:
     # articulated: centimetres in every neighbour's frame, stays
     got = _moves_for(monkeypatch, skel, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 18.0})
     assert got == {}
+    # at the end of a chain there is no second neighbour to contrast with: the plain
+    # skin level (a hand's marker 10.5 mm in a forearm's frame when the wrist barely turned)
+    leaf = _chain((3, 1))
+    assert _moves_for(monkeypatch, leaf, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 10.5}) == {}
+    got = _moves_for(monkeypatch, leaf, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 6.0})
+    assert got == {"m1_0": "b0"}
