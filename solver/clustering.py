@@ -104,6 +104,14 @@ def noise_floor(sd: Array) -> float:
     return float(np.median(nn)) if nn.size else 1e-3
 
 
+MIN_RIGID_SD_M = 0.0015
+"""Smallest tolerance floor of the rigidity test (metres). The floor is measured (the
+take's median nearest-neighbour deviation), but on a low-noise system it measures the
+steadiest skin pairs only: at 0.3 mm camera noise and 2 mm soft tissue it fell to
+1.25 mm, and a thorax (pairs 1.5-3.5 mm, all skin) split in two. Skin markers on one bone
+do not keep their distance better than about 1.5 mm s.d., so the floor is not let below
+it; articulated pairs vary by centimetres."""
+
 QUANTILE = 0.75
 """Upper quartile of pair deviations, for both the cross pairs and the group's own pairs:
 an articulation shows in the pairs far from the joint, which a median can outvote."""
@@ -117,7 +125,7 @@ def rigid_agglomerate(sd: Array, merge_factor: float = 2.5) -> IntArray:
     quantile is computed only for the pair about to merge.
     """
     M = sd.shape[0]
-    floor = max(noise_floor(sd), 2e-4)
+    floor = max(noise_floor(sd), MIN_RIGID_SD_M)
     big = 1e3
     s = np.where(np.isfinite(sd), sd, big)
     members: list[list[int]] = [[i] for i in range(M)]

@@ -182,6 +182,17 @@ def test_realskin_clusters_and_tree_exact() -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
+def test_low_noise_system_clusters_and_tree_exact() -> None:
+    """A high-end system (0.3 mm camera noise) under the same 2 mm skin: the rigidity
+    test's measured floor falls to the steadiest skin pairs (1.25 mm) and, unbounded,
+    split the thorax and a clavicle in two."""
+    synth = make_case("human", seed=1, noise=0.0003)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+
+
 def test_realskin_soft_markers_rejoin_their_segment() -> None:
     """Thigh and upper-arm skin markers that step 1 leaves as one-marker bodies (their
     pair distances drift 11-16 mm) end on a body with another marker of their segment."""
