@@ -26,6 +26,7 @@ from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
 from solver.preprocess import (
     check_labels,
     check_rate,
+    drop_excursions,
     trim_and_select,
     unlabelled_columns,
     validate_markers,
@@ -89,6 +90,7 @@ class FitReport:
     joints: list[dict[str, Any]] = field(default_factory=list)
     refinement: dict[str, Any] = field(default_factory=dict)
     reassigned: list[dict[str, Any]] = field(default_factory=list)
+    excursions: dict[str, int] = field(default_factory=dict)  # label -> samples removed
 
     def to_dict(self) -> dict[str, Any]:
         def clean(x: Any) -> Any:
@@ -107,6 +109,7 @@ class FitReport:
                 "n_frames": self.n_frames,
                 "rate": self.rate,
                 "unused_markers": self.unused_markers,
+                "excursions_removed": self.excursions,
                 "noise_floor_m": self.noise_floor_m,
                 "sampling_agreement": self.sampling_agreement,
                 "pair_scores_m": self.pair_scores_m,
@@ -162,6 +165,8 @@ def fit_with_report(
     labels = list(labels) if labels is not None else [f"M{i:03d}" for i in range(X.shape[1])]
     report = FitReport(n_frames=X.shape[0], rate=float(rate))
     t0 = time.perf_counter()
+    X, removed = drop_excursions(X, rate)
+    report.excursions = {labels[j]: n for j, n in removed.items()}
     cleaned = trim_and_select(
         X,
         rate,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numbers
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -191,3 +192,136 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
     offs = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     out[starts + offs, cols] = np.repeat(lengths, lengths)
     return out
+
+
+JUMP_ACCEL = 400.0
+"""Acceleration (m/s^2) beyond which a marker's step from its straight-line prediction is a
+labelling error, not motion: 40 g, several times a hand's impact; at 120 Hz, 2.8 cm."""
+
+JUMP_NOISE_FACTOR = 10.0
+"""...and at least this many times the marker's median prediction error, so camera noise
+(2 mm noise: 5 mm median) never trips it at high frame rates."""
+
+MAX_EXCURSION_S = 2.0
+"""A marker that jumps away and jumps (or drops out) again within this time spent the
+stretch between on the wrong marker: a label swap or a ghost."""
+
+
+def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
+    """Remove label swaps and ghost spikes: stretches a marker spends somewhere it cannot
+    have moved to. Returns the cleaned copy and, per column, the samples removed.
+
+    Why: the method's first statistic is the standard deviation of pairwise distances, and a
+    1 s swap between two markers half a metre apart adds 60-130 mm to every deviation of
+    both markers: three such swaps in a 60 s take broke clusters, tree and joints (ARI
+    0.89, joints 30 mm). A swap shows in time as a jump out and a jump back (or into a
+    gap): each sample is compared with the straight line through its two predecessors,
+    and a step beyond both :data:`JUMP_ACCEL` and :data:`JUMP_NOISE_FACTOR` times the
+    marker's median step is a jump; a stretch between jumps (or between a jump and a gap)
+    shorter than
+    :data:`MAX_EXCURSION_S` (see :func:`_excursion_mask`).
+    """
+    T, M, _ = X.shape
+    out = X.copy()
+    removed: dict[int, int] = {}
+    if T < 3:
+        return out, removed
+    pred = 2.0 * X[1:-1] - X[:-2]  # prediction of frames 2..T-1
+    err = np.linalg.norm(X[2:] - pred, axis=2)  # (T-2, M), NaN where any of the 3 unseen
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a column never seen 3 in a row
+        typical = np.nanmedian(err, axis=0)
+    thr = np.maximum(JUMP_ACCEL / rate**2, JUMP_NOISE_FACTOR * np.nan_to_num(typical, nan=0.0))
+    jump = np.zeros((T, M), bool)
+    jump[2:] = err > thr[None, :]
+    if not jump.any():
+        return out, removed
+    seen = np.all(np.isfinite(X), axis=2)
+    horizon = round(MAX_EXCURSION_S * rate)
+    for m in map(int, np.flatnonzero(jump.any(axis=0))):  # the few markers that jumped
+        mask = _excursion_mask(seen[:, m], jump[:, m], horizon, _partner_deviation(X, m))
+        if mask.any():
+            out[mask, m] = np.nan
+            removed[int(m)] = int(mask.sum())
+    return out, removed
+
+
+def _excursion_mask(
+    seen: NDArray[np.bool_], jump: NDArray[np.bool_], horizon: int, deviation: Array
+) -> NDArray[np.bool_]:
+    """(T,) samples of one marker to drop, given where it was seen, where it jumped and
+    how far it was, sample by sample, from its usual distances to its partners.
+
+    Jumps cut each visible run into pieces (the samples flagged within two frames of each
+    other are one jump: the straight line through a wrong sample is wrong too). In a run
+    with jumps, the piece whose distances to the marker's steadiest partners stay nearest
+    their usual values is the marker itself (the longest, where none can be compared);
+    any other piece no longer than ``horizon`` samples is an excursion onto another marker
+    and goes, whichever end of the run it is at (a swap may begin before the marker came
+    into view or outlast it).
+    Longer pieces stay: a lone spurious jump in fast motion costs only its own samples.
+    A short run with no jump (both ends hidden by gaps) goes when its distances are
+    :data:`RUN_DEV_M` and three times further from usual than the marker's median.
+    """
+    T = seen.size
+    mask = jump.copy()
+    padded = np.concatenate([[False], seen, [False]])
+    starts = np.flatnonzero(~padded[:-1] & padded[1:])
+    ends = np.flatnonzero(padded[:-1] & ~padded[1:])  # exclusive
+    t_jump = np.flatnonzero(jump)
+    usual = _nanmedian_or_inf(deviation)
+    for a, b in zip(starts, ends, strict=True):  # loop over the runs of this marker
+        inside = t_jump[(t_jump >= a) & (t_jump < b)]
+        if inside.size == 0:
+            # a short run between two gaps can be all excursion (a swap that the gaps
+            # hid both ends of): it goes when it is far from the marker's usual distances
+            dev = _nanmedian_or_inf(deviation[a:b])
+            if b - a <= horizon and np.isfinite(dev) and dev > max(3.0 * usual, RUN_DEV_M):
+                mask[a:b] = True
+            continue
+        # pieces: between consecutive jump events (an event = flags <= 2 frames apart)
+        brk = np.flatnonzero(np.diff(inside) > 2)
+        ev_start = np.concatenate([[inside[0]], inside[brk + 1]])
+        ev_end = np.concatenate([inside[brk], [inside[-1]]]) + 1
+        lo = np.concatenate([[a], ev_end])
+        hi = np.concatenate([ev_start, [b]])
+        length = np.maximum(hi - lo, 0)
+        # the piece where the marker keeps its usual distances to its steadiest partners
+        score = np.array([_nanmedian_or_inf(deviation[lo[k] : hi[k]]) for k in range(length.size)])
+        keep = int(np.argmin(score)) if np.isfinite(score).any() else int(np.argmax(length))
+        for k in np.flatnonzero((length <= horizon) & (np.arange(length.size) != keep)):
+            mask[lo[k] : hi[k]] = True
+    return mask & seen[:T]
+
+
+RUN_DEV_M = 0.03  # a short run this far from the usual partner distances is not the marker
+PARTNERS = 3  # steadiest partners a marker's samples are checked against
+PARTNER_FRAMES = 400  # frames the steadiness of each pair is judged on
+
+
+def _partner_deviation(X: Array, m: int) -> Array:
+    """(T,) median over marker ``m``'s steadiest partners of how far each sample's distance
+    to them is from its usual (median) value; NaN where none is seen.
+
+    Steadiness is the median absolute deviation of the pair's distance over a frame
+    subsample: a swap covers a few per cent of the frames, which a median ignores.
+    """
+    T, M, _ = X.shape
+    d = np.linalg.norm(X - X[:, m : m + 1], axis=2)  # (T, M)
+    d[:, m] = np.nan
+    sub = d[np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(sub, axis=0)
+        mad = np.nanmedian(np.abs(sub - med), axis=0)
+        mad[~np.isfinite(mad)] = np.inf
+        best = np.argsort(mad)[: min(PARTNERS, M - 1)]
+        best = best[np.isfinite(mad[best])]
+        if best.size == 0:
+            return np.full(T, np.nan)
+        return np.asarray(np.nanmedian(np.abs(d[:, best] - med[best]), axis=1), np.float64)
+
+
+def _nanmedian_or_inf(x: Array) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else float("inf")

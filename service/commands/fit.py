@@ -42,6 +42,11 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             "markers set aside: "
             + ", ".join(f"{k} ({v})" for k, v in report.unused_markers.items())
         )
+    if report.excursions:
+        lines.append(
+            "samples removed as label swaps or ghosts (a marker jumping away and back): "
+            + ", ".join(f"{k} ({v})" for k, v in report.excursions.items())
+        )
     if report.reassigned:
         lines.append(
             "moved to a neighbouring body on a second look (joint-line / soft-tissue "

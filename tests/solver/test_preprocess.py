@@ -7,7 +7,7 @@ import pytest
 
 from replay_tools.synth import make_case
 from solver.calibrate import FitSettings, fit_with_report
-from solver.preprocess import trim_and_select, unlabelled_columns
+from solver.preprocess import drop_excursions, trim_and_select, unlabelled_columns
 from tests.solver.truth_match import match
 
 
@@ -142,3 +142,50 @@ def test_an_all_unlabelled_take_is_fitted_as_it_is() -> None:
     assert unlabelled_columns(["*1", "*2", "*3"]) == {}
     assert unlabelled_columns(["A", "*2", "B"]) == {1: "unlabelled trajectory"}
     assert unlabelled_columns(["A*2", "*x", "*"]) == {}
+
+
+def _swap(X: np.ndarray, rate: float, n: int, seed: int) -> list[tuple[int, int, slice]]:
+    """Swap the labels of ``n`` random marker pairs for 1 s each (in place)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        a, b = rng.choice(X.shape[1], 2, replace=False)
+        t0 = int(rng.integers(0, len(X) - rate))
+        sl = slice(t0, t0 + int(rate))
+        X[sl, a], X[sl, b] = X[sl, b].copy(), X[sl, a].copy()
+        out.append((int(a), int(b), sl))
+    return out
+
+
+def test_excursions_are_the_swapped_samples() -> None:
+    """Nothing goes on a clean take; after swaps, every swapped sample goes (including
+    swaps whose ends fall in occlusion gaps) and little else."""
+    synth = make_case("human", seed=0, duration=30.0)
+    X = synth.take.markers.copy()
+    rate = synth.take.rate
+    clean, removed = drop_excursions(X, rate)
+    assert removed == {}
+    swaps = _swap(X, rate, 6, seed=3)
+    Y, removed = drop_excursions(X, rate)
+    for a, b, sl in swaps:
+        for m in (a, b):
+            left = np.isfinite(Y[sl, m]).all(axis=1) & ~np.isclose(Y[sl, m], clean[sl, m]).all(
+                axis=1
+            )
+            assert not left.any(), (synth.take.labels[m], int(left.sum()))
+    swapped = sum(2 * int(rate) for _ in swaps)
+    assert sum(removed.values()) < 2 * swapped, removed
+
+
+def test_fit_survives_label_swaps() -> None:
+    """Ten 1 s label swaps in a 60 s take: before excursions were removed, three gave
+    ARI 0.89 and joints 30 mm median."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    _swap(X, synth.take.rate, 10, seed=0)
+    skel, report = fit_with_report(X, synth.take.rate, synth.take.labels)
+    assert report.excursions
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
