@@ -219,13 +219,14 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
     and a step beyond both :data:`JUMP_ACCEL` and :data:`JUMP_NOISE_FACTOR` times the
     marker's median step is a jump; a stretch between jumps (or between a jump and a gap)
     shorter than
-    :data:`MAX_EXCURSION_S` (see :func:`_excursion_mask`).
+    :data:`MAX_EXCURSION_S` (see :func:`_excursion_mask`). Samples a system held at a
+    marker's last position go first (:func:`_drop_held`).
     """
     T, M, _ = X.shape
-    out = X.copy()
-    removed: dict[int, int] = {}
+    out, removed = _drop_held(X)
     if T < 3:
         return out, removed
+    X = out
     pred = 2.0 * X[1:-1] - X[:-2]  # prediction of frames 2..T-1
     err = np.linalg.norm(X[2:] - pred, axis=2)  # (T-2, M), NaN where any of the 3 unseen
     with warnings.catch_warnings():
@@ -242,7 +243,7 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
         mask = _excursion_mask(seen[:, m], jump[:, m], horizon, _partner_deviation(X, m))
         if mask.any():
             out[mask, m] = np.nan
-            removed[int(m)] = int(mask.sum())
+            removed[m] = removed.get(m, 0) + int(mask.sum())
     return out, removed
 
 
@@ -306,22 +307,77 @@ def _partner_deviation(X: Array, m: int) -> Array:
     Steadiness is the median absolute deviation of the pair's distance over a frame
     subsample: a swap covers a few per cent of the frames, which a median ignores.
     """
+    T = X.shape[0]
+    best, med = _steadiest_partners(X, m)
+    if best.size == 0:
+        return np.full(T, np.nan)
+    d = np.linalg.norm(X[:, best] - X[:, m : m + 1], axis=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.asarray(np.nanmedian(np.abs(d - med), axis=1), np.float64)
+
+
+def _steadiest_partners(X: Array, m: int) -> tuple[NDArray[np.intp], Array]:
+    """Columns of the :data:`PARTNERS` markers whose distance to ``m`` varies least (median
+    absolute deviation over a frame subsample, which a few per cent of swapped or held
+    samples cannot move), and those distances' medians."""
     T, M, _ = X.shape
-    d = np.linalg.norm(X - X[:, m : m + 1], axis=2)  # (T, M)
-    d[:, m] = np.nan
-    sub = d[np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))]
+    idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
+    sub = np.linalg.norm(X[idx] - X[idx, m : m + 1], axis=2)
+    sub[:, m] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         med = np.nanmedian(sub, axis=0)
         mad = np.nanmedian(np.abs(sub - med), axis=0)
-        mad[~np.isfinite(mad)] = np.inf
-        best = np.argsort(mad)[: min(PARTNERS, M - 1)]
-        best = best[np.isfinite(mad[best])]
-        if best.size == 0:
-            return np.full(T, np.nan)
-        return np.asarray(np.nanmedian(np.abs(d[:, best] - med[best]), axis=1), np.float64)
+    mad[~np.isfinite(mad)] = np.inf
+    best = np.argsort(mad)[: min(PARTNERS, M - 1)]
+    best = best[np.isfinite(mad[best])]
+    return best.astype(np.intp), med[best]
 
 
 def _nanmedian_or_inf(x: Array) -> float:
     x = x[np.isfinite(x)]
     return float(np.median(x)) if x.size else float("inf")
+
+
+HELD_FRAMES = 4
+"""A marker repeating the very same position this many frames in a row, while its
+steadiest partners move away from it by more than :data:`HELD_MOVE_M`, is being held by
+the capture system (some live streams hold the last known position through an
+occlusion). Repeats alone are not enough: files quantised to 0.1-0.15 mm repeat a still
+marker's position exactly (the jointloc takes' feet)."""
+
+HELD_MOVE_M = 0.005
+
+
+def _drop_held(X: Array) -> tuple[Array, dict[int, int]]:
+    """NaN the repeats of a held marker (the first sample of the run is its last real
+    position and stays)."""
+    out = X.copy()
+    removed: dict[int, int] = {}
+    if X.shape[0] < HELD_FRAMES:
+        return out, removed
+    same = np.zeros(X.shape[:2], bool)
+    same[1:] = np.all(X[1:] == X[:-1], axis=2)  # NaN never equals: gaps are not repeats
+    runs = _run_lengths(same)
+    cand = same & (runs >= HELD_FRAMES - 1)
+    for m in map(int, np.flatnonzero(cand.any(axis=0))):  # the few markers with repeats
+        partners, _ = _steadiest_partners(X, m)
+        if partners.size == 0:
+            continue
+        d = np.linalg.norm(X[:, partners] - X[:, m : m + 1], axis=2)  # (T, P)
+        col = cand[:, m]
+        padded = np.concatenate([[False], col, [False]])
+        starts = np.flatnonzero(~padded[:-1] & padded[1:])
+        ends = np.flatnonzero(padded[:-1] & ~padded[1:])
+        held = np.zeros(X.shape[0], bool)
+        for a, b in zip(starts, ends, strict=True):  # loop over runs of repeats
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                moved = np.nanmedian(np.abs(d[a:b] - d[a - 1]), axis=1)  # vs the last real one
+            if np.nanmax(moved, initial=0.0) > HELD_MOVE_M:
+                held[a:b] = True
+        if held.any():
+            out[held, m] = np.nan
+            removed[m] = int(held.sum())
+    return out, removed

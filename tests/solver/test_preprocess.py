@@ -189,3 +189,28 @@ def test_fit_survives_label_swaps() -> None:
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
+
+
+def test_held_samples_go_but_a_quantised_still_marker_stays() -> None:
+    """A stream that holds a marker's last position through an occlusion (15 markers, 1 s
+    each) fits exactly; a file quantised to 0.15 mm repeats a still marker's position and
+    keeps it."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    rate = synth.take.rate
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        a = int(rng.integers(X.shape[1]))
+        t0 = int(rng.integers(1, len(X) - rate))
+        X[t0 : t0 + int(rate), a] = X[t0 - 1, a]
+    skel, report = fit_with_report(X, rate, synth.take.labels)
+    assert sum(report.excursions.values()) >= 15 * (int(rate) - 1)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0) and not m.false_edges and not m.missing_edges
+    # a still performer's markers, quantised: repeats, but the partners do not move
+    still = make_case("still", seed=0, duration=5.0, noise=5e-5).take.markers
+    q = np.round(still / 1.5e-4) * 1.5e-4
+    same = np.all(q[1:] == q[:-1], axis=2)
+    assert same.sum() > 500  # the repeats are there
+    _, removed = drop_excursions(q, rate)
+    assert sum(removed.values()) == 0, removed
