@@ -207,6 +207,11 @@ MAX_EXCURSION_S = 2.0
 stretch between on the wrong marker: a label swap or a ghost."""
 
 
+RUN_DEV_M = 0.03  # a short run this far from the usual partner distances is not the marker
+PARTNERS = 3  # steadiest partners a marker's samples are checked against
+PARTNER_FRAMES = 400  # frames the steadiness of each pair is judged on
+
+
 def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
     """Remove label swaps and ghost spikes: stretches a marker spends somewhere it cannot
     have moved to. Returns the cleaned copy and, per column, the samples removed.
@@ -217,10 +222,10 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
     0.89, joints 30 mm). A swap shows in time as a jump out and a jump back (or into a
     gap): each sample is compared with the straight line through its two predecessors,
     and a step beyond both :data:`JUMP_ACCEL` and :data:`JUMP_NOISE_FACTOR` times the
-    marker's median step is a jump; a stretch between jumps (or between a jump and a gap)
-    shorter than
-    :data:`MAX_EXCURSION_S` (see :func:`_excursion_mask`). Samples a system held at a
-    marker's last position go first (:func:`_drop_held`).
+    marker's median step is a jump. A stretch between jumps (or between a jump and a gap)
+    shorter than :data:`MAX_EXCURSION_S` that is not where the marker keeps its usual
+    distances to its partners goes (see :func:`_excursion_mask`). Samples a system held
+    at a marker's last position go first (:func:`_drop_held`).
     """
     T, M, _ = X.shape
     out, removed = _drop_held(X)
@@ -264,11 +269,8 @@ def _excursion_mask(
     A short run with no jump (both ends hidden by gaps) goes when its distances are
     :data:`RUN_DEV_M` and three times further from usual than the marker's median.
     """
-    T = seen.size
     mask = jump.copy()
-    padded = np.concatenate([[False], seen, [False]])
-    starts = np.flatnonzero(~padded[:-1] & padded[1:])
-    ends = np.flatnonzero(padded[:-1] & ~padded[1:])  # exclusive
+    starts, ends = _runs(seen)
     t_jump = np.flatnonzero(jump)
     usual = _nanmedian_or_inf(deviation)
     for a, b in zip(starts, ends, strict=True):  # loop over the runs of this marker
@@ -292,12 +294,7 @@ def _excursion_mask(
         keep = int(np.argmin(score)) if np.isfinite(score).any() else int(np.argmax(length))
         for k in np.flatnonzero((length <= horizon) & (np.arange(length.size) != keep)):
             mask[lo[k] : hi[k]] = True
-    return mask & seen[:T]
-
-
-RUN_DEV_M = 0.03  # a short run this far from the usual partner distances is not the marker
-PARTNERS = 3  # steadiest partners a marker's samples are checked against
-PARTNER_FRAMES = 400  # frames the steadiness of each pair is judged on
+    return mask & seen
 
 
 def _partner_deviation(X: Array, m: int) -> Array:
@@ -348,6 +345,7 @@ occlusion). Repeats alone are not enough: files quantised to 0.1-0.15 mm repeat 
 marker's position exactly (the jointloc takes' feet)."""
 
 HELD_MOVE_M = 0.005
+"""How far (metres) the partners must move from a repeated sample for it to be held."""
 
 
 def _drop_held(X: Array) -> tuple[Array, dict[int, int]]:
@@ -366,10 +364,7 @@ def _drop_held(X: Array) -> tuple[Array, dict[int, int]]:
         if partners.size == 0:
             continue
         d = np.linalg.norm(X[:, partners] - X[:, m : m + 1], axis=2)  # (T, P)
-        col = cand[:, m]
-        padded = np.concatenate([[False], col, [False]])
-        starts = np.flatnonzero(~padded[:-1] & padded[1:])
-        ends = np.flatnonzero(padded[:-1] & ~padded[1:])
+        starts, ends = _runs(cand[:, m])
         held = np.zeros(X.shape[0], bool)
         for a, b in zip(starts, ends, strict=True):  # loop over runs of repeats
             with warnings.catch_warnings():
@@ -381,3 +376,11 @@ def _drop_held(X: Array) -> tuple[Array, dict[int, int]]:
             out[held, m] = np.nan
             removed[m] = int(held.sum())
     return out, removed
+
+
+def _runs(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Starts and (exclusive) ends of the runs of True in a 1-D mask."""
+    padded = np.concatenate([[False], mask, [False]])
+    starts = np.flatnonzero(~padded[:-1] & padded[1:])
+    ends = np.flatnonzero(padded[:-1] & ~padded[1:])
+    return starts, ends
