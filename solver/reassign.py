@@ -123,7 +123,7 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     names = skel.body_names
     count = np.bincount(mb, minlength=len(par))
     single = count == 1
-    moves, gone = _singleton_moves(skel, r, children)
+    moves, gone = _singleton_moves(skel, r, children, single)
     for k, lab in enumerate(skel.marker_labels):
         b = int(mb[k])
         own = r[k, b]
@@ -146,7 +146,7 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
 
 
 def _singleton_moves(
-    skel: Skeleton, r: Array, children: dict[int, list[int]]
+    skel: Skeleton, r: Array, children: dict[int, list[int]], single: NDArray[np.bool_]
 ) -> tuple[list[Move], set[int]]:
     """One-marker bodies absorbed by the neighbour they ride on (module docstring).
 
@@ -157,9 +157,8 @@ def _singleton_moves(
     par = skel.parent_index
     mb = skel.marker_body_index
     names = skel.body_names
-    count = np.bincount(mb, minlength=len(par))
     cands: list[tuple[float, int, int, int]] = []
-    for k in map(int, np.flatnonzero(count[mb] == 1)):
+    for k in map(int, np.flatnonzero(single[mb])):
         b = int(mb[k])
         hood = ([int(par[b])] if par[b] >= 0 else []) + children.get(b, [])
         hood = [n for n in hood if np.isfinite(r[k, n])]
