@@ -27,6 +27,7 @@ from solver.preprocess import (
     check_labels,
     check_rate,
     drop_excursions,
+    noisy_columns,
     trim_and_select,
     unlabelled_columns,
     validate_markers,
@@ -72,6 +73,7 @@ class FitSettings:
     cluster_method: str = "rigid"
     reassign_rounds: int = 2
     use_unlabelled: bool = False  # fit Vicon's unlabelled ``*N`` trajectories too
+    keep_noisy: bool = False  # fit markers far noisier than the rest too (noisy_columns)
     seed: int = 0
 
 
@@ -167,13 +169,10 @@ def fit_with_report(
     t0 = time.perf_counter()
     X, removed = drop_excursions(X, rate)
     report.excursions = {labels[j]: n for j, n in removed.items()}
-    cleaned = trim_and_select(
-        X,
-        rate,
-        settings.trim_frames,
-        settings.min_run_s,
-        exclude=None if settings.use_unlabelled else unlabelled_columns(labels),
-    )
+    exclude = {} if settings.use_unlabelled else unlabelled_columns(labels)
+    if not settings.keep_noisy:
+        exclude = {**noisy_columns(X), **exclude}
+    cleaned = trim_and_select(X, rate, settings.trim_frames, settings.min_run_s, exclude=exclude)
     report.unused_markers = {labels[j]: why for j, why in cleaned.unused.items()}
     if cleaned.used.size < 2:
         raise TooFewFramesError(

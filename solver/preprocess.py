@@ -384,3 +384,74 @@ def _runs(mask: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     starts = np.flatnonzero(~padded[:-1] & padded[1:])
     ends = np.flatnonzero(padded[:-1] & ~padded[1:])
     return starts, ends
+
+
+NOISE_FACTOR = 3.5
+"""A marker whose frame-to-frame noise is this many times the take's typical noise is set
+aside (:func:`noisy_columns`)..."""
+
+NOISE_EXCESS_M = 0.002
+"""...when it is also this much (metres, s.d.) above it: filtered exports have 0.05-0.1 mm
+of noise, where a marker five times noisier is still harmless."""
+
+NOISE_TRIPLETS = 400  # runs of three consecutive frames the noise is measured on
+_HALF_NORMAL_MEDIAN = 0.6745  # median of |N(0, 1)|
+
+
+def noisy_columns(X: Array) -> dict[int, str]:
+    """Columns whose noise is far above the take's typical noise, with why; none when
+    fewer than two markers would be left.
+
+    Why: one marker with 4 mm of white noise among markers with 1 mm splits off as a body
+    of its own, and the joint fitted to it put the hip 110 mm off (synthetic human, seed
+    0; 3 mm was harmless). Such a marker (a loose marker, one seen by a badly calibrated
+    camera) is not part of any rigid body the data can show, so it is set aside and
+    reported rather than fitted.
+
+    How: motion must not count as noise (a hand at 30 Hz moves centimetres between frames
+    with accelerations that a still pelvis does not have), so the measure is the second
+    difference in time of the *distance* to the marker's steadiest partners, which does
+    not move when a rigid body does. For a pair with white noise ``s_a, s_b`` (per axis)
+    its median absolute value is ``0.6745 * sqrt(6 (s_a² + s_b²))``; the marker's own
+    variance is the median over its partners of ``s_a² + s_b²`` less the typical marker's
+    (half the median pair's).
+    """
+    T, M, _ = X.shape
+    if T < 3 or M < 3:
+        return {}
+    # triplets of consecutive frames spread over the take
+    mid = np.unique(np.linspace(1, T - 2, min(T - 2, NOISE_TRIPLETS)).astype(np.intp))
+    frames = X[np.stack([mid - 1, mid, mid + 1], axis=1)]  # (K, 3, M, 3)
+    c = frames[:, 1] - np.nanmean(frames[:, 1], axis=1, keepdims=True)  # small numbers
+    sq = np.einsum("kmi,kmi->km", c, c)
+    gram = np.einsum("kmi,kni->kmn", c, c)  # |a-b|² = |a|² + |b|² - 2ab: no (K,M,M,3) array
+    d = np.sqrt(np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * gram, 0.0))  # (K, M, M)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pairs never seen together
+        spread = np.nanstd(d, axis=0)  # runs after drop_excursions: no swaps left to skew it
+    spread[np.arange(M), np.arange(M)] = np.inf
+    spread[~np.isfinite(spread)] = np.inf
+    best = np.argsort(spread, axis=1)[:, :PARTNERS]  # (M, P) steadiest partners
+    ok = np.isfinite(np.take_along_axis(spread, best, axis=1))
+    dp = np.linalg.norm(frames[:, :, best] - frames[:, :, :, None], axis=-1)  # (K, 3, M, P)
+    acc = np.abs(dp[:, 2] - 2.0 * dp[:, 1] + dp[:, 0])  # NaN where any of the three unseen
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        v = (np.nanmedian(acc, axis=0) / (_HALF_NORMAL_MEDIAN * np.sqrt(6.0))) ** 2  # (M, P)
+        own_pairs = np.nanmedian(np.where(ok, v, np.nan), axis=1)  # (M,) s_m² + a partner's
+    known = np.isfinite(own_pairs)
+    if known.sum() < 3:
+        return {}
+    typical_var = 0.5 * float(np.median(own_pairs[known]))
+    own = np.sqrt(np.maximum(own_pairs - typical_var, 0.0))
+    typical = np.sqrt(typical_var)
+    noisy = known & (own > NOISE_FACTOR * typical) & (own - typical > NOISE_EXCESS_M)
+    if M - int(noisy.sum()) < 2:
+        return {}
+    return {
+        int(j): (
+            f"too noisy: {own[j] * 1e3:.1f} mm frame-to-frame noise against "
+            f"{typical * 1e3:.1f} mm typical (a loose marker or a badly calibrated camera)"
+        )
+        for j in np.flatnonzero(noisy)
+    }

@@ -63,7 +63,10 @@ def run(args: argparse.Namespace) -> int:
     take = load_take(args.recording)
     bar = ProgressBar()
     bar.stage("reading", 0.0)
-    settings = FitSettings(use_unlabelled=bool(getattr(args, "use_unlabelled", False)))
+    settings = FitSettings(
+        use_unlabelled=bool(getattr(args, "use_unlabelled", False)),
+        keep_noisy=bool(getattr(args, "keep_noisy", False)),
+    )
     skel, report = fit_with_report(
         take.markers, take.rate, take.labels, settings=settings, progress=bar.stage
     )
@@ -100,5 +103,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also fit unlabelled trajectories (Vicon's *N); by default they are set aside, "
         "as their numbers do not follow one marker",
+    )
+    p.add_argument(
+        "--keep-noisy",
+        action="store_true",
+        help="also fit markers far noisier than the rest (by default a marker with 3.5x "
+        "the take's frame-to-frame noise, and 2 mm more, is set aside and named)",
     )
     p.set_defaults(func=run)

@@ -87,3 +87,24 @@ def test_fit_sets_unlabelled_trajectories_aside_unless_asked(chain_c3d, tmp_path
     assert "*7" not in Skeleton.load(tmp_path / "a.json").marker_labels
     assert main(["fit", str(trc), "--out", str(tmp_path / "b.json"), "--use-unlabelled"]) == 0
     assert "*7" in Skeleton.load(tmp_path / "b.json").marker_labels
+
+
+def test_fit_sets_a_noisy_marker_aside_unless_asked(chain_c3d, tmp_path, capsys) -> None:
+    """One rod marker with 5 mm of noise (the rest 0.5 mm), written to a real TRC: the
+    summary names it as too noisy; ``--keep-noisy`` fits it."""
+    import numpy as np
+
+    from replay_tools.take import load_take
+    from replay_tools.trc import write_trc
+
+    take = load_take(chain_c3d)
+    X = take.markers.copy()
+    X[:, 5] += np.random.default_rng(0).normal(scale=0.005, size=X[:, 5].shape)
+    trc = tmp_path / "noisy.trc"
+    write_trc(trc, X, list(take.labels), take.rate)
+    assert main(["fit", str(trc), "--out", str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert f"{take.labels[5]} (too noisy" in out and "3 bodies" in out, out
+    assert take.labels[5] not in Skeleton.load(tmp_path / "a.json").marker_labels
+    assert main(["fit", str(trc), "--out", str(tmp_path / "b.json"), "--keep-noisy"]) == 0
+    assert take.labels[5] in Skeleton.load(tmp_path / "b.json").marker_labels

@@ -7,7 +7,12 @@ import pytest
 
 from replay_tools.synth import make_case
 from solver.calibrate import FitSettings, fit_with_report
-from solver.preprocess import drop_excursions, trim_and_select, unlabelled_columns
+from solver.preprocess import (
+    drop_excursions,
+    noisy_columns,
+    trim_and_select,
+    unlabelled_columns,
+)
 from tests.solver.truth_match import match
 
 
@@ -214,3 +219,60 @@ def test_held_samples_go_but_a_quantised_still_marker_stays() -> None:
     assert same.sum() > 500  # the repeats are there
     _, removed = drop_excursions(q, rate)
     assert sum(removed.values()) == 0, removed
+
+
+def _spinning_bodies(rate: float, noise: float, seed: int) -> np.ndarray:
+    """Two rigid five-marker bodies spinning at 2-3 turns a second (markers 10-25 cm from
+    the axis accelerate 16-90 m/s^2: at 30 Hz they move centimetres between frames)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(20 * rate)) / rate
+    out = []
+    for w, centre in ((13.0, (0.0, 0.0, 1.0)), (19.0, (1.0, 0.5, 1.2))):
+        local = rng.uniform(-0.25, 0.25, (5, 3))
+        a = w * t + 0.5 * np.sin(1.7 * t)
+        c, s = np.cos(a), np.sin(a)
+        x = c[:, None] * local[None, :, 0] - s[:, None] * local[None, :, 1]
+        y = s[:, None] * local[None, :, 0] + c[:, None] * local[None, :, 1]
+        z = np.broadcast_to(local[None, :, 2], x.shape)
+        out.append(np.stack([x, y, z], axis=2) + np.array(centre))
+    X = np.concatenate(out, axis=1)
+    return X + rng.normal(scale=noise, size=X.shape)
+
+
+def test_noise_is_measured_per_marker_and_motion_is_not_noise() -> None:
+    """Fast motion at a low frame rate is not noise; a marker five times noisier is
+    found and its noise measured; a filtered export's small differences are left alone."""
+    rng = np.random.default_rng(3)
+    X = _spinning_bodies(30.0, 0.001, seed=0)
+    assert noisy_columns(X) == {}
+    X[:, 7] += rng.normal(scale=0.005, size=X[:, 7].shape)
+    found = noisy_columns(X)
+    assert list(found) == [7], found
+    measured = float(found[7].split(": ")[1].split(" mm")[0])
+    assert 4.0 <= measured <= 6.0, found[7]
+    # filtered data: 0.05 mm of noise, one marker at 0.3 mm (six times, but harmless)
+    Y = _spinning_bodies(120.0, 5e-5, seed=1)
+    Y[:, 2] += rng.normal(scale=3e-4, size=Y[:, 2].shape)
+    assert noisy_columns(Y) == {}
+
+
+def test_fit_sets_a_noisy_marker_aside() -> None:
+    """A thigh marker with 4 mm of extra noise: fitted, it split off as a body of its own
+    and put the hip 110 mm off. Set aside, the fit keeps every other marker on its true
+    segment and the tree exact."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    labels = list(synth.take.labels)
+    j = labels.index("LTHI1")
+    X[:, j] += np.random.default_rng(0).normal(scale=0.004, size=X[:, j].shape)
+    skel, report = fit_with_report(X, synth.take.rate, labels)
+    assert "noisy" in report.unused_markers.get("LTHI1", ""), report.unused_markers
+    assert set(report.unused_markers) == {"LTHI1"}
+    m = match(skel, synth)
+    assert not m.missing_edges and not m.false_edges
+    seg = dict(zip(synth.truth.marker_labels, synth.truth.marker_segments, strict=True))
+    assert len(skel.bodies) == len(synth.truth.segments)
+    for b in skel.bodies:
+        assert len({seg[lab] for lab in b.markers}) == 1, b.markers
+    assert m.joint_errors_mm["hip_l"] <= 15.0, m.joint_errors_mm
+    assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
