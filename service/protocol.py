@@ -781,6 +781,8 @@ _IDS_CACHE: tuple[list[str], tuple[str, ...]] = ([], ())
 
 
 def _wire_stage(s: Any) -> str:
+    if s is None:  # left out (PROTOCOL.md: default "default")
+        return DEFAULT_STAGE
     if type(s) is str and s in _STAGES_OK:
         return s
     _stage(s)
@@ -808,7 +810,10 @@ def _wire_ids(ids: Any, n: int) -> tuple[str, ...]:
 
 
 def _wire_frame_ints(d: dict[str, Any]) -> tuple[int, int, int, int]:
-    seq, frame, t_src, t_pub = d["seq"], d["frame"], d["t_src"], d["t_pub"]
+    # ``seq`` and ``t_pub`` describe the sending, not the frame: a sender that leaves
+    # them out loses nothing a reader needs, so they default to 0 (``frame`` and
+    # ``t_src`` are the frame's identity and stay required).
+    seq, frame, t_src, t_pub = d.get("seq", 0), d["frame"], d["t_src"], d.get("t_pub", 0)
     if not (
         type(seq) is int
         and type(frame) is int
@@ -828,7 +833,11 @@ def _wire_rate_tc(d: dict[str, Any]) -> tuple[float | None, str | None]:
     rate = d.get("rate")
     tc = d.get("tc")
     if rate is not None:
-        rate = _opt_rate(rate)
+        # optional: a sender writing 0 (or NaN) for "unknown" must not lose its frames
+        try:
+            rate = _opt_rate(rate)
+        except (TypeError, ValueError):
+            rate = None
     if tc is not None and type(tc) is not str:
         raise ProtocolError(f"'tc' must be a str, got {type(tc).__name__}")
     return rate, tc
@@ -844,7 +853,7 @@ def _dec_markers(d: dict[str, Any]) -> Markers:
     return _fast(
         Markers,
         {
-            "stage": _wire_stage(d["stage"]),
+            "stage": _wire_stage(d.get("stage")),
             "seq": seq,
             "frame": frame,
             "t_src": t_src,
@@ -871,7 +880,7 @@ def _dec_pose(d: dict[str, Any]) -> Pose:
     return _fast(
         Pose,
         {
-            "stage": _wire_stage(d["stage"]),
+            "stage": _wire_stage(d.get("stage")),
             "seq": seq,
             "frame": frame,
             "t_src": t_src,
@@ -924,8 +933,15 @@ def _dec_event(d: dict[str, Any]) -> Event:
 
 
 def _dec_command(d: dict[str, Any]) -> Command:
+    # lenient where nothing is lost: no stage = "default", no args = {}, no seq/t_pub = 0
+    args = d.get("args")
     return Command(
-        stage=d["stage"], seq=d["seq"], t_pub=d["t_pub"], cmd=d["cmd"], args=d["args"], id=d["id"]
+        stage=_wire_stage(d.get("stage")),
+        seq=d.get("seq", 0),
+        t_pub=d.get("t_pub", 0),
+        cmd=d["cmd"],
+        args={} if args is None else args,
+        id=d["id"],
     )
 
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import ipaddress
 import logging
 import multiprocessing
@@ -50,7 +51,7 @@ import zmq.asyncio
 from service import osc_codec
 from service import protocol as P
 from service.config import ServeConfig
-from service.session import Outgoing, RefitRequest, Session, refit_job
+from service.session import Outgoing, RefitRequest, Session, readable_id, refit_job
 from service.states import State
 
 __all__ = ["Server", "run_server"]
@@ -324,13 +325,19 @@ class Server:
                         session.count("received", skip)
                         session.count("dropped", skip)
                 before = session.counters["malformed"]
-                if session.state is State.TRACKING and len(q) > 1:
-                    # a backlog: solve it as one batch (several times the throughput)
-                    items = [q.popleft() for _ in range(min(len(q), _MAX_BATCH))]
-                    out = session.receive_frames(items)
-                else:
-                    payload, now = q.popleft()
-                    out = session.receive_frame(payload, now)
+                try:
+                    if session.state is State.TRACKING and len(q) > 1:
+                        # a backlog: solve it as one batch (several times the throughput)
+                        items = [q.popleft() for _ in range(min(len(q), _MAX_BATCH))]
+                        out = session.receive_frames(items)
+                    else:
+                        payload, now = q.popleft()
+                        out = session.receive_frame(payload, now)
+                except Exception as exc:  # a bug must cost the frame, never the service
+                    log.exception("handling a markers frame failed")
+                    session.count("internal_errors")
+                    session.last_error = f"internal error on a markers frame: {exc}"
+                    out = session.take_outgoing()
                 if session.counters["malformed"] != before:
                     self.bad_input(session.last_error)
                 self.dispatch(out)
@@ -489,7 +496,10 @@ class Server:
             except Exception as exc:  # a bug must cost one reply, never the service
                 log.exception("command handling failed")
                 reply = P.Reply(
-                    stage=self.config.stage, id="", ok=False, error=f"internal error: {exc}"
+                    stage=self.config.stage,
+                    id=readable_id(frames[-1]),
+                    ok=False,
+                    error=f"internal error: {exc}",
                 )
             payload = P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns())
             if len(frames) > 1:
@@ -575,13 +585,38 @@ class Server:
                             payload = message.payload
                             if not isinstance(payload, bytes | bytearray):
                                 payload = str(payload).encode()
-                            reply = self.session.receive_command(bytes(payload))
+                            try:
+                                reply = self.session.receive_command(bytes(payload))
+                            except Exception as exc:  # never the end of the service
+                                log.exception("MQTT command handling failed")
+                                reply = P.Reply(
+                                    stage=stage,
+                                    id=readable_id(bytes(payload)),
+                                    ok=False,
+                                    error=f"internal error: {exc}",
+                                )
                             await client.publish(
                                 P.topic(stage, "reply"),
                                 self._mqtt_encode(reply),
                                 qos=1,
                             )
                             self.dispatch(self.session.take_outgoing())
+                    except aiomqtt.MqttError:
+                        raise
+                    except Exception:
+                        # leaving the client's context disconnects cleanly, and a clean
+                        # disconnect does not fire the last will: say it ourselves
+                        with contextlib.suppress(Exception):
+                            await asyncio.wait_for(
+                                client.publish(
+                                    P.topic(stage, "status"),
+                                    self._offline_payload("failed", self._mqtt_seq.next("status")),
+                                    qos=1,
+                                    retain=True,
+                                ),
+                                2.0,
+                            )
+                        raise
                     finally:
                         self._mqtt_connected = False
                         writer.cancel()

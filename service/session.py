@@ -26,9 +26,13 @@ Ingest rules
   consecutive frames are all stale, the source evidently restarted its numbering; the
   session accepts the new numbering and emits a ``source_restarted`` event (otherwise a
   restarted capture system would be ignored forever).
-* Markers are matched by label: the calibrator keeps the label order of the first frame;
-  later frames may list labels in any order, omit some (not seen) or add unknown ones
-  (ignored).
+* Markers are matched by label. Calibration starts on the first frame naming two markers
+  or more; later frames may list labels in any order, omit some (not seen) or name new
+  ones, which join the calibration (a source may send only what it sees, so the first
+  frame need not name every marker; up to ``MAX_MARKERS``). While tracking, labels the
+  skeleton does not know are ignored.
+* A ``rate`` above ``MAX_RATE_HZ`` is not believed; frames faster than
+  ``CALIBRATION_RATE_HZ`` are decimated for the calibration (the window is in memory).
 
 Calibration data flow
 ---------------------
@@ -75,11 +79,21 @@ __all__ = [
     "Session",
     "SessionSettings",
     "make_pose_solver",
+    "readable_id",
     "refit_job",
 ]
 
 #: Name of the locked skeleton inside the state directory.
 STATE_FILE = "skeleton.json"
+MAX_RATE_HZ = 20_000.0
+"""A frame rate above this in a markers frame is not believed (the session's own rate is
+kept): optical systems reach a few kHz at reduced resolution."""
+CALIBRATION_RATE_HZ = 500.0
+"""Frames arriving faster than this are decimated for the calibration (see
+``_start_calibrator``)."""
+MAX_MARKERS = 512
+"""Labels a calibration takes on; later new ones are ignored (a source inventing a label
+per frame, as unlabelled-trajectory numbering can, must not grow the window forever)."""
 
 Clock = Callable[[], int]
 
@@ -273,6 +287,9 @@ class Session:
         self._rate = self.settings.rate
         # calibration
         self._cal: IncrementalCalibrator | None = None
+        self._cal_labels: dict[str, int] = {}  # label -> column; grows as sources name markers
+        self._cal_step = 1  # calibrate on every _cal_step-th frame (very high frame rates)
+        self._cal_skip = 0
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
         self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
         self._flushed_since_refit = 0
@@ -353,7 +370,7 @@ class Session:
             "refit_running": self._running is not None,
         }
         if self.state is State.CALIBRATING and self._cal is not None:
-            seen = (self._cal.frames_seen_ + len(self._pending)) / self._rate
+            seen = (self._cal.frames_seen_ + len(self._pending)) / self._cal.rate
             extra["seconds_seen"] = float(seen)
             # before the first fit: time towards the first refit, capped at 20 %
             progress = 0.2 * min(1.0, seen / max(self.settings.min_seconds, 1e-9))
@@ -439,6 +456,11 @@ class Session:
         if m is None:
             return self.take_outgoing()
         if self.state is State.WAITING:
+            if len(m.ids) < 2:
+                # nothing to calibrate on yet; a source naming only the markers it sees
+                # may start with an almost empty frame
+                self._message = "waiting for a frame naming at least two markers"
+                return self.take_outgoing()
             self.state = next_state(self.state, "frame")
             self._start_calibrator(m)
             self._message = "collecting motion: move every joint"
@@ -487,7 +509,7 @@ class Session:
             c["dropped"] += 1
             return None
         c["accepted"] += 1
-        if msg.rate is not None and self._cal is None:
+        if msg.rate is not None and self._cal is None and msg.rate <= MAX_RATE_HZ:
             self._rate = msg.rate
         return msg
 
@@ -514,9 +536,15 @@ class Session:
     # ------------------------------------------------------------------ calibrating
     def _start_calibrator(self, msg: P.Markers) -> None:
         s = self.settings
+        # Above CALIBRATION_RATE_HZ frames are decimated for the calibration: the window
+        # is held in memory (60 s of 100 markers at 10 kHz would be 1.4 GB) and the fit
+        # samples frames anyway.
+        self._cal_step = max(1, int(np.ceil(self._rate / CALIBRATION_RATE_HZ)))
+        self._cal_skip = 0
+        self._cal_labels = {lab: i for i, lab in enumerate(msg.ids)}
         self._cal = IncrementalCalibrator(
             msg.ids,
-            self._rate,
+            self._rate / self._cal_step,
             window_s=s.window_s,
             settings=s.fit_settings,
             tolerance_m=s.tolerance_m,
@@ -529,28 +557,39 @@ class Session:
         self._cal_status = None
 
     def _to_cal_order(self, msg: P.Markers) -> NDArray[np.float64]:
-        assert self._cal is not None
+        """The frame in the calibration's column order. A label never named before gets a
+        new column (up to :data:`MAX_MARKERS`): PROTOCOL.md lets a source leave out what
+        it does not see, so the first frame need not name every marker."""
+        where = self._cal_labels
         lm = self._label_maps.get(msg.ids)
         if lm is None:
             if len(self._label_maps) > 64:  # a source that keeps changing its label set
                 self._label_maps.clear()
-            where = {lab: i for i, lab in enumerate(self._cal.labels)}
+            for lab in msg.ids:
+                if lab not in where and len(where) < MAX_MARKERS:
+                    where[lab] = len(where)
+                    self._label_maps.clear()  # earlier maps ignored this label
             pairs = [(k, where[i]) for k, i in enumerate(msg.ids) if i in where]
             src = np.array([a for a, _ in pairs], np.intp)
             dst = np.array([b for _, b in pairs], np.intp)
-            identity = tuple(self._cal.labels) == msg.ids
+            identity = len(where) == len(msg.ids) and all(
+                where[lab] == k for k, lab in enumerate(msg.ids)
+            )
             lm = self._label_maps[msg.ids] = _LabelMap(src, dst, identity)
         xyz = seen_xyz(msg)
         if lm.identity:
             return xyz.astype(np.float64)
-        out = np.full((len(self._cal.labels), 3), np.nan)
+        out = np.full((len(where), 3), np.nan)
         out[lm.dst] = xyz[lm.src]
         return out
 
     def _calibrate(self, msg: P.Markers) -> None:
         assert self._cal is not None
+        self._cal_skip = (self._cal_skip + 1) % self._cal_step
+        if self._cal_skip:
+            return
         self._pending.append(self._to_cal_order(msg))
-        cap = max(1, int(self.settings.window_s * self._rate))
+        cap = max(1, int(self.settings.window_s * self._cal.rate))
         while len(self._pending) > cap:  # only while a very long refit runs
             self._pending.popleft()
             self.counters["pending_dropped"] += 1
@@ -561,7 +600,17 @@ class Session:
     def _flush(self) -> None:
         if not self._pending or self._cal is None:
             return
-        chunk = np.stack(self._pending)
+        width = len(self._cal_labels)
+        known = len(self._cal.labels)
+        if width > known:  # markers named for the first time (never while a refit runs)
+            order = sorted(self._cal_labels, key=self._cal_labels.__getitem__)
+            self._cal.add_labels(order[known:])
+        if all(len(row) == width for row in self._pending):
+            chunk = np.stack(self._pending)
+        else:  # rows from before a new label are narrower: pad them (rare, not per frame)
+            chunk = np.full((len(self._pending), width, 3), np.nan)
+            for k, row in enumerate(self._pending):
+                chunk[k, : len(row)] = row
         self._pending.clear()
         self._cal.partial_fit(chunk)
         self._flushed_since_refit += chunk.shape[0]
@@ -571,9 +620,9 @@ class Session:
         if cal is None or self._running is not None:
             return
         s = self.settings
-        if cal.frames_seen_ < s.min_seconds * self._rate:
+        if cal.frames_seen_ < s.min_seconds * cal.rate:
             return
-        if self._flushed_since_refit < s.refit_every_s * self._rate and self._token > 0:
+        if self._flushed_since_refit < s.refit_every_s * cal.rate and self._token > 0:
             return
         self._token += 1
         self._flushed_since_refit = 0
@@ -751,7 +800,7 @@ class Session:
                 self.counters["commands_failed"] += 1
                 return P.Reply(
                     stage=stage,
-                    id=_readable_id(cmd if isinstance(cmd, bytes) else b""),
+                    id=readable_id(cmd if isinstance(cmd, bytes) else b""),
                     ok=False,
                     error=f"malformed command: {exc}",
                 )
@@ -773,6 +822,14 @@ class Session:
         except (IllegalCommandError, CommandError) as exc:
             self.counters["commands_failed"] += 1
             return P.Reply(stage=stage, id=cmd.id, ok=False, error=str(exc))
+        except Exception as exc:  # a bug or an odd argument costs one reply, not the service
+            self.counters["commands_failed"] += 1
+            return P.Reply(
+                stage=stage,
+                id=cmd.id,
+                ok=False,
+                error=f"command {cmd.cmd!r} failed: {type(exc).__name__}: {exc}",
+            )
         return P.Reply(stage=stage, id=cmd.id, ok=True, result=result)
 
     def _cmd_status(self, args: Mapping[str, Any]) -> Any:
@@ -811,6 +868,8 @@ class Session:
             return self.state_file
         if not isinstance(p, str) or not p:
             raise CommandError("args.path must be the skeleton file's path (a non-empty string)")
+        if "\x00" in p:
+            raise CommandError("args.path contains a NUL character: no file can have that name")
         return Path(p)
 
     def _cmd_save(self, args: Mapping[str, Any]) -> Any:
@@ -819,6 +878,8 @@ class Session:
         if skel is None:
             raise CommandError("no fit yet, nothing to save; watch status.progress and retry")
         path = self._path_arg(args, required=False)
+        if path.exists() and not path.is_file():
+            raise CommandError(f"cannot save the skeleton to {path}: not a regular file")
         try:
             skel.save(path)
         except OSError as exc:
@@ -828,6 +889,9 @@ class Session:
     def _cmd_load(self, args: Mapping[str, Any]) -> Any:
         next_state(self.state, "load")
         path = self._path_arg(args, required=True)
+        if path.exists() and not path.is_file():
+            # a FIFO or a device (/dev/zero) would block the event loop reading it
+            raise CommandError(f"cannot load {path}: not a regular file")
         try:
             skel = Skeleton.load(path)
             self._lock(skel, "load", keep_version=True)
@@ -850,7 +914,7 @@ def seen_xyz(msg: P.Markers) -> NDArray[np.float32]:
     return out
 
 
-def _readable_id(payload: bytes) -> str:
+def readable_id(payload: bytes) -> str:
     """The ``id`` of a command that failed to decode, when it can still be read, so the
     sender can match the error reply to its request (PROTOCOL.md: the same ``id``)."""
     try:

@@ -626,6 +626,24 @@ class IncrementalCalibrator:
         self.frames_seen_ += F
         return self
 
+    def add_labels(self, labels: Sequence[str]) -> IncrementalCalibrator:
+        """Also calibrate these markers from now on (their earlier frames count as not
+        seen). A live source may name only the markers it sees, so the first frame need
+        not list every marker. Not while a :meth:`refit` of this calibrator runs."""
+        new = check_labels(labels)
+        known = set(self.labels)
+        again = sorted(lab for lab in new if lab in known)
+        if again:
+            raise BadInputError(f"markers already calibrated: {again[:5]}")
+        if not new:
+            return self
+        k = len(new)
+        self._buf = np.concatenate([self._buf, np.full((len(self._buf), k, 3), np.nan)], axis=1)
+        for st in self._stats:
+            st.grow(k)
+        self.labels = [*self.labels, *new]
+        return self
+
     def refit(self) -> Skeleton:
         """Run the full fit on the buffered window (heavy; call from a worker)."""
         X = self._buf[: self._n]

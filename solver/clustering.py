@@ -64,6 +64,18 @@ class PairDistanceStats:
         self.s1 += dz.sum(axis=0)
         self.s2 += (dz**2).sum(axis=0)
 
+    def grow(self, n_new: int) -> None:
+        """Make room for ``n_new`` more markers (a live source naming a marker for the first
+        time); their pairs start with no samples."""
+        if n_new <= 0:
+            return
+        pad = ((0, n_new), (0, n_new))
+        self.n = np.pad(self.n, pad)
+        self.s1 = np.pad(self.s1, pad)
+        self.s2 = np.pad(self.s2, pad)
+        if self.offset is not None:
+            self.offset = np.pad(self.offset, pad)
+
     def std(self, min_count: int = 8) -> tuple[Array, Array]:
         """(M, M) deviation (inf where co-seen fewer than ``min_count`` times) and mean."""
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -120,6 +120,11 @@ def test_retained_status_commands_and_last_will(broker: int) -> None:
             await c.publish(cmd_topic, b"garbage", qos=1)
             r = await _next(c, reply_topic, lambda r, m: r.id == "")
             assert not r.ok and "malformed" in r.error
+            # a path no file system takes once stopped the service; now it is one reply
+            bad = P.Command(stage=stage, cmd="load", args={"path": "/tmp/a\x00b"}, id="a3")
+            await c.publish(cmd_topic, P.encode(bad), qos=1)
+            r = await _next(c, reply_topic, lambda r, m: r.id == "a3")
+            assert not r.ok and "NUL" in r.error
 
             # seq is per publisher: ZeroMQ late joiners get status repeats on ZeroMQ
             # only, and the MQTT statuses still run +1 (live ones, not the retained copy)

@@ -374,7 +374,6 @@ def test_specific_malformations_of_a_markers_frame() -> None:
         "stage": "a/b",
         "res": b"\x00" * 12,
         "tc": 12,
-        "rate": float("nan"),
         "k": "pose",
     }
     for key, value in cases.items():
@@ -386,6 +385,26 @@ def test_specific_malformations_of_a_markers_frame() -> None:
     del bad["t_src"]
     with pytest.raises(ProtocolError, match="t_src"):
         P.decode_markers(msgpack.packb(bad))
+
+
+def test_what_a_sender_may_leave_out_or_leave_unknown() -> None:
+    """Lenient where nothing is lost: no ``stage`` is stage "default" (PROTOCOL.md), no
+    ``seq``/``t_pub`` is 0, a ``rate`` of 0, NaN or text ("unknown") is no rate, and a
+    command without ``args`` has none. The frame itself is never dropped for these."""
+    good = msgpack.unpackb(encode(_markers50()))
+    for key in ("stage", "seq", "t_pub"):
+        lean = {k: v for k, v in good.items() if k != key}
+        m = P.decode_markers(msgpack.packb(lean))
+        assert m.frame == good["frame"] and m.ids == tuple(good["ids"])
+        assert getattr(m, key) == ("default" if key == "stage" else 0)
+    for unknown in (0.0, -1.0, float("nan"), float("inf"), "unknown"):
+        m = P.decode_markers(msgpack.packb({**good, "rate": unknown}))
+        assert m.rate is None and m.n == 50
+    raw = {"v": 1, "k": "command", "cmd": "status", "id": "q1"}
+    c = P.decode_command(msgpack.packb(raw))
+    assert (c.stage, c.args, c.id, c.seq) == ("default", {}, "q1", 0)
+    c = P.decode_command(msgpack.packb({**raw, "args": None}))
+    assert c.args == {}
 
 
 def test_timestamp_ext_in_free_form_is_refused() -> None:

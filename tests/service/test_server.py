@@ -211,6 +211,47 @@ def test_malformed_input_is_counted_not_fatal() -> None:
     asyncio.run(main())
 
 
+def test_legal_but_odd_input_keeps_the_service_up() -> None:
+    """Found by an audit against PROTOCOL.md, each of these once stopped the service:
+    a first frame naming one marker (or none), a frame claiming a 1 GHz rate (the
+    calibration window would have been terabytes) and a ``load`` whose path holds a NUL.
+    Each now costs nothing but itself, and the service keeps answering."""
+
+    async def main() -> None:
+        async with running(config()) as server:
+            ctx = zmq.asyncio.Context()
+            push = ctx.socket(zmq.PUSH)
+            push.setsockopt(zmq.LINGER, 0)
+            push.connect(server.endpoints["zmq_pull"])
+            c = Client(server)
+            topic = P.topic_bytes("default", "markers")
+            xyz = np.array([[0.1, 0.2, 1.0], [0.3, 0.2, 1.1]], np.float32)
+            try:
+                for n in (0, 1):
+                    m = P.Markers(frame=n, t_src=n, ids=("A", "B")[:n], xyz=xyz[:n])
+                    await push.send_multipart([topic, P.encode(m)])
+                m = P.Markers(frame=5, t_src=5, ids=("A", "B"), xyz=xyz, rate=1e9)
+                await push.send_multipart([topic, P.encode(m)])
+                for _ in range(100):
+                    r = await c.command("status")
+                    if r.result["counters"]["accepted"] == 3:
+                        break
+                    await asyncio.sleep(0.05)
+                assert r.result["counters"]["accepted"] == 3
+                assert r.result["state"] == "calibrating"
+                r = await c.command("load", path="/tmp/x\x00y")
+                assert not r.ok and "NUL" in r.error
+                r = await c.command("load", path="/dev/zero")
+                assert not r.ok and "regular file" in r.error
+                assert (await c.command("status")).ok
+            finally:
+                push.close(0)
+                ctx.term()
+                c.close()
+
+    asyncio.run(main())
+
+
 def test_commands_in_either_framing_and_bad_ones_keep_the_service_up() -> None:
     """PROTOCOL.md frames ZeroMQ messages as [topic, payload]: a command sent that way
     gets a [topic, payload] reply; a bare payload a bare reply. A malformed command, or

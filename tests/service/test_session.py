@@ -170,7 +170,69 @@ def test_labels_in_another_order_are_matched(take) -> None:  # type: ignore[no-u
         xyz=np.vstack([m.xyz[perm], [[0, 0, 0]]]),
     )
     got = s._to_cal_order(shuffled)
-    np.testing.assert_array_equal(got, m.xyz.astype(np.float64))
+    np.testing.assert_array_equal(got[:-1], m.xyz.astype(np.float64))
+    np.testing.assert_array_equal(got[-1], [0.0, 0.0, 0.0])  # a new label: a new column
+
+
+def test_a_source_naming_only_what_it_sees_gets_every_marker_calibrated(take) -> None:  # type: ignore[no-untyped-def]
+    """PROTOCOL.md: a marker absent from ``ids`` is not seen. A source that leaves out
+    what it does not see (here the left arm for the first 2 s, and every NaN sample)
+    still gets every marker into the skeleton."""
+    arm = {
+        lab
+        for lab in take.labels
+        if lab[:1] == "L" and any(k in lab for k in ("UPA", "ELB", "FRA", "WR", "FIN", "MC5"))
+    }
+    assert len(arm) >= 6
+    s = Session(SessionSettings(window_s=20, min_seconds=19.9))  # requests are not run
+    xyz = take.markers.astype(np.float32)
+    for k in range(take.n_frames):
+        seen = np.isfinite(xyz[k]).all(axis=1)
+        keep = [j for j, lab in enumerate(take.labels) if seen[j] and (k >= 240 or lab not in arm)]
+        s.receive_frame(
+            P.Markers(
+                frame=k,
+                t_src=round(k / take.rate * 1e9),
+                ids=tuple(take.labels[j] for j in keep),
+                xyz=xyz[k, keep],
+                rate=take.rate,
+            ),
+            NOW,
+        )
+    s._flush()
+    cal = s._cal
+    assert cal is not None and set(cal.labels) == set(take.labels)
+    skel = cal.refit()
+    assert set(skel.marker_labels) == set(take.labels)
+    body_of = {lab: skel.marker_map[lab].body for lab in arm}
+    assert len(set(body_of.values())) >= 3, body_of  # upper arm, forearm, hand
+
+
+def test_a_frame_with_fewer_than_two_markers_does_not_start_calibrating(take) -> None:  # type: ignore[no-untyped-def]
+    s = Session()
+    m = next(frames(take))
+    for n in (0, 1):
+        s.receive_frame(P.Markers(frame=n, t_src=n, ids=m.ids[:n], xyz=m.xyz[:n]), NOW)
+        assert s.state is State.WAITING
+    assert "two markers" in s.status_message().extra["message"]
+    s.receive_frame(P.Markers(frame=5, t_src=5, ids=m.ids, xyz=m.xyz), NOW)
+    assert s.state is State.CALIBRATING
+
+
+def test_an_absurd_rate_is_not_believed_and_a_fast_one_is_decimated(take) -> None:  # type: ignore[no-untyped-def]
+    """A frame claiming 1 GHz would have the calibration allocate terabytes; a real
+    2 kHz source is calibrated on every fourth frame."""
+    m = next(frames(take))
+    s = Session()
+    s.receive_frame(P.Markers(frame=0, t_src=0, ids=m.ids, xyz=m.xyz, rate=1e9), NOW)
+    assert s.state is State.CALIBRATING and s._cal is not None
+    assert s._cal.rate == pytest.approx(120.0)  # the session's own rate
+    fast = Session()
+    for k in range(40):
+        fast.receive_frame(P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=2000.0), NOW)
+    assert fast._cal is not None and fast._cal.rate == pytest.approx(500.0)
+    fast._flush()
+    assert fast._cal.frames_seen_ == 10
 
 
 def test_negative_residual_means_not_seen(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
