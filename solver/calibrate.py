@@ -304,7 +304,9 @@ def _fit_bodies(
     _add_time(report, "rigid_skeleton", t)
     progress("refinement", 0.9)
     t = time.perf_counter()
-    skel, refined = refine_skeleton(skel, to_skeleton_order(skel, Y, labels))
+    skel, refined = refine_skeleton(
+        skel, to_skeleton_order(skel, Y, labels), rate=report.rate or None
+    )
     report.refinement = {
         "kept": refined.kept,
         "iterations": refined.iterations,

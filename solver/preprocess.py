@@ -422,7 +422,9 @@ def noisy_columns(X: Array) -> dict[int, str]:
     # triplets of consecutive frames spread over the take
     mid = np.unique(np.linspace(1, T - 2, min(T - 2, NOISE_TRIPLETS)).astype(np.intp))
     frames = X[np.stack([mid - 1, mid, mid + 1], axis=1)]  # (K, 3, M, 3)
-    c = frames[:, 1] - np.nanmean(frames[:, 1], axis=1, keepdims=True)  # small numbers
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # frames with no marker seen
+        c = frames[:, 1] - np.nanmean(frames[:, 1], axis=1, keepdims=True)  # small numbers
     sq = np.einsum("kmi,kmi->km", c, c)
     gram = np.einsum("kmi,kni->kmn", c, c)  # |a-b|² = |a|² + |b|² - 2ab: no (K,M,M,3) array
     d = np.sqrt(np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * gram, 0.0))  # (K, M, M)

@@ -61,6 +61,9 @@ REFINE_ITERATIONS = 8
 OVER_RELAXATION = 1.5
 RIDGE = 1e-6  # relative to the mean diagonal of the normal matrix
 CONVERGED_M = 5e-4  # stop once no offset moved more than this (metres)
+REST_SMOOTH_S = 0.05
+"""Half-width (s) of the window the rest pose is estimated over (:func:`_rest_aligned`)."""
+REST_SMOOTH_FRAMES = 6  # the same at 120 Hz, where no rate is given
 
 
 @dataclass
@@ -83,6 +86,7 @@ def refine_skeleton(
     n_frames: int = REFINE_FRAMES,
     n_iter: int = REFINE_ITERATIONS,
     ridge: float = RIDGE,
+    rate: float | None = None,
 ) -> tuple[Skeleton, RefineReport]:
     """Alternate IK and a linear least-squares solve of all offsets (module docstring).
 
@@ -91,6 +95,8 @@ def refine_skeleton(
     skel : a skeleton in the solver's convention (body frames world-aligned at rest,
         ``offset_in_child`` zero); others are returned unchanged.
     markers : (T, M, 3) metres in ``skel``'s marker order, NaN where not seen.
+    rate : frame rate (Hz), which sets the window the rest pose is smoothed over
+        (:data:`REST_SMOOTH_S`); without it, :data:`REST_SMOOTH_FRAMES` frames.
 
     Returns the refined skeleton (same bodies, joints, markers and names; new offsets,
     rest positions and bone lengths) and a :class:`RefineReport`.
@@ -144,7 +150,8 @@ def refine_skeleton(
             o2, j2 = _solve_offsets(current, X, PoseSolver(current).solve_take(X), ridge)
             current = _with_offsets(current, o2, j2)
     if rep.kept or rep.slid:
-        current = _rest_aligned(current, markers, skel.rest_frame)
+        half = REST_SMOOTH_FRAMES if rate is None else round(REST_SMOOTH_S * rate)
+        current = _rest_aligned(current, markers, skel.rest_frame, half)
     return current, rep
 
 
@@ -416,16 +423,27 @@ def _slide_hinges(
     return _with_offsets(skel, o, j), moved
 
 
-def _rest_aligned(skel: Skeleton, markers: Array, rest_frame: int | None) -> Skeleton:
+def _rest_aligned(
+    skel: Skeleton, markers: Array, rest_frame: int | None, half: int = REST_SMOOTH_FRAMES
+) -> Skeleton:
     """Re-express the refined skeleton so its body frames are world-aligned in the rest
     frame again (the convention of :mod:`solver.skeleton`): the IK pose of that frame,
-    with its rotations folded into the offsets and its positions as the rest positions."""
+    with its rotations folded into the offsets and its positions as the rest positions.
+
+    The pose is smoothed over ``half`` frames either side (a quadratic in time per body,
+    evaluated at the rest frame): one frame's pose carries that frame's marker noise, and
+    every local rotation the service streams is measured from it. Measured on the
+    synthetic human (seeds 0, 1): local rotation error 2.55 / 2.52 -> 2.07 / 2.30 deg
+    median over the take, with +-6 frames at 120 Hz (+-2: 2.22 / 2.31, +-9: 2.11 / 2.31).
+    """
     if rest_frame is None or not 0 <= rest_frame < markers.shape[0]:
         return skel
-    pose = PoseSolver(skel).solve_take(markers[rest_frame : rest_frame + 1])
-    if np.all(np.asarray(pose.flags[0]) & HELD):
+    lo, hi = max(0, rest_frame - half), min(markers.shape[0], rest_frame + half + 1)
+    window = PoseSolver(skel).solve_take(markers[lo:hi])
+    at = rest_frame - lo
+    if np.all(np.asarray(window.flags[at]) & HELD):
         return skel
-    R = matrix_from_quat(pose.body_rotations[0])  # (B, 3, 3)
+    R, root_pos = _smoothed_pose(window, at)
     mb = skel.marker_body_index
     o = np.einsum("mab,mb->ma", R[mb], skel.marker_offsets)
     par = skel.parent_index
@@ -440,7 +458,7 @@ def _rest_aligned(skel: Skeleton, markers: Array, rest_frame: int | None) -> Ske
     for b in roots:
         bodies[b] = dataclasses.replace(
             bodies[b],
-            rest_position=tuple(map(float, pose.body_positions[0, b])),  # type: ignore[arg-type]
+            rest_position=tuple(map(float, root_pos[b])),  # type: ignore[arg-type]
         )
     out = dataclasses.replace(skel, bodies=tuple(bodies))
     out = _with_offsets(out, o, j)
@@ -456,3 +474,24 @@ def _rest_aligned(skel: Skeleton, markers: Array, rest_frame: int | None) -> Ske
         for jt in out.joints
     )
     return dataclasses.replace(out, joints=joints)
+
+
+def _smoothed_pose(window: Poses, at: int) -> tuple[Array, Array]:
+    """Body rotations (B, 3, 3) and positions (B, 3) at frame ``at`` of ``window``, from a
+    quadratic in time fitted to the window's poses (rotations as rotation vectors of the
+    small turns away from frame ``at``'s pose). Fewer than 5 frames: frame ``at`` as it is.
+    """
+    R = matrix_from_quat(np.asarray(window.body_rotations, np.float64))  # (W, B, 3, 3)
+    pos = np.asarray(window.body_positions, np.float64)  # (W, B, 3)
+    W, B = R.shape[:2]
+    ok = np.asarray(np.isfinite(R).all(axis=(1, 2, 3)) & np.isfinite(pos).all(axis=(1, 2)))
+    if W < 5 or ok.sum() < 5 or not ok[at]:
+        return R[at], pos[at]
+    turn = R[ok] @ np.swapaxes(R[at], -1, -2)[None]  # (W', B, 3, 3) away from frame at
+    rv = Rotation.from_matrix(turn.reshape(-1, 3, 3)).as_rotvec().reshape(-1, B * 3)
+    t = (np.flatnonzero(ok) - at).astype(np.float64)
+    A = np.stack([np.ones_like(t), t, t * t], axis=1)
+    coef, *_ = np.linalg.lstsq(A, np.concatenate([rv, pos[ok].reshape(-1, B * 3)], axis=1))
+    r0 = coef[0, : B * 3].reshape(B, 3)
+    p0 = coef[0, B * 3 :].reshape(B, 3)
+    return Rotation.from_rotvec(r0).as_matrix() @ R[at], p0

@@ -189,7 +189,7 @@ def test_fitted_skeleton_ik_adds_little_to_the_fit(fitted):
 @pytest.mark.xfail(
     strict=False,
     reason="fitted skeleton: joints 3.9 mm median and frame p99 5.0 mm meet the "
-    "targets; local rotations 2.6 deg median (target 2 deg)",
+    "targets; local rotations 2.1 deg median (target 2 deg)",
 )
 def test_fitted_skeleton_meets_the_targets(fitted):
     synth, skel, body_seg, jmap = fitted

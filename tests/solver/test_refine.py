@@ -130,3 +130,28 @@ def test_a_joint_that_barely_moved_is_held(human) -> None:  # type: ignore[no-un
         np.subtract(refined.joints[k_free].offset_in_parent, truth.joints[k_free].offset_in_parent)
     )
     assert back < 0.01, back
+
+
+def test_rest_pose_is_smoothed_over_neighbouring_frames(human) -> None:  # type: ignore[no-untyped-def]
+    """The rest pose sets the zero of every streamed rotation. Taken from one frame it
+    carries that frame's marker noise; smoothed over +-6 frames it is nearer the pose
+    of that frame. Here the true skeleton is re-based at a frame from markers with 3 mm
+    of extra noise; the clean markers of that frame then pose each body within the
+    re-based skeleton's tilt of identity."""
+    from solver.refine import _rest_aligned
+    from solver.rotations import matrix_from_quat
+
+    _, truth, X = human
+    noisy = X + np.random.default_rng(0).normal(scale=0.003, size=X.shape)
+    rf = 1800
+
+    def tilt(s: Skeleton) -> float:
+        """Median over bodies of the clean rest frame's rotation away from rest (deg)."""
+        R = matrix_from_quat(PoseSolver(s).solve_take(X[rf : rf + 1]).body_rotations[0])
+        cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+        return float(np.degrees(np.median(np.arccos(cos))))
+
+    one = tilt(_rest_aligned(truth, noisy, rf, half=0))
+    smooth = tilt(_rest_aligned(truth, noisy, rf, half=6))
+    assert one > 1.0  # the noise is visible in one frame
+    assert smooth < 0.65 * one, (smooth, one)  # measured 0.98 against 1.81 deg
