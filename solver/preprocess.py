@@ -206,6 +206,17 @@ MAX_EXCURSION_S = 2.0
 """A marker that jumps away and jumps (or drops out) again within this time spent the
 stretch between on the wrong marker: a label swap or a ghost."""
 
+LONG_EXCURSION_S = 10.0
+"""Up to this long, such a stretch goes too when its distances to the marker's partners
+are far from usual (:data:`LONG_DEV_M`, and three times the kept piece's): three 5 s
+swaps in the 60 s human gave ARI 0.87 and a joint 262 mm off."""
+
+LONG_DEV_M = 0.05
+"""How far from the usual partner distances a stretch longer than :data:`MAX_EXCURSION_S`
+must be to go. Partners are not always rigid: rolling on the floor, an acromion's
+steadiest partners were a knee and a foot, and a 3.3 s stretch at 33 mm was posture, not
+a swap (numediart); swapped markers are usually decimetres apart."""
+
 
 RUN_DEV_M = 0.03  # a short run this far from the usual partner distances is not the marker
 PARTNERS = 3  # steadiest partners a marker's samples are checked against
@@ -244,8 +255,11 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
         return out, removed
     seen = np.all(np.isfinite(X), axis=2)
     horizon = round(MAX_EXCURSION_S * rate)
+    long_horizon = round(LONG_EXCURSION_S * rate)
     for m in map(int, np.flatnonzero(jump.any(axis=0))):  # the few markers that jumped
-        mask = _excursion_mask(seen[:, m], jump[:, m], horizon, _partner_deviation(X, m))
+        mask = _excursion_mask(
+            seen[:, m], jump[:, m], horizon, _partner_deviation(X, m), long_horizon
+        )
         if mask.any():
             out[mask, m] = np.nan
             removed[m] = removed.get(m, 0) + int(mask.sum())
@@ -253,7 +267,11 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
 
 
 def _excursion_mask(
-    seen: NDArray[np.bool_], jump: NDArray[np.bool_], horizon: int, deviation: Array
+    seen: NDArray[np.bool_],
+    jump: NDArray[np.bool_],
+    horizon: int,
+    deviation: Array,
+    long_horizon: int = 0,
 ) -> NDArray[np.bool_]:
     """(T,) samples of one marker to drop, given where it was seen, where it jumped and
     how far it was, sample by sample, from its usual distances to its partners.
@@ -265,9 +283,12 @@ def _excursion_mask(
     any other piece no longer than ``horizon`` samples is an excursion onto another marker
     and goes, whichever end of the run it is at (a swap may begin before the marker came
     into view or outlast it).
-    Longer pieces stay: a lone spurious jump in fast motion costs only its own samples.
-    A short run with no jump (both ends hidden by gaps) goes when its distances are
-    :data:`RUN_DEV_M` and three times further from usual than the marker's median.
+    A longer piece, up to ``long_horizon`` samples, goes only when it is far from the
+    usual distances (:data:`LONG_DEV_M` and three times the kept piece's deviation);
+    longer still, it stays: a lone spurious jump in fast motion costs only its own samples.
+    A run with no jump (both ends hidden by gaps) goes when its distances are three times
+    further from usual than the marker's median and :data:`RUN_DEV_M` (up to ``horizon``
+    samples) or :data:`LONG_DEV_M` (up to ``long_horizon``) away.
     """
     mask = jump.copy()
     starts, ends = _runs(seen)
@@ -279,7 +300,10 @@ def _excursion_mask(
             # a short run between two gaps can be all excursion (a swap that the gaps
             # hid both ends of): it goes when it is far from the marker's usual distances
             dev = _nanmedian_or_inf(deviation[a:b])
-            if b - a <= horizon and np.isfinite(dev) and dev > max(3.0 * usual, RUN_DEV_M):
+            if np.isfinite(dev) and (
+                (b - a <= horizon and dev > max(3.0 * usual, RUN_DEV_M))
+                or (b - a <= long_horizon and dev > max(3.0 * usual, LONG_DEV_M))
+            ):
                 mask[a:b] = True
             continue
         # pieces: between consecutive jump events (an event = flags <= 2 frames apart)
@@ -292,7 +316,11 @@ def _excursion_mask(
         # the piece where the marker keeps its usual distances to its steadiest partners
         score = np.array([_nanmedian_or_inf(deviation[lo[k] : hi[k]]) for k in range(length.size)])
         keep = int(np.argmin(score)) if np.isfinite(score).any() else int(np.argmax(length))
-        for k in np.flatnonzero((length <= horizon) & (np.arange(length.size) != keep)):
+        other = np.arange(length.size) != keep
+        far = score > max(3.0 * score[keep], LONG_DEV_M)  # inf: never compared, stays
+        far &= np.isfinite(score)
+        drop = other & ((length <= horizon) | ((length <= long_horizon) & far))
+        for k in np.flatnonzero(drop):
             mask[lo[k] : hi[k]] = True
     return mask & seen
 

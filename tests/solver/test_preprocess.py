@@ -149,14 +149,16 @@ def test_an_all_unlabelled_take_is_fitted_as_it_is() -> None:
     assert unlabelled_columns(["A*2", "*x", "*"]) == {}
 
 
-def _swap(X: np.ndarray, rate: float, n: int, seed: int) -> list[tuple[int, int, slice]]:
-    """Swap the labels of ``n`` random marker pairs for 1 s each (in place)."""
+def _swap(
+    X: np.ndarray, rate: float, n: int, seed: int, seconds: float = 1.0
+) -> list[tuple[int, int, slice]]:
+    """Swap the labels of ``n`` random marker pairs for ``seconds`` each (in place)."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
         a, b = rng.choice(X.shape[1], 2, replace=False)
-        t0 = int(rng.integers(0, len(X) - rate))
-        sl = slice(t0, t0 + int(rate))
+        t0 = int(rng.integers(0, len(X) - seconds * rate))
+        sl = slice(t0, t0 + int(seconds * rate))
         X[sl, a], X[sl, b] = X[sl, b].copy(), X[sl, a].copy()
         out.append((int(a), int(b), sl))
     return out
@@ -194,6 +196,22 @@ def test_fit_survives_label_swaps() -> None:
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
+
+
+def test_fit_survives_long_label_swaps() -> None:
+    """Three 5 s swaps in the 60 s human gave ARI 0.87 and a joint 262 mm off when only
+    swaps up to 2 s were caught. Stretches up to 10 s now go when they are 5 cm or more
+    from the marker's usual partner distances (a few also hide their ends in gaps)."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    swaps = _swap(X, synth.take.rate, 3, seed=0, seconds=5.0)
+    skel, report = fit_with_report(X, synth.take.rate, synth.take.labels)
+    swapped = sum(2 * (sl.stop - sl.start) for _, _, sl in swaps)
+    assert 0.8 * swapped < sum(report.excursions.values()) < 1.2 * swapped
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert max(m.joint_errors_mm.values()) <= 12.0, m.joint_errors_mm
 
 
 def test_held_samples_go_but_a_quantised_still_marker_stays() -> None:
