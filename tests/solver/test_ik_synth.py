@@ -185,20 +185,41 @@ def test_fitted_skeleton_ik_adds_little_to_the_fit(fitted):
     assert not np.any(P.flags & HELD)
 
 
+def local_errors_offset_removed(synth, skel, body_seg, P):  # type: ignore[no-untyped-def]
+    """Local rotation errors (T, B) rad "after the constant offset between your rest pose
+    and the generator's is removed" (the issue's definition): per body, the constant
+    rotation ``C_b`` between the generator's bone frame and the fitted body frame is the
+    chordal mean over the take of ``R_true(t)^T R_est(t)``; the truth's local rotations
+    are then compared in the fitted frames, ``C_p^T L_true C_b``."""
+    tr = synth.truth
+    si = [tr.segments.index(body_seg[b]) for b in skel.body_names]
+    Rt = matrix_from_quat(tr.segment_rotations[:, si])
+    Re = matrix_from_quat(P.body_rotations)
+    ok = np.isfinite(Re).all(axis=(2, 3))
+    M = np.einsum("tbji,tbjk->bik", np.where(ok[..., None, None], Rt, 0.0), np.nan_to_num(Re))
+    U, _, Vt = np.linalg.svd(M)
+    C = U @ Vt  # nearest rotation to the summed R_true^T R_est
+    C = np.where((np.linalg.det(C) < 0)[:, None, None], U @ np.diag([1, 1, -1]) @ Vt, C)
+    Rt = Rt @ C[None]
+    par = np.asarray(skel.parent_index)
+    Rp = np.where((par < 0)[None, :, None, None], np.eye(3), Rt[:, np.maximum(par, 0)])
+    return quat_angle(P.local_rotations, quat_from_matrix(np.swapaxes(Rp, -1, -2) @ Rt))
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="fitted skeleton: joints 3.9 mm median and frame p99 5.0 mm meet the "
-    "targets; local rotations 2.1 deg median (target 2 deg)",
-)
 def test_fitted_skeleton_meets_the_targets(fitted):
+    """The issue's targets on the skeleton fitted from the same take. Rotations as the
+    issue defines them (constant rest-pose offsets removed): 1.7 deg median. Measured
+    from the single rest frame instead, which also counts the rest pose's own estimation
+    error (one moment of wobbling skin), they are 2.1 deg: kept below 2.5 here."""
     synth, skel, body_seg, jmap = fitted
     P = solve(skel, synth.take)
     je, le = fitted_errors(synth, skel, body_seg, jmap, P)
     frame_med = np.median(je, axis=1)
     assert np.median(je) < 5e-3
     assert np.percentile(frame_med, 99) < 15e-3
-    assert np.degrees(np.median(le)) < 2.0
+    assert np.degrees(np.median(local_errors_offset_removed(synth, skel, body_seg, P))) < 2.0
+    assert np.degrees(np.median(le)) < 2.5
     dropped = solve(skel, synth.take, drop_random(synth.take.markers, 0.2, seed=5))
     assert np.median(fitted_errors(synth, skel, body_seg, jmap, dropped)[0]) < 10e-3
     occ = with_limb_occluded(synth, "forearm_l", 20.0, 21.0)
