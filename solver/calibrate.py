@@ -663,7 +663,11 @@ class IncrementalCalibrator:
     def status(self) -> CalibrationStatus:
         secs = self.frames_seen_ / self.rate
         bodies = 0
-        if self.frames_seen_ > 0 and all(st.n.max() >= 8 for st in self._stats):
+        if self.skeleton_ is not None:
+            # the fit's bodies: cleaned of swaps, noisy and unlabelled markers, and
+            # reassigned, where the running statistics below are none of these
+            bodies = len(self.skeleton_.bodies)
+        elif self.frames_seen_ > 0 and all(st.n.max() >= 8 for st in self._stats):
             try:
                 bodies = int(cluster_markers(self._stats).labels.max() + 1)
             except Exception:

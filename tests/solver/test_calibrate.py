@@ -273,3 +273,18 @@ def test_incremental_calibrator_converges_like_batch() -> None:
     assert cal.converged_ and st.progress == 1.0
     m = match(cal.skeleton_, synth)
     assert m.ari == pytest.approx(1.0) and not m.false_edges
+
+
+def test_calibrator_status_counts_the_fits_bodies() -> None:
+    """The running pair statistics are not cleaned: a marker with 5 mm of noise (the
+    rest 0.5 mm) makes them show 4 bodies on the three-rod chain. Once a fit exists the
+    status reports its bodies, which set that marker aside."""
+    tk = make_case("chain", seed=2, duration=20.0).take
+    X = tk.markers.copy()
+    X[:, 5] += np.random.default_rng(0).normal(scale=0.005, size=X[:, 5].shape)
+    cal = IncrementalCalibrator(tk.labels, tk.rate, window_s=30.0)
+    cal.partial_fit(X)
+    assert cal.status().bodies_found == 4  # what the statistics alone say
+    skel = cal.refit()
+    assert cal.status().bodies_found == len(skel.bodies) == 3
+    assert tk.labels[5] in cal.report_.unused_markers  # type: ignore[union-attr]
