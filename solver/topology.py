@@ -41,6 +41,15 @@ changed. A move of an edge only ever goes to a body with more markers, so it end
 TRUSTED_JOINT_MARKERS = 5
 """Markers a pair needs for its joint residual to count: with 4 or fewer the fit has at
 most one spare equation per frame and can drive its residual below the noise."""
+FAR_JOINT_M = 0.30
+"""A joint further than this from its two bodies' markers (mean distance) is implausible
+on a human (true edges: 0.15-0.22 m on the synthetic human, up to 0.28 m on the real
+takes), and its edge weight grows with the square of the excess ratio: the method's own
+cost carries a small term on the mean distance for the same reason. On a 5 s Plug-in
+Gait walk a one-marker thigh joined the thorax (its sphere centre, the hip, 0.37 m from
+the markers) rather than the pelvis (0.19 m), as the thigh marker's distances to the
+distant thorax varied less than to the pelvis during the swing."""
+FAR_JOINT_EXPONENT = 2.0
 TIE_PENALTY = 0.05
 """Relative-motion edge weights are raised by ``TIE_PENALTY / sqrt(pairs)``: 1.8 % for a
 thorax-clavicle edge (8 marker pairs), 2.5 % for clavicle-clavicle (4). Only near-ties
@@ -297,6 +306,8 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
             med = float(np.median(scores.score[rel]))
             ratio = np.where(rel, scores.score, med) / max(med, 1e-12)
             w = np.where(rel, w * ratio**SCORE_EXPONENT, w)
+        far = np.nan_to_num(scores.mean_distance, nan=0.0, posinf=0.0) / FAR_JOINT_M
+        w = np.where(scored & (far > 1.0), w * np.maximum(far, 1.0) ** FAR_JOINT_EXPONENT, w)
     finite = np.isfinite(w)
     big = (np.nanmax(w[finite]) if finite.any() else 1.0) * 1e3 + 1.0
     w[~finite] = big

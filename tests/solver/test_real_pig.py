@@ -53,3 +53,23 @@ def test_joints_stay_near_their_bodies(real_data_dir) -> None:
         child = skel.bodies[skel.body_index[j.child]]
         far = max(np.linalg.norm(skel.marker_map[m].offset) for m in child.markers)
         assert far < 0.6, (j.name, far)
+
+
+def test_walk_alone_hangs_each_thigh_on_the_pelvis(real_data_dir) -> None:
+    """The 5 s walk on its own: a thigh carrying one marker (LTHI) varied its distances to
+    the far thorax less than to the pelvis during the swing, and joined the thorax, with
+    its joint (the hip) 0.37 m from the markers. Far joints now weigh more (topology
+    ``FAR_JOINT_M``), and both thighs hang on the pelvis."""
+    from pathlib import Path
+
+    from replay_tools.c3d import read_c3d
+    from solver.calibrate import fit_with_report
+
+    gait = read_c3d(Path(real_data_dir) / "uqam_pig_gait.c3d")
+    skel, _ = fit_with_report(gait.markers, gait.rate, gait.labels)
+    mm = skel.marker_map
+    pelvis = mm["LASI"].body
+    assert {mm[m].body for m in ("RASI", "LPSI", "RPSI")} == {pelvis}
+    for thigh in ("LTHI", "RTHI"):
+        body = skel.bodies[skel.body_index[mm[thigh].body]]
+        assert body.parent == pelvis, (thigh, body.name, body.parent)
