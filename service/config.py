@@ -70,6 +70,7 @@ class ServeConfig:
     ingest_queue: int = 2048
     max_backlog_ms: float = 100.0
     sndhwm: int = 1000
+    axes: str = "native"
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def session_settings(self) -> SessionSettings:
@@ -81,6 +82,7 @@ class ServeConfig:
             rate=self.rate,
             status_interval_s=self.status_interval,
             state_dir=self.state_dir,
+            axes=self.axes,
         )
 
 
@@ -145,6 +147,12 @@ def _coerce(key: str, v: Any) -> Any:
         if not isinstance(v, str) or not v:
             raise ConfigError(f"{key} must be a non-empty string, got {v!r}")
         return v
+    if key == "axes":
+        from solver.axes import PRESETS
+
+        if v not in PRESETS:
+            raise ConfigError(f"axes must be one of {', '.join(sorted(PRESETS))}, got {v!r}")
+        return str(v)
     if key == "stage":
         try:
             P.topic(str(v), "status")

@@ -64,6 +64,7 @@ from numpy.typing import NDArray
 
 from service import protocol as P
 from service.states import IllegalCommandError, State, allowed, next_state
+from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
 from solver.errors import SkeletonFileError, SolverError
 from solver.pose import PoseFrame
@@ -191,7 +192,10 @@ class SessionSettings:
     ``window_s``: seconds of calibration data kept; ``refit_every_s``: seconds of *new*
     data between refits; ``min_seconds``: data needed before the first refit; ``rate``:
     frame rate used when frames carry none; ``state_dir``: where the locked skeleton is
-    kept so a restarted service resumes tracking (``None`` = nowhere).
+    kept so a restarted service resumes tracking (``None`` = nowhere); ``axes``: the
+    axis preset (:mod:`solver.axes`: ``native``, ``yup``, ``unity``, ``unreal``) every
+    pose and skeleton document goes out in, for consumers that want their own frame
+    (positions, rotations, offsets; ``err`` stays in metres as PROTOCOL.md says).
     """
 
     stage: str = P.DEFAULT_STAGE
@@ -208,6 +212,7 @@ class SessionSettings:
     stale_restart_s: float = 2.0
     fit_settings: FitSettings | None = None
     tolerance_m: float = 0.004
+    axes: str = "native"  # preset of poses and skeleton sent (solver.axes); "native" = as fitted
 
 
 @dataclass
@@ -258,6 +263,7 @@ class Session:
     ) -> None:
         self.settings = settings or SessionSettings()
         P.topic(self.settings.stage, "status")  # validate the stage name now
+        self._axes = get_preset(self.settings.axes)  # and the preset (BadInputError)
         self._clock = clock
         self._solver_factory = solver_factory
         self.state = State.WAITING
@@ -357,7 +363,10 @@ class Session:
         """The current (locked) skeleton as a message, for late joiners and retained MQTT."""
         if self.skeleton is None:
             return None
-        return P.SkeletonMessage(stage=self.settings.stage, doc=self.skeleton.to_dict())
+        doc = self.skeleton.to_dict()
+        if self._axes.name != "native":
+            doc = convert_skeleton_doc(doc, self._axes)
+        return P.SkeletonMessage(stage=self.settings.stage, doc=doc)
 
     def status_message(self) -> P.Status:
         """The status right now (also the ``status`` command's result)."""
@@ -765,6 +774,10 @@ class Session:
     ) -> None:
         skel = self.skeleton
         assert skel is not None
+        if self._axes.name != "native":  # a few 3x3 products on ~20 rows
+            ax = self._axes
+            pos, joints = convert_positions(pos, ax), convert_positions(joints, ax)
+            rot, wrot = convert_quaternions(rot, ax), convert_quaternions(wrot, ax)
         lat = self._clock() - now_ns
         self._latency.samples.append(lat)
         self.counters["poses"] += 1

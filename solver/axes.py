@@ -30,7 +30,9 @@ the parent) convert exactly like world ones: ``C (Rp⁻¹ Rb) Cᵀ = (C Rp Cᵀ)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -139,3 +141,53 @@ def convert_poses(poses: Poses, preset: str | AxisPreset) -> Poses:
         axes=ps.name,
         units=ps.units,
     )
+
+
+def convert_skeleton_doc(doc: Mapping[str, Any], preset: str | AxisPreset) -> dict[str, Any]:
+    """A skeleton document (``Skeleton.to_dict``) with every geometric field in the preset:
+    what a live consumer receives beside poses in that preset, so that a body's rest
+    position plus a rotated offset lands where the pose says. Lengths (offsets, rest
+    positions, bone lengths, residuals, marker ``sd``) are scaled, directions turned (a
+    hinge axis, the axis of a rotation, picks up ``det C`` like a quaternion's vector),
+    and ``axes``/``units`` name the preset. The native document is not modified.
+    """
+    ps = get_preset(preset)
+    if ps.name == "native":
+        return dict(doc)
+    M = ps.scale * ps.C
+
+    def vec(v: Any) -> list[float]:
+        return [float(x) for x in M @ np.asarray(v, np.float64)]
+
+    def length(x: Any) -> Any:
+        return None if x is None else float(x) * ps.scale
+
+    out = dict(doc)
+    out["axes"] = ps.description
+    out["units"] = ps.units
+    out["bodies"] = [
+        {
+            **b,
+            "rest_position": vec(b["rest_position"]),
+            "rest_rotation": [float(x) for x in convert_quaternions(b["rest_rotation"], ps)],
+        }
+        for b in doc["bodies"]
+    ]
+    out["joints"] = [
+        {
+            **j,
+            "offset_in_parent": vec(j["offset_in_parent"]),
+            "offset_in_child": vec(j["offset_in_child"]),
+            "residual": length(j.get("residual")),
+            "hinge_axis": None
+            if j.get("hinge_axis") is None
+            else [float(x) for x in ps.det * ps.C @ np.asarray(j["hinge_axis"], np.float64)],
+        }
+        for j in doc["joints"]
+    ]
+    out["markers"] = {
+        lab: {**m, "offset": vec(m["offset"]), "sd": length(m.get("sd"))}
+        for lab, m in doc["markers"].items()
+    }
+    out["bones"] = [{**b, "length": length(b["length"])} for b in doc["bones"]]
+    return out

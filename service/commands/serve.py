@@ -31,6 +31,7 @@ _FLAGS = (
     "refit_every",
     "min_seconds",
     "rate",
+    "axes",
 )
 
 
@@ -93,6 +94,12 @@ def register(subparsers: Any) -> None:
         metavar="HZ",
         type=float,
         help="also publish poses on MQTT at this decimated rate (default 0 = off)",
+    )
+    a(
+        "--axes",
+        choices=["native", "yup", "unity", "unreal"],
+        help="axis preset of the poses and skeleton sent (default native: right-handed, "
+        "Z up, metres; yup; unity: left-handed Y up; unreal: left-handed Z up, cm)",
     )
     a(
         "--window",

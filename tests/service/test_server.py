@@ -468,3 +468,8 @@ def test_config_file_then_flags_and_loopback_defaults(tmp_path: Path) -> None:
         load_config(None, {"osc_out": ["nohost"]})
     with pytest.raises(ConfigError, match="stage"):
         load_config(None, {"stage": "a/b"})
+    f.write_text('axes = "unity"\n')
+    assert load_config(f).session_settings().axes == "unity"
+    assert load_config(f, {"axes": "yup"}).axes == "yup"
+    with pytest.raises(ConfigError, match="axes must be one of"):
+        load_config(None, {"axes": "z-up-ish"})

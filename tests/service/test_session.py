@@ -425,3 +425,50 @@ def test_backlog_batch_gives_the_frame_by_frame_poses(take, skeleton, tmp_path: 
         np.testing.assert_allclose(a.wrot, b.wrot, atol=1e-5)
     assert many.counters["dropped"] == 1
     assert many.counters["received"] == 41 and many.counters["poses"] == 40
+
+
+@pytest.mark.parametrize("preset", ["yup", "unity", "unreal"])
+def test_poses_and_skeleton_go_out_in_the_consumers_axes(
+    take, skeleton, tmp_path: Path, preset: str
+) -> None:  # type: ignore[no-untyped-def]
+    """``axes`` converts what goes out, and only that: the same frames give the native
+    poses turned (and scaled) into the preset, one at a time and as a batch; and the
+    skeleton document sent beside them is in the same frame, so a parent's position plus
+    its rotated offset lands on the joint the pose reports (Unity's frame is
+    left-handed: a reflection)."""
+    from solver.axes import convert_positions, convert_quaternions, get_preset
+    from solver.rotations import matrix_from_quat
+
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    native, conv = Session(), Session(SessionSettings(axes=preset))
+    docs = []
+    for s in (native, conv):
+        assert s.receive_command(cmd("load", path=str(src))).ok
+        docs.append(of(P.SkeletonMessage, s.take_outgoing())[-1].doc)
+    msgs = list(frames(take, start=600, n=12, first_number=600))
+    ref = [p for m in msgs[:6] for p in of(P.Pose, native.receive_frame(m, NOW))]
+    got = [p for m in msgs[:6] for p in of(P.Pose, conv.receive_frame(m, NOW))]
+    ref += of(P.Pose, native.receive_frames([(m, NOW) for m in msgs[6:]]))
+    got += of(P.Pose, conv.receive_frames([(m, NOW) for m in msgs[6:]]))
+    assert len(got) == len(ref) == 12
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a.pos, convert_positions(b.pos, preset), atol=1e-4)
+        np.testing.assert_allclose(a.joints, convert_positions(b.joints, preset), atol=1e-4)
+        np.testing.assert_allclose(a.wrot, convert_quaternions(b.wrot, preset), atol=1e-6)
+        np.testing.assert_allclose(a.rot, convert_quaternions(b.rot, preset), atol=1e-6)
+        np.testing.assert_allclose(a.err, b.err, atol=1e-9)  # metres, as PROTOCOL.md says
+    doc = docs[1]
+    ps = get_preset(preset)
+    assert doc["units"] == ps.units and doc["axes"] == ps.description
+    assert docs[0]["axes"] != doc["axes"]
+    names = [b["name"] for b in doc["bodies"]]
+    p = got[-1]
+    R = matrix_from_quat(p.wrot.astype(np.float64))
+    tol = 2e-4 * ps.scale  # float32 poses
+    for k, j in enumerate(doc["joints"]):
+        b = names.index(j["parent"])
+        expect = p.pos[b] + R[b] @ np.asarray(j["offset_in_parent"])
+        np.testing.assert_allclose(expect, p.joints[k], atol=tol)
+    for b, nb in zip(doc["bones"], docs[0]["bones"], strict=True):
+        assert b["length"] == pytest.approx(nb["length"] * ps.scale)
