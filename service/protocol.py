@@ -36,9 +36,15 @@ clock). The encoders never read a clock: the caller stamps ``t_pub``/``seq`` (se
 
 Where PROTOCOL.md leaves room, this module decides
 ----------------------------------------------------
-* The envelope ``v k stage seq t_pub`` is required on every kind (the table says "on every
+* The envelope ``v k stage seq t_pub`` is written on every kind (the table says "on every
   message"); ``frame``/``t_src`` on ``markers`` and ``pose``; ``rate``/``tc`` are carried
   on ``markers`` and ``pose`` (on other kinds they are ordinary unknown/extra keys).
+* Read leniently where nothing is lost (``markers``, ``pose``, ``command``): no ``stage``
+  is stage ``"default"`` (the table's default), no ``seq``/``t_pub`` reads 0, a ``rate``
+  that is not a positive finite number reads as none (a sender writing 0 for "unknown"
+  keeps its frames), and a command without ``args`` (or with nil) has none.
+* ``pose`` also carries ``m``, the number of joints (the table's ``m x 3``), optional on
+  reading and checked against ``joints`` when present.
 * Integers must fit in int64; ``seq``, ``frame`` and times may be any int64 value.
 * A stage name is non-empty and has no ``/``, ``+``, ``#`` or NUL: it becomes a topic level.
 * Marker ids within one frame are unique; ``n`` must match ``ids`` and every ``bin``.
@@ -637,6 +643,7 @@ def _enc_pose(p: Pose, seq: int, t_pub: int) -> dict[str, Any]:
         "rot": p.rot.tobytes(),
         "wrot": p.wrot.tobytes(),
         "joints": p.joints.tobytes(),
+        "m": p.joints.shape[0],  # optional (ours): the joints' count, PROTOCOL.md's m
         "err": p.err.tobytes(),
         "lat_ns": p.lat_ns,
     }
@@ -872,6 +879,9 @@ def _dec_pose(d: dict[str, Any]) -> Pose:
     joints = _bin(d, "joints", None)
     if len(joints) % 12:
         raise ProtocolError(f"'joints' must hold a multiple of 12 bytes, got {len(joints)}")
+    m = d.get("m")
+    if m is not None and (type(m) is not int or 12 * m != len(joints)):
+        raise ProtocolError(f"'m' ({m!r}) does not match the {len(joints) // 12} joints sent")
     seq, frame, t_src, t_pub = _wire_frame_ints(d)
     rate, tc = _wire_rate_tc(d)
     skel = d["skel"]

@@ -485,3 +485,27 @@ def test_reply_without_result_key_means_no_result() -> None:
     raw = msgpack.unpackb(encode(Reply(id="7", ok=True, result=None)))
     del raw["result"]
     assert P.decode_reply(msgpack.packb(raw)) == Reply(id="7", ok=True)
+
+
+def test_pose_carries_its_joint_count() -> None:
+    """``m`` (PROTOCOL.md's ``joints: m x 3``) travels with the pose; a reader may use it
+    instead of dividing byte lengths, and a wrong one is refused."""
+    p = Pose(
+        skel="s",
+        sver=1,
+        frame=1,
+        t_src=1,
+        pos=np.zeros((2, 3), np.float32),
+        rot=np.zeros((2, 4), np.float32),
+        wrot=np.zeros((2, 4), np.float32),
+        joints=np.zeros((5, 3), np.float32),
+        err=np.zeros(2, np.float32),
+        lat_ns=0,
+    )
+    raw = msgpack.unpackb(encode(p))
+    assert raw["m"] == 5 and raw["n"] == 2
+    assert P.decode_pose(encode(p)).joints.shape == (5, 3)
+    del raw["m"]
+    assert P.decode_pose(msgpack.packb(raw)).joints.shape == (5, 3)  # optional
+    with pytest.raises(ProtocolError, match="'m'"):
+        P.decode_pose(msgpack.packb({**raw, "m": 4}))
