@@ -99,6 +99,12 @@ _MIN_BODY_SPREAD_M = 0.05
 # a marker to its nearest neighbour on the body.
 _SUBJECT_EXTENT_M = (0.3, 2.5)
 _NEIGHBOUR_GAP_M = (0.05, 0.5)
+# Median nearest-marker distance a declared unit must give to be believed, metres. Markers
+# 9-25 mm across never sit closer than about their size, and none on a body is over 60 cm
+# from all the others; the takes here give 47-160 mm. A factor of 10 off ("mm" kept as
+# the exporter's default on centimetres: 9 mm; "cm" on millimetres: 0.9 m) lands outside.
+_BELIEVED_NEIGHBOUR_M = (0.012, 0.6)
+_WHOLE_BODY_MARKERS = 20  # a full-body set (more than a hand's): its spacing can be judged
 _EXTENT_PERCENTILE = 5.0  # the box spans percentiles 5-95 of the markers seen in a frame
 _SCALE_FRAMES = 400  # frames sampled to measure the subject
 _SCALE_PAIRS = 1_000_000  # marker pairs measured at most (memory: 8 bytes each, a few arrays)
@@ -167,7 +173,32 @@ def resolve_length_scale(
         # person span more than that, so then the data decide.
         packed = spread_m < _MIN_BODY_SPREAD_M and _n_seen_markers(xyz) >= 3
         if spread_m <= _MAX_SPREAD_M and not packed:
-            return factor, []
+            # ... and the markers' spacing on the subject is that of markers on a body: a
+            # unit off by 10 (cm and mm) keeps the volume possible but not the spacing
+            # (judged on a full marker set only: a few markers say little about spacing)
+            whole = _n_seen_markers(xyz) >= _WHOLE_BODY_MARKERS
+            scale = _subject_scale(xyz) if whole else None
+            gap = None if scale is None else scale.neighbour * factor
+            lo, hi = _BELIEVED_NEIGHBOUR_M
+            if gap is None or lo <= gap <= hi:
+                small = scale is not None and scale.extent * factor < _SUBJECT_EXTENT_M[0]
+                if small:
+                    assert scale is not None
+                    return factor, [
+                        f"units: with the declared {declared!r} the markers span only "
+                        f"{scale.extent * factor:.3g} m per frame: if this is a whole person "
+                        "and not a hand, the file's units are wrong (cm written as mm?)"
+                    ]
+                return factor, []
+            inferred = _infer_unit(xyz, spread)
+            if inferred is None or inferred[1] == factor:
+                return factor, []
+            why = (
+                f"declared units {declared!r} put the markers {gap * 1e3:.3g} mm from their "
+                "nearest neighbour (markers on a body sit 12-600 mm apart)"
+            )
+            name, new, evidence = inferred
+            return new, [f"units: {why}; inferred {name} from {evidence}"]
         inferred = _infer_unit(xyz, spread)
         if spread_m <= _MAX_SPREAD_M and inferred is None:
             return factor, []

@@ -171,7 +171,12 @@ def fit_with_report(
     report.excursions = {labels[j]: n for j, n in removed.items()}
     exclude = {} if settings.use_unlabelled else unlabelled_columns(labels)
     if not settings.keep_noisy:
-        exclude = {**noisy_columns(X), **exclude}
+        # judged among the markers that will be fitted: hundreds of short ghost fragments
+        # would otherwise be some markers' "steadiest partners"
+        keep = np.array([j for j in range(X.shape[1]) if j not in exclude], np.intp)
+        if keep.size:
+            noisy = noisy_columns(X[:, keep])
+            exclude = {**{int(keep[j]): why for j, why in noisy.items()}, **exclude}
     cleaned = trim_and_select(X, rate, settings.trim_frames, settings.min_run_s, exclude=exclude)
     report.unused_markers = {labels[j]: why for j, why in cleaned.unused.items()}
     if cleaned.used.size < 2:

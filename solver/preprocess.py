@@ -124,9 +124,10 @@ the occluded human (bursts from 0.05 s): 0.05 s here took its worst joint from 1
 18.6 mm on seed 1, 0.02 s left it at 12.6."""
 
 
-UNLABELLED = re.compile(r"^\*\d+$")
-"""Vicon's name for an unlabelled trajectory (``*113``): a fragment the labeller could not
-name, numbered per take, which may be a ghost, a stray reflection or pieces of several
+UNLABELLED = re.compile(r"^(\*\d+|unlabell?ed[ _:\-]?\d+)$", re.IGNORECASE)
+"""The names systems give an unlabelled trajectory: Vicon's ``*113``, OptiTrack Motive's
+``Unlabeled 1234`` (also with ``:``/``_``). A fragment the labeller could not name,
+numbered per take, which may be a ghost, a stray reflection or pieces of several
 markers: not an identity a skeleton can be built on (or tracked by, take after take)."""
 
 

@@ -38,10 +38,7 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             why.append("moved as a hinge: centre fixed only up to a slide along its axis")
         lines.append(f"  joint {j.name}: " + "; ".join(why))
     if report.unused_markers:
-        lines.append(
-            "markers set aside: "
-            + ", ".join(f"{k} ({v})" for k, v in report.unused_markers.items())
-        )
+        lines.append("markers set aside: " + _grouped(report.unused_markers))
     if report.excursions:
         lines.append(
             "samples removed as label swaps or ghosts (a marker jumping away and back): "
@@ -55,6 +52,21 @@ def summary(skel: Skeleton, report: FitReport) -> str:
     if report.cut_edges:
         lines.append(f"spanning-tree edges cut as implausible: {report.cut_edges}")
     return "\n".join(lines)
+
+
+def _grouped(why_of: dict[str, str], show: int = 6) -> str:
+    """``label (why)`` for a few; a reason shared by many labels (hundreds of unlabelled
+    fragments in a raw export) once, with a count and the first labels."""
+    by_why: dict[str, list[str]] = {}
+    for label, why in why_of.items():
+        by_why.setdefault(why, []).append(label)
+    parts: list[str] = []
+    for why, labels in by_why.items():
+        if len(labels) <= show:
+            parts.extend(f"{lab} ({why})" for lab in labels)
+        else:
+            parts.append(f"{len(labels)} markers ({why}): {' '.join(labels[:show])} ...")
+    return ", ".join(parts)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,6 +89,10 @@ def run(args: argparse.Namespace) -> int:
     doc["reader_notes"] = list(take.notes)
     if args.report:
         Path(args.report).write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    if take.notes:  # what the reader inferred or fixed (units, gaps, model outputs...)
+        print(f"read {args.recording}:")
+        for note in take.notes:
+            print(f"  {note if len(note) <= 160 else note[:157] + '...'}")
     print(summary(skel, report))
     print(f"skeleton written to {out}")
     if getattr(args, "solve", None):

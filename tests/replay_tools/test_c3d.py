@@ -590,6 +590,33 @@ def test_units_not_stated_are_inferred_from_the_subject(
     )
 
 
+@pytest.mark.parametrize(("stated", "truth", "factor"), [("mm", "cm", 1e-2), ("cm", "mm", 1e-3)])
+def test_a_unit_off_by_ten_is_not_believed(
+    tmp_path: Path, stated: str, truth: str, factor: float
+) -> None:
+    """Centimetres under the exporter's default "mm" (Unity, Unreal and Maya count in cm)
+    make a person 17 cm tall with markers 9 mm apart; "cm" on millimetres a 17 m person.
+    Both volumes are possible, the spacing of markers on a body is not: inferred, noted.
+    (A sparse set, markers 15 cm apart, still reads 15 mm apart in the wrong unit: that
+    is a hand's spacing, so it is believed.)"""
+    from replay_tools.synth import make_case
+
+    take0 = make_case("human", seed=0, duration=2.0).take
+    markers, labels = take0.markers, list(take0.labels)
+    file_units = np.where(np.isnan(markers), 0.0, markers / factor)
+    take = read_c3d(_raw_c3d(tmp_path / "walk.c3d", file_units, labels, units=stated))
+    np.testing.assert_allclose(take.markers, markers, rtol=1e-6, atol=1e-7)
+    assert any(
+        f"declared units '{stated}'" in n and f"inferred {truth}" in n for n in take.notes
+    ), take.notes
+    if stated == "mm":  # the sparse set: believed, but the small span is pointed out
+        walk, walk_labels = human_walk()
+        cm = np.where(np.isnan(walk), 0.0, walk / 1e-2)
+        sparse = read_c3d(_raw_c3d(tmp_path / "sparse.c3d", cm, walk_labels, units="mm"))
+        np.testing.assert_allclose(sparse.markers, walk / 10.0, rtol=1e-6, atol=1e-7)
+        assert any("span only" in n and "cm written as mm" in n for n in sparse.notes)
+
+
 @pytest.mark.real_data
 @pytest.mark.parametrize("name", sorted(REAL))
 @pytest.mark.parametrize("factor", [1e-3, 1e-2, 1.0])

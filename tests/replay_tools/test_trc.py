@@ -464,3 +464,15 @@ def test_units_not_stated_are_inferred_from_the_subject(
     assert any(f"inferred {units} from the size of the subject" in n for n in take.notes), (
         take.notes
     )
+
+
+def test_centimetres_under_a_mm_header_are_not_believed(tmp_path: Path) -> None:
+    """A TRC in cm that says "mm": a person 17 cm tall, markers 9 mm apart. Inferred, noted."""
+    from replay_tools.synth import make_case
+
+    take0 = make_case("human", seed=0, duration=2.0).take
+    path = tmp_path / "cm.trc"
+    write_trc(path, take0.markers * 0.1, list(take0.labels), take0.rate, units="mm")
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, take0.markers, rtol=1e-5, atol=1e-6)
+    assert any("declared units 'mm'" in n and "inferred cm" in n for n in take.notes), take.notes

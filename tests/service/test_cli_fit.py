@@ -105,6 +105,7 @@ def test_fit_sets_a_noisy_marker_aside_unless_asked(chain_c3d, tmp_path, capsys)
     assert main(["fit", str(trc), "--out", str(tmp_path / "a.json")]) == 0
     out = capsys.readouterr().out
     assert f"{take.labels[5]} (too noisy" in out and "3 bodies" in out, out
+    assert f"read {trc}:" in out and "units:" in out  # the reader's notes are shown too
     assert take.labels[5] not in Skeleton.load(tmp_path / "a.json").marker_labels
     assert main(["fit", str(trc), "--out", str(tmp_path / "b.json"), "--keep-noisy"]) == 0
     assert take.labels[5] in Skeleton.load(tmp_path / "b.json").marker_labels
