@@ -619,7 +619,19 @@ _PIG_SEGMENTS = (
     "HED TRX PEL LCL RCL LHU RHU LRA RRA LHN RHN LFE RFE LTI RTI LFO RFO LTO RTO".split()
 )
 _PIG_SEGMENT_POINT = re.compile(rf"^(?:{'|'.join(_PIG_SEGMENTS)})[OALP]$")
-_POSITIONAL_OUTPUT = re.compile(r"^Cent(?:re|er)OfMass(?:Floor)?$")
+_POSITIONAL_OUTPUT = re.compile(
+    # Plug-in Gait's centre of mass; joint centres as CGM 2.x, Visual3D and lab pipelines
+    # name them (LHJC, RKJC, L_AJC, LHipJC, LKneeJointCentre); no marker set ends in "JC"
+    r"^(?:Cent(?:re|er)OfMass(?:Floor)?|[A-Za-z_]{0,12}JC|[A-Za-z_]{0,12}JointCent(?:re|er))$"
+)
+
+
+def is_positional_output(label: str) -> bool:
+    """Whether a point's name says it is a model output with a position (a joint centre,
+    the centre of mass), past a ``Subject:`` prefix and a ``#2`` duplicate suffix."""
+    return _POSITIONAL_OUTPUT.match(label.split("#", 1)[0].rsplit(":", 1)[-1]) is not None
+
+
 # Nexus names of non-positional outputs (camel case, so marker names in capitals never match).
 _KINETIC_OUTPUT = re.compile(
     r"(?:Angles?|Powers?|Forces?|Moments?|GRF|Reactions?|Scalars?)$", re.IGNORECASE

@@ -12,11 +12,12 @@ The format, as written by Cortex, OpenSim, Vicon and others::
 
 with tabs between cells. Writers differ in the details, and the reader accepts what they do:
 empty cells (missing samples), trailing tabs, rows that stop early when their last markers are
-missing, blank lines, CRLF line ends, mm/cm/m, UTF-16 (as Windows tools write it) and byte-order
-marks. A missing or unknown ``Units`` is inferred from the size of the subject (see
-:func:`replay_tools.c3d.resolve_length_scale`). A last row cut mid-way, as a writer that was
-stopped leaves it, is dropped. Each of these is in ``Take.notes``. Anything else (a row with too
-many values, a cell that is not a number, a missing or cut header line) is a
+missing, blank lines, CRLF (and CR CR LF) line ends, mm/cm/m, UTF-16 (as Windows tools write
+it) and byte-order marks. A missing or unknown ``Units`` is inferred from the size of the
+subject (see :func:`replay_tools.c3d.resolve_length_scale`). A last row cut mid-way, as a
+writer that was stopped leaves it, is dropped. Joint centres by name (``LHJC``) go to
+``extra_points``. Each of these is in ``Take.notes``. Anything else (a row with too many
+values, a cell that is not a number, a missing or cut header line) is a
 :class:`ReaderError` naming the line.
 
 TRC has no up-axis metadata: the axes are kept as stored (OpenSim's files are often Y up).
@@ -41,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from replay_tools.atomic import atomic_write_bytes
-from replay_tools.c3d import listing, resolve_length_scale, unique_labels
+from replay_tools.c3d import is_positional_output, listing, resolve_length_scale, unique_labels
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 
@@ -284,7 +285,8 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     if not raw.strip():
         raise ReaderError(f"{p}: empty file; expected a TRC file")
     raw, encoding_note = _as_utf8(raw)
-    raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    # CRLF, CR, and CR CR LF (a script writing "\r\n" through a Windows text-mode file)
+    raw = re.sub(rb"\r+\n", b"\n", raw).replace(b"\r", b"\n")
     head, block, label_note = _split_header(p, raw)
     fields = _header_fields(p, head)
     n_markers_f = _number(p, fields, "NumMarkers", 3)
@@ -366,17 +368,27 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         xyz = xyz[:, ~never]
         labels = [s for s, n in zip(labels, never, strict=True) if not n]
 
+    # joint centres exported beside the markers (LHJC, RKneeJointCentre ...): model
+    # outputs by name, as in a C3D without its POINT:MODELED list
+    model = np.array([is_positional_output(s) for s in labels], bool)
+    if model.all():
+        model[:] = False  # nothing else to fit: keep them, the user asked for these
     units = fields.get("Units") or None  # missing or empty: inferred from the data
-    factor, unit_notes = resolve_length_scale(units, xyz, str(p))
+    factor, unit_notes = resolve_length_scale(units, xyz[:, ~model], str(p))
     notes += unit_notes
     if not unit_notes and factor != 1.0:
         notes.append(f"units: Units {units!r}, scaled by {factor:g} to metres")
+    extra = {s: np.ascontiguousarray(xyz[:, j] * factor) for j, s in enumerate(labels) if model[j]}
+    if extra:
+        names = listing(list(extra))
+        notes.append(f"model outputs: {len(extra)} joint centres moved to extra_points: {names}")
     return Take(
-        markers=np.ascontiguousarray(xyz * factor, dtype=np.float64),
-        labels=tuple(labels),
+        markers=np.ascontiguousarray(xyz[:, ~model] * factor, dtype=np.float64),
+        labels=tuple(s for s, m in zip(labels, model, strict=True) if not m),
         rate=rate,
         frames=frames,
         times=np.ascontiguousarray(times, dtype=np.float64),
+        extra_points=extra,
         notes=tuple(notes),
         source=str(p),
     )

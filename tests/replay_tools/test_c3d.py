@@ -719,3 +719,15 @@ def test_stale_trial_start_is_noted_not_used(tmp_path: Path) -> None:
     take = read_c3d(path)
     assert take.frames[0] == 5
     assert any("TRIAL:ACTUAL_START_FIELD says" in n and "kept the header" in n for n in take.notes)
+
+
+def test_joint_centres_by_name_are_model_outputs(tmp_path: Path) -> None:
+    """CGM 2.x / Visual3D name their joint centres LHJC, RKJC ...; a file that lost its
+    POINT:MODELED list must not have them fitted as markers (they once made the knee a
+    point on the shank and a 3 cm clavicle)."""
+    xyz = _walk(20, 6, scale=1000.0)
+    labels = ["LASI", "RASI", "LHJC", "RKneeJointCentre", "L_AJC", "T10"]
+    take = read_c3d(_raw_c3d(tmp_path / "jc.c3d", xyz, labels, units="mm"))
+    assert take.labels == ("LASI", "RASI", "T10")
+    assert set(take.extra_points) == {"LHJC", "RKneeJointCentre", "L_AJC"}
+    np.testing.assert_allclose(take.extra_points["LHJC"], xyz[:, 2] / 1000.0, rtol=1e-6)

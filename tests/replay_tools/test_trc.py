@@ -154,13 +154,16 @@ def test_empty_cells_trailing_tabs_short_rows_blank_lines(tmp_path: Path) -> Non
     assert take.labels == ("LASI", "RASI")
 
 
-def test_crlf_and_metres(tmp_path: Path) -> None:
+@pytest.mark.parametrize("end", ["\r\n", "\r\r\n"])
+def test_crlf_and_metres(tmp_path: Path, end: str) -> None:
+    """CRLF, and CR CR LF: what a script writing "\\r\\n" through a Windows text-mode
+    file leaves (it once read as an empty header line)."""
     text = (
         HEADER.format(rate=50, frames=2, units="m")
         + "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.02\t1\t2\t3\t4\t5\t6\n"
     )
     path = tmp_path / "w.trc"
-    path.write_bytes(text.replace("\n", "\r\n").encode())
+    path.write_bytes(text.replace("\n", end).encode())
     take = read_trc(path)
     np.testing.assert_allclose(take.markers[1], [[1, 2, 3], [4, 5, 6]])
     assert take.rate == 50.0
@@ -476,3 +479,16 @@ def test_centimetres_under_a_mm_header_are_not_believed(tmp_path: Path) -> None:
     take = read_trc(path)
     np.testing.assert_allclose(take.markers, take0.markers, rtol=1e-5, atol=1e-6)
     assert any("declared units 'mm'" in n and "inferred cm" in n for n in take.notes), take.notes
+
+
+def test_joint_centres_by_name_go_to_extra_points(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-0.5, 0.5, (30, 5, 3)) + np.array([0.0, 0.0, 1.0])
+    labels = ["LASI", "RHJC", "C7", "LKJC", "RASI"]
+    path = tmp_path / "jc.trc"
+    write_trc(path, X, labels, 100.0)
+    take = read_trc(path)
+    assert take.labels == ("LASI", "C7", "RASI")
+    assert set(take.extra_points) == {"RHJC", "LKJC"}
+    np.testing.assert_allclose(take.extra_points["LKJC"], X[:, 3], atol=1e-6)
+    assert any("joint centres moved to extra_points" in n for n in take.notes)
