@@ -337,6 +337,12 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         notes.append(
             f"frames: header says NumFrames={declared_frames}, file has {len(frames)} rows"
         )
+    rate, rate_note = _rate_from_times(rate, rate_key, frames, times)
+    if rate_note:
+        notes.append(rate_note)
+    frames, times, xyz, gap_note = _fill_missing_rows(frames, times, xyz)
+    if gap_note:
+        notes.append(gap_note)
     if np.isnan(times).any():
         fill = np.isnan(times)
         # on the file's own clock: from the first row that has a time, else from zero
@@ -391,6 +397,72 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         extra_points=extra,
         notes=tuple(notes),
         source=str(p),
+    )
+
+
+_RATE_TOLERANCE = 0.01  # header rate and Time column may differ by rounding, not more
+_MAX_FILL_RATIO = 10  # absent rows filled only up to this many times the rows present
+
+
+def _rate_from_times(
+    rate: float, key: str, frames: NDArray[np.int64], times: NDArray[np.float64]
+) -> tuple[float, str | None]:
+    """The frame rate, from the Time column where it disagrees with the header.
+
+    The Time cells are written row by row with the data; the header's rate is one number
+    that an editor or a resampling script may leave stale (a DataRate of 12 over rows
+    1/120 s apart). Where they differ by more than rounding the rows win, with a note.
+    """
+    ok = np.isfinite(times)
+    if ok.sum() < 3:
+        return rate, None
+    df = np.diff(frames[ok]).astype(np.float64)
+    dt = np.diff(times[ok])
+    step = df > 0
+    if not step.any():
+        return rate, None
+    per_frame = float(np.median(dt[step] / df[step]))
+    if not (np.isfinite(per_frame) and per_frame > 0):
+        return rate, None
+    implied = 1.0 / per_frame
+    if abs(implied / rate - 1.0) <= _RATE_TOLERANCE:
+        return rate, None
+    near = round(implied)
+    implied = float(near) if near > 0 and abs(implied / near - 1.0) < 1e-3 else implied
+    return implied, (
+        f"rate: the header's {key} is {rate:g} Hz but the Time column advances "
+        f"{per_frame:.6g} s per frame: {implied:g} Hz used"
+    )
+
+
+def _fill_missing_rows(
+    frames: NDArray[np.int64], times: NDArray[np.float64], xyz: NDArray[np.float64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], str | None]:
+    """Rows absent from the file (Frame# jumps: an exporter that skips frames with nothing
+    seen, or rows deleted by hand) come back as frames with nothing seen, so that frame k
+    of the take is ``k / rate`` after the first: the fit assumes evenly spaced frames."""
+    if frames.size < 2:
+        return frames, times, xyz, None
+    d = np.diff(frames)
+    if not (d > 0).all() or (d == 1).all():
+        return frames, times, xyz, None
+    span = int(frames[-1] - frames[0]) + 1
+    if span > _MAX_FILL_RATIO * frames.size:
+        return frames, times, xyz, None
+    full = np.arange(frames[0], frames[-1] + 1, dtype=np.int64)
+    at = frames - frames[0]
+    out = np.full((span, *xyz.shape[1:]), np.nan)
+    out[at] = xyz
+    t = np.full(span, np.nan)
+    t[at] = times
+    return (
+        full,
+        t,
+        out,
+        (
+            f"frames: {span - frames.size} frame numbers have no row (Frame# jumps); "
+            "filled as frames with nothing seen"
+        ),
     )
 
 

@@ -492,3 +492,29 @@ def test_joint_centres_by_name_go_to_extra_points(tmp_path: Path) -> None:
     assert set(take.extra_points) == {"RHJC", "LKJC"}
     np.testing.assert_allclose(take.extra_points["LKJC"], X[:, 3], atol=1e-6)
     assert any("joint centres moved to extra_points" in n for n in take.notes)
+
+
+@pytest.mark.parametrize("stated", [12, 1200])
+def test_a_stale_header_rate_gives_way_to_the_time_column(tmp_path: Path, stated: int) -> None:
+    """Rows 1/120 s apart under a DataRate of 12 (or 1200): the rows are the data."""
+    rows = "".join(f"{k + 1}\t{k / 120:.6f}\t1\t2\t{3 + k}\t4\t5\t6\n" for k in range(10))
+    path = tmp_path / "r.trc"
+    path.write_text(HEADER.format(rate=stated, frames=10, units="m") + rows)
+    take = read_trc(path)
+    assert take.rate == 120.0
+    assert any(f"DataRate is {stated} Hz" in n and "120 Hz used" in n for n in take.notes)
+
+
+def test_rows_missing_from_the_file_come_back_as_frames_not_seen(tmp_path: Path) -> None:
+    """Frame# 1 2 3 6 7: frames 4 and 5 have no row. They are frames with nothing seen,
+    so the take keeps one frame per 1/rate (its motion is not sped up)."""
+    frames = [1, 2, 3, 6, 7]
+    rows = "".join(f"{f}\t{(f - 1) / 50:.4f}\t{f}\t2\t3\t4\t5\t6\n" for f in frames)
+    path = tmp_path / "g.trc"
+    path.write_text(HEADER.format(rate=50, frames=5, units="m") + rows)
+    take = read_trc(path)
+    np.testing.assert_array_equal(take.frames, np.arange(1, 8))
+    assert np.isnan(take.markers[3:5]).all() and not np.isnan(take.markers[[0, 1, 2, 5, 6]]).any()
+    np.testing.assert_allclose(take.markers[5, 0], [6, 2, 3])
+    np.testing.assert_allclose(take.times, np.arange(7) / 50.0, atol=1e-9)
+    assert any("2 frame numbers have no row" in n for n in take.notes)
