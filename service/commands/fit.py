@@ -12,6 +12,8 @@ from solver.calibrate import FitReport, FitSettings, fit_with_report
 from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
 
+SHORT_TAKE_S = 10.0  # the human range of motion agreed from 12 s prefixes on
+
 
 def summary(skel: Skeleton, report: FitReport) -> str:
     """A short human summary: bodies, tree, bone lengths, joints not well determined."""
@@ -20,6 +22,13 @@ def summary(skel: Skeleton, report: FitReport) -> str:
         f"{len(skel.marker_labels)} markers, {len(skel.roots)} tree(s); "
         f"fitted in {sum(report.stage_seconds.values()):.2f} s",
     ]
+    seconds = report.n_frames / report.rate if report.rate > 0 else 0.0
+    if seconds < SHORT_TAKE_S:
+        lines.append(
+            f"warning: only {seconds:.1f} s of motion; a calibration wants {SHORT_TAKE_S:g}-60 s "
+            "moving every joint through its range (bodies and tree from a short take may be "
+            "wrong)"
+        )
     for b in skel.bodies:
         parent = b.parent or "(root)"
         lines.append(f"  {b.name:<5} <- {parent:<7} markers: {' '.join(b.markers)}")

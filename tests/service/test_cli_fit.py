@@ -24,6 +24,7 @@ def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> 
     assert rc == 0
     out = capsys.readouterr()
     assert "3 bodies, 2 joints" in out.out
+    assert "warning: only" not in out.out  # 20 s of motion
     assert "%" in out.err  # the progress bar went to stderr
     skel = Skeleton.load(skel_path)
     doc = json.loads(skel_path.read_text())
@@ -109,3 +110,12 @@ def test_fit_sets_a_noisy_marker_aside_unless_asked(chain_c3d, tmp_path, capsys)
     assert take.labels[5] not in Skeleton.load(tmp_path / "a.json").marker_labels
     assert main(["fit", str(trc), "--out", str(tmp_path / "b.json"), "--keep-noisy"]) == 0
     assert take.labels[5] in Skeleton.load(tmp_path / "b.json").marker_labels
+
+
+def test_fit_of_a_short_take_warns(tmp_path, capsys) -> None:
+    """Four seconds fit, but bodies and tree from so little motion may be wrong: said."""
+    short = tmp_path / "short.c3d"
+    assert main(["synth", "chain", "--out", str(short), "--duration", "4"]) == 0
+    capsys.readouterr()
+    assert main(["fit", str(short), "--out", str(tmp_path / "s.json")]) == 0
+    assert "warning: only 4.0 s of motion" in capsys.readouterr().out
