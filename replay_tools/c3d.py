@@ -824,19 +824,20 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         declared_frames = max(
             int(v) for v in (_param(params, "POINT", "FRAMES") or [0]) + [declared_frames]
         )
-    if n_frames < declared_frames:
-        raise ReaderError(
-            f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
-        )
     # A take longer than the 16-bit header frame counter (65535 frames: 9 min at 120 Hz)
     # whose parameters do not say so is read short by ezc3d; the data block then holds
     # more whole frames than were read (beyond the last block's padding).
     held = max(0, p.stat().st_size - (header.data_start_block - 1) * _BLOCK) // max(
         header.frame_bytes, 1
     )
-    if header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
+    long_take = header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
         header.frame_bytes, 1
-    ):
+    )
+    if n_frames < declared_frames and not long_take:
+        raise ReaderError(
+            f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
+        )
+    if long_take:  # e.g. POINT:FRAMES wrapped past 65535 by its writer
         raise ReaderError(
             f"{p}: the file holds about {held} frames but only {n_frames} could be read "
             "(its header counts frames in 16 bits and its parameters give no larger count); "

@@ -567,6 +567,16 @@ def test_take_longer_than_the_header_frame_counter_is_refused_not_cut(tmp_path: 
     c.write(str(path))
     with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 65535"):
         read_c3d(path)
+    # a writer that lets POINT:FRAMES wrap (70000 - 65536 = 4464): ezc3d reads 4464
+    # frames; the file is whole, so the message says so rather than "truncated"
+    raw = bytearray(path.read_bytes())
+    at = raw.find(b"FRAMES") + len(b"FRAMES") + 4  # past the offset word, type and dims
+    assert raw[at - 2] == 2 and raw[at - 1] == 0  # int16 scalar
+    raw[at : at + 2] = (70000 - 65536).to_bytes(2, "little")
+    wrapped = tmp_path / "wrapped.c3d"
+    wrapped.write_bytes(bytes(raw))
+    with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 4464"):
+        read_c3d(wrapped)
 
 
 # --------------------------------------------------------------------------------------------
