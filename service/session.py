@@ -68,6 +68,7 @@ from solver.axes import convert_positions, convert_quaternions, convert_skeleton
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
 from solver.errors import SkeletonFileError, SolverError
 from solver.pose import PoseFrame
+from solver.preprocess import UNLABELLED
 from solver.skeleton import Skeleton
 
 __all__ = [
@@ -575,7 +576,7 @@ class Session:
             if len(self._label_maps) > 64:  # a source that keeps changing its label set
                 self._label_maps.clear()
             for lab in msg.ids:
-                if lab not in where and len(where) < MAX_MARKERS:
+                if lab not in where and len(where) < MAX_MARKERS and self._calibrates(lab):
                     where[lab] = len(where)
                     self._label_maps.clear()  # earlier maps ignored this label
             pairs = [(k, where[i]) for k, i in enumerate(msg.ids) if i in where]
@@ -591,6 +592,13 @@ class Session:
         out = np.full((len(where), 3), np.nan)
         out[lm.dst] = xyz[lm.src]
         return out
+
+    def _calibrates(self, label: str) -> bool:
+        """Whether a label named after calibration started gets a column: not an unlabelled
+        fragment (``*123``, numbered anew as ghosts come and go, and set aside by the fit
+        anyway) unless the fit is told to use them."""
+        fs = self.settings.fit_settings
+        return bool(fs and fs.use_unlabelled) or not UNLABELLED.match(label)
 
     def _calibrate(self, msg: P.Markers) -> None:
         assert self._cal is not None

@@ -202,6 +202,10 @@ def test_a_source_naming_only_what_it_sees_gets_every_marker_calibrated(take) ->
     s._flush()
     cal = s._cal
     assert cal is not None and set(cal.labels) == set(take.labels)
+    # unlabelled fragments named later (ghosts, numbered anew) get no column
+    m = P.Markers(frame=10**6, t_src=0, ids=("*901", "*902"), xyz=np.zeros((2, 3), np.float32))
+    s.receive_frame(m, NOW)
+    assert "*901" not in s._cal_labels and "*902" not in s._cal_labels
     skel = cal.refit()
     assert set(skel.marker_labels) == set(take.labels)
     body_of = {lab: skel.marker_map[lab].body for lab in arm}
