@@ -208,7 +208,13 @@ class Skeleton:
         """The documented JSON document (also the PROTOCOL.md ``skeleton`` payload body)."""
         return {
             "format": FORMAT,
-            "version": VERSION,
+            "format_version": VERSION,
+            # PROTOCOL.md lists the document's "id, version" beside the pose's "skel" and
+            # "sver": ``version`` is the skeleton's version, the one a pose's ``sver``
+            # matches (1 for a fresh fit, as the file issue 2 defined shows it); the
+            # layout's own version is ``format_version``. ``skeleton_version`` repeats it
+            # for readers of earlier files.
+            "version": self.skeleton_version,
             "id": self.id,
             "skeleton_version": self.skeleton_version,
             "units": "m",
@@ -266,9 +272,11 @@ class Skeleton:
             raise SkeletonFileError(
                 f"not a bonestream skeleton: format is {doc.get('format')!r}, expected {FORMAT!r}"
             )
-        if doc.get("version") != VERSION:
+        # files from before format_version: "version" was the layout's version (1)
+        layout = doc["format_version"] if "format_version" in doc else doc.get("version")
+        if layout != VERSION:
             raise SkeletonFileError(
-                f"skeleton file version {doc.get('version')!r} is not supported "
+                f"skeleton file format version {layout!r} is not supported "
                 f"(this bonestream reads version {VERSION}); refit or convert it"
             )
         if doc.get("units", "m") != "m":
@@ -329,7 +337,7 @@ class Skeleton:
                 markers=markers,
                 bones=bones,
                 id=str(doc.get("id", "skeleton")),
-                skeleton_version=int(doc.get("skeleton_version", 1)),
+                skeleton_version=_skeleton_version(doc),
                 rest_frame=None if rest_frame is None else int(rest_frame),
                 info=tuple(info.items()) if isinstance(info, Mapping) else (),
             )
@@ -455,3 +463,12 @@ def _validate(s: Skeleton) -> None:
     for bone in s.bones:
         if bone.body not in seen or not bone.length >= 0:
             raise SkeletonFileError(f"bad bone on body {bone.body!r}")
+
+
+def _skeleton_version(doc: Mapping[str, Any]) -> int:
+    """The skeleton's version: ``version`` in current files, ``skeleton_version`` in files
+    from before ``format_version`` (whose ``version`` was the layout's)."""
+    v = doc.get("version") if "format_version" in doc else doc.get("skeleton_version", 1)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not float(v).is_integer() or v < 0:
+        raise SkeletonFileError(f"skeleton version must be a non-negative integer, got {v!r}")
+    return int(v)

@@ -364,6 +364,11 @@ def test_load_tracks_save_round_trips_and_state_dir_resumes(take, skeleton, tmp_
     assert s.receive_command(cmd("recalibrate")).ok
     assert s.receive_command(cmd("load", path=str(out))).ok
     assert s.skeleton.skeleton_version == v + 1  # type: ignore[union-attr]
+    # PROTOCOL.md: the skeleton document's "id, version" are what a pose's skel/sver name
+    doc = of(P.SkeletonMessage, s.take_outgoing())[-1].doc
+    p2 = of(P.Pose, s.receive_frame(next(frames(take, start=800, first_number=10**6)), NOW))[0]
+    assert (doc["id"], doc["version"]) == (p2.skel, p2.sver) and p2.sver == v + 1
+    assert doc["format_version"] == 1
 
 
 def test_tick_sends_status_every_interval() -> None:

@@ -12,7 +12,7 @@ import pytest
 
 from replay_tools.synth import make_case
 from solver.calibrate import IncrementalCalibrator, fit_with_report
-from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
+from solver.errors import BadInputError, NotIdentifiableError, SkeletonFileError, TooFewFramesError
 from solver.skeleton import Skeleton
 from tests.solver.truth_match import match
 
@@ -83,6 +83,16 @@ def test_skeleton_json_round_trip(human, tmp_path) -> None:
     names = [b["name"] for b in doc["bodies"]]
     for b in doc["bodies"]:  # parents first
         assert b["parent"] is None or names.index(b["parent"]) < names.index(b["name"])
+    # "version" is the skeleton's (what a pose's sver matches), "format_version" the layout's
+    v3 = skel.with_version(3)
+    d3 = v3.to_dict()
+    assert (d3["version"], d3["format_version"], d3["skeleton_version"]) == (3, 1, 3)
+    assert Skeleton.from_dict(d3).skeleton_version == 3
+    # a file from before format_version: "version" was the layout's, the skeleton's apart
+    legacy = {k: v for k, v in d3.items() if k != "format_version"} | {"version": 1}
+    assert Skeleton.from_dict(legacy).skeleton_version == 3
+    with pytest.raises(SkeletonFileError, match="format version 2"):
+        Skeleton.from_dict(d3 | {"format_version": 2})
 
 
 def test_chain_middle_rod_within_1mm() -> None:
