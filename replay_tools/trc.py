@@ -337,9 +337,11 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         notes.append(
             f"frames: header says NumFrames={declared_frames}, file has {len(frames)} rows"
         )
-    rate, rate_note = _rate_from_times(rate, rate_key, frames, times)
+    rate, rate_note, seconds = _rate_from_times(rate, rate_key, frames, times)
     if rate_note:
         notes.append(rate_note)
+    if not seconds:  # recomputed from Frame# and the rate below
+        times = np.full_like(times, np.nan)
     frames, times, xyz, gap_note = _fill_missing_rows(frames, times, xyz)
     if gap_note:
         notes.append(gap_note)
@@ -401,13 +403,15 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
 
 
 _RATE_TOLERANCE = 0.01  # header rate and Time column may differ by rounding, not more
+_PLAUSIBLE_RATE_HZ = (1.0, 20_000.0)  # a Time column implying a rate outside is not seconds
 _MAX_FILL_RATIO = 10  # absent rows filled only up to this many times the rows present
 
 
 def _rate_from_times(
     rate: float, key: str, frames: NDArray[np.int64], times: NDArray[np.float64]
-) -> tuple[float, str | None]:
-    """The frame rate, from the Time column where it disagrees with the header.
+) -> tuple[float, str | None, bool]:
+    """The frame rate, from the Time column where it disagrees with the header; a note;
+    and whether the Time column is in seconds at all.
 
     The Time cells are written row by row with the data; the header's rate is one number
     that an editor or a resampling script may leave stale (a DataRate of 12 over rows
@@ -415,23 +419,37 @@ def _rate_from_times(
     """
     ok = np.isfinite(times)
     if ok.sum() < 3:
-        return rate, None
+        return rate, None, True
     df = np.diff(frames[ok]).astype(np.float64)
     dt = np.diff(times[ok])
     step = df > 0
     if not step.any():
-        return rate, None
+        return rate, None, True
     per_frame = float(np.median(dt[step] / df[step]))
     if not (np.isfinite(per_frame) and per_frame > 0):
-        return rate, None
+        return rate, None, True
     implied = 1.0 / per_frame
     if abs(implied / rate - 1.0) <= _RATE_TOLERANCE:
-        return rate, None
+        return rate, None, True
+    if not _PLAUSIBLE_RATE_HZ[0] <= implied <= _PLAUSIBLE_RATE_HZ[1]:
+        # a Time column in other units (ms, frame numbers): the header stays
+        return (
+            rate,
+            (
+                f"rate: the Time column advances {per_frame:.6g} per frame, which is no "
+                f"capture rate in seconds; the header's {key} of {rate:g} Hz is used"
+            ),
+            False,
+        )
     near = round(implied)
     implied = float(near) if near > 0 and abs(implied / near - 1.0) < 1e-3 else implied
-    return implied, (
-        f"rate: the header's {key} is {rate:g} Hz but the Time column advances "
-        f"{per_frame:.6g} s per frame: {implied:g} Hz used"
+    return (
+        implied,
+        (
+            f"rate: the header's {key} is {rate:g} Hz but the Time column advances "
+            f"{per_frame:.6g} s per frame: {implied:g} Hz used"
+        ),
+        True,
     )
 
 

@@ -505,6 +505,16 @@ def test_a_stale_header_rate_gives_way_to_the_time_column(tmp_path: Path, stated
     assert any(f"DataRate is {stated} Hz" in n and "120 Hz used" in n for n in take.notes)
 
 
+def test_a_time_column_in_milliseconds_does_not_set_the_rate(tmp_path: Path) -> None:
+    rows = "".join(f"{k + 1}\t{k * 1000 / 120:.4f}\t1\t2\t{3 + k}\t4\t5\t6\n" for k in range(10))
+    path = tmp_path / "ms.trc"
+    path.write_text(HEADER.format(rate=120, frames=10, units="m") + rows)
+    take = read_trc(path)
+    assert take.rate == 120.0
+    assert any("no capture rate in seconds" in n for n in take.notes)
+    np.testing.assert_allclose(take.times, np.arange(10) / 120.0, atol=1e-9)  # seconds
+
+
 def test_rows_missing_from_the_file_come_back_as_frames_not_seen(tmp_path: Path) -> None:
     """Frame# 1 2 3 6 7: frames 4 and 5 have no row. They are frames with nothing seen,
     so the take keeps one frame per 1/rate (its motion is not sped up)."""
