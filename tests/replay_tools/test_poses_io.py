@@ -122,9 +122,9 @@ def test_solve_command_errors_are_one_line(recording, tmp_path, capsys):
     d, _, skel = recording
     rec, sk = str(d / "take.c3d"), str(d / "skeleton.json")
     out = str(tmp_path / "p.npz")
-    # a skeleton file from another version, and one hand-edited into nonsense
+    # a skeleton file of another format version, and one hand-edited into nonsense
     doc = skel.to_dict()
-    (tmp_path / "v9.json").write_text(json.dumps({**doc, "version": 9}))
+    (tmp_path / "v9.json").write_text(json.dumps({**doc, "format_version": 9}))
     doc["joints"][0]["child"] = "nobody"
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     (tmp_path / "junk.json").write_text("{not json")
