@@ -298,11 +298,13 @@ class Server:
         while True:
             parts = await sock.recv_multipart()
             now = time.monotonic_ns()
-            if len(parts) != 2:
+            if len(parts) not in (1, 2):
                 self.session.count_malformed(f"expected [topic, payload], got {len(parts)} parts")
                 self.bad_input(f"markers message with {len(parts)} parts (expected 2)")
                 continue
-            self.enqueue(parts[1], now)
+            # PROTOCOL.md frames messages as [topic, payload]; a bare payload is taken too,
+            # as on the command socket (the payload says what it is)
+            self.enqueue(parts[-1], now)
 
     async def _ingest(self) -> None:
         q = self._queue

@@ -196,13 +196,23 @@ def test_malformed_input_is_counted_not_fatal() -> None:
             try:
                 await push.send_multipart([b"mocap/v1/default/markers", b"\xc1junk"])
                 await push.send(b"one part only")
+                await push.send_multipart([b"a", b"b", b"c"])
                 for _ in range(50):
                     r = await c.command("status")
-                    if r.result["counters"]["malformed"] == 2:
+                    if r.result["counters"]["malformed"] == 3:
                         break
                     await asyncio.sleep(0.05)
-                assert r.result["counters"]["malformed"] == 2
+                assert r.result["counters"]["malformed"] == 3
                 assert r.result["state"] == "waiting"
+                # a bare payload that is a markers frame is taken, as on the command socket
+                xyz = np.array([[0.1, 0.2, 1.0], [0.3, 0.2, 1.1]], np.float32)
+                await push.send(P.encode(P.Markers(frame=1, t_src=1, ids=("A", "B"), xyz=xyz)))
+                for _ in range(50):
+                    r = await c.command("status")
+                    if r.result["state"] == "calibrating":
+                        break
+                    await asyncio.sleep(0.05)
+                assert r.result["state"] == "calibrating" and r.result["counters"]["accepted"] == 1
             finally:
                 push.close(0)
                 ctx.term()
