@@ -190,7 +190,7 @@ def resolve_length_scale(
                         "and not a hand, the file's units are wrong (cm written as mm?)"
                     ]
                 return factor, []
-            inferred = _infer_unit(xyz, spread)
+            inferred = _infer_unit(xyz, spread, scale)
             if inferred is None or inferred[1] == factor:
                 return factor, []
             why = (
@@ -220,14 +220,18 @@ def resolve_length_scale(
     return factor, [f"units: {why}; inferred {name} from {evidence}"]
 
 
-def _infer_unit(xyz: NDArray[np.float64], spread: float) -> tuple[str, float, str] | None:
+def _infer_unit(
+    xyz: NDArray[np.float64], spread: float, scale: _SubjectScale | None = None
+) -> tuple[str, float, str] | None:
     """The unit (mm, m, cm) the data are most plausibly in, with the evidence for a note.
 
     The size of the subject decides when two markers are ever seen together: it does not
     grow with how far the subject walks, which the capture volume does (a 4 m walk in cm
     spans 450 units, a plausible 0.45 m in mm). A lone marker has no size: then the volume.
+    ``scale``: the subject's size when the caller measured it already.
     """
-    scale = _subject_scale(xyz)
+    if scale is None:
+        scale = _subject_scale(xyz)
     if scale is None:
         by_volume = _infer_unit_from_spread(spread)
         if by_volume is None:
@@ -1007,7 +1011,7 @@ def _classify(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.st
         )
         if base in listed_kinetic or _KINETIC_OUTPUT.search(name):
             kinds[i] = "kinetic"
-        elif base in listed_positional or pig or _POSITIONAL_OUTPUT.match(name):
+        elif base in listed_positional or pig or is_positional_output(base):
             kinds[i] = "positional"
     return kinds
 

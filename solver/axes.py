@@ -154,10 +154,9 @@ def convert_skeleton_doc(doc: Mapping[str, Any], preset: str | AxisPreset) -> di
     ps = get_preset(preset)
     if ps.name == "native":
         return dict(doc)
-    M = ps.scale * ps.C
 
     def vec(v: Any) -> list[float]:
-        return [float(x) for x in M @ np.asarray(v, np.float64)]
+        return [float(x) for x in convert_positions(v, ps)]
 
     def length(x: Any) -> Any:
         return None if x is None else float(x) * ps.scale

@@ -185,38 +185,46 @@ def test_commands_late_joiner_poses_and_a_stalled_subscriber(take, skeleton_file
     asyncio.run(main())
 
 
+@asynccontextmanager
+async def pushing(server: Server) -> AsyncIterator[tuple[zmq.asyncio.Socket, Client]]:
+    """A capture system pushing to the service's PULL socket, and a consumer."""
+    ctx = zmq.asyncio.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    push.connect(server.endpoints["zmq_pull"])
+    c = Client(server)
+    try:
+        yield push, c
+    finally:
+        push.close(0)
+        ctx.term()
+        c.close()
+
+
+async def status_once(c: Client, ready: Any, tries: int = 50) -> P.Reply:
+    """The ``status`` reply once ``ready(result)`` holds (or the last one tried)."""
+    for _ in range(tries):
+        r = await c.command("status")
+        if ready(r.result):
+            break
+        await asyncio.sleep(0.05)
+    return r
+
+
 def test_malformed_input_is_counted_not_fatal() -> None:
     async def main() -> None:
-        async with running(config()) as server:
-            ctx = zmq.asyncio.Context()
-            push = ctx.socket(zmq.PUSH)
-            push.setsockopt(zmq.LINGER, 0)
-            push.connect(server.endpoints["zmq_pull"])
-            c = Client(server)
-            try:
-                await push.send_multipart([b"mocap/v1/default/markers", b"\xc1junk"])
-                await push.send(b"one part only")
-                await push.send_multipart([b"a", b"b", b"c"])
-                for _ in range(50):
-                    r = await c.command("status")
-                    if r.result["counters"]["malformed"] == 3:
-                        break
-                    await asyncio.sleep(0.05)
-                assert r.result["counters"]["malformed"] == 3
-                assert r.result["state"] == "waiting"
-                # a bare payload that is a markers frame is taken, as on the command socket
-                xyz = np.array([[0.1, 0.2, 1.0], [0.3, 0.2, 1.1]], np.float32)
-                await push.send(P.encode(P.Markers(frame=1, t_src=1, ids=("A", "B"), xyz=xyz)))
-                for _ in range(50):
-                    r = await c.command("status")
-                    if r.result["state"] == "calibrating":
-                        break
-                    await asyncio.sleep(0.05)
-                assert r.result["state"] == "calibrating" and r.result["counters"]["accepted"] == 1
-            finally:
-                push.close(0)
-                ctx.term()
-                c.close()
+        async with running(config()) as server, pushing(server) as (push, c):
+            await push.send_multipart([b"mocap/v1/default/markers", b"\xc1junk"])
+            await push.send(b"one part only")
+            await push.send_multipart([b"a", b"b", b"c"])
+            r = await status_once(c, lambda st: st["counters"]["malformed"] == 3)
+            assert r.result["counters"]["malformed"] == 3
+            assert r.result["state"] == "waiting"
+            # a bare payload that is a markers frame is taken, as on the command socket
+            xyz = np.array([[0.1, 0.2, 1.0], [0.3, 0.2, 1.1]], np.float32)
+            await push.send(P.encode(P.Markers(frame=1, t_src=1, ids=("A", "B"), xyz=xyz)))
+            r = await status_once(c, lambda st: st["state"] == "calibrating")
+            assert r.result["state"] == "calibrating" and r.result["counters"]["accepted"] == 1
 
     asyncio.run(main())
 
@@ -228,36 +236,22 @@ def test_legal_but_odd_input_keeps_the_service_up() -> None:
     Each now costs nothing but itself, and the service keeps answering."""
 
     async def main() -> None:
-        async with running(config()) as server:
-            ctx = zmq.asyncio.Context()
-            push = ctx.socket(zmq.PUSH)
-            push.setsockopt(zmq.LINGER, 0)
-            push.connect(server.endpoints["zmq_pull"])
-            c = Client(server)
+        async with running(config()) as server, pushing(server) as (push, c):
             topic = P.topic_bytes("default", "markers")
             xyz = np.array([[0.1, 0.2, 1.0], [0.3, 0.2, 1.1]], np.float32)
-            try:
-                for n in (0, 1):
-                    m = P.Markers(frame=n, t_src=n, ids=("A", "B")[:n], xyz=xyz[:n])
-                    await push.send_multipart([topic, P.encode(m)])
-                m = P.Markers(frame=5, t_src=5, ids=("A", "B"), xyz=xyz, rate=1e9)
+            for n in (0, 1):
+                m = P.Markers(frame=n, t_src=n, ids=("A", "B")[:n], xyz=xyz[:n])
                 await push.send_multipart([topic, P.encode(m)])
-                for _ in range(100):
-                    r = await c.command("status")
-                    if r.result["counters"]["accepted"] == 3:
-                        break
-                    await asyncio.sleep(0.05)
-                assert r.result["counters"]["accepted"] == 3
-                assert r.result["state"] == "calibrating"
-                r = await c.command("load", path="/tmp/x\x00y")
-                assert not r.ok and "NUL" in r.error
-                r = await c.command("load", path="/dev/zero")
-                assert not r.ok and "regular file" in r.error
-                assert (await c.command("status")).ok
-            finally:
-                push.close(0)
-                ctx.term()
-                c.close()
+            m = P.Markers(frame=5, t_src=5, ids=("A", "B"), xyz=xyz, rate=1e9)
+            await push.send_multipart([topic, P.encode(m)])
+            r = await status_once(c, lambda st: st["counters"]["accepted"] == 3, tries=100)
+            assert r.result["counters"]["accepted"] == 3
+            assert r.result["state"] == "calibrating"
+            r = await c.command("load", path="/tmp/x\x00y")
+            assert not r.ok and "NUL" in r.error
+            r = await c.command("load", path="/dev/zero")
+            assert not r.ok and "regular file" in r.error
+            assert (await c.command("status")).ok
 
     asyncio.run(main())
 
