@@ -28,11 +28,13 @@ from solver.preprocess import (
     check_rate,
     drop_excursions,
     noisy_columns,
+    rarely_seen_columns,
     trim_and_select,
     unlabelled_columns,
     validate_markers,
 )
-from solver.reassign import Move, joint_line_moves
+from solver.reassign import SKIN_M as SKIN_M_PLACE
+from solver.reassign import Move, joint_line_moves, place_markers
 from solver.refine import refine_skeleton
 from solver.rigid_skeleton import (
     choose_rest_frame,
@@ -93,6 +95,7 @@ class FitReport:
     refinement: dict[str, Any] = field(default_factory=dict)
     reassigned: list[dict[str, Any]] = field(default_factory=list)
     excursions: dict[str, int] = field(default_factory=dict)  # label -> samples removed
+    placed: list[dict[str, Any]] = field(default_factory=list)  # briefly seen markers
 
     def to_dict(self) -> dict[str, Any]:
         def clean(x: Any) -> Any:
@@ -119,6 +122,7 @@ class FitReport:
                 "joints": self.joints,
                 "refinement": self.refinement,
                 "reassigned": self.reassigned,
+                "placed_after_fit": self.placed,
             }
         )
 
@@ -184,21 +188,68 @@ def fit_with_report(
             "fewer than two markers are seen long enough to use "
             f"(set aside: {report.unused_markers})"
         )
-    used_labels = [labels[j] for j in cleaned.used]
+    # markers seen too briefly to judge in step 1 are placed on the finished skeleton
+    rare = rarely_seen_columns(cleaned.markers, rate)
+    main = np.setdiff1d(np.arange(cleaned.used.size), rare)
+    Y = cleaned.markers[:, main]
+    used_labels = [labels[j] for j in cleaned.used[main]]
     report.stage_seconds["preprocess"] = time.perf_counter() - t0
     progress("clustering", 0.0)
     rng = np.random.default_rng(settings.seed)
     stats = []
     for _ in range(settings.n_samplings):
-        st = PairDistanceStats(cleaned.markers.shape[1])
-        st.update(
-            cleaned.markers[
-                sample_frames(len(cleaned.markers), rate, rng, settings.sample_interval_s)
-            ]
-        )
+        st = PairDistanceStats(Y.shape[1])
+        st.update(Y[sample_frames(len(Y), rate, rng, settings.sample_interval_s)])
         stats.append(st)
-    skel = _fit_from_stats(cleaned.markers, rate, used_labels, stats, settings, report, progress)
+    skel = _fit_from_stats(Y, rate, used_labels, stats, settings, report, progress)
+    if rare.size:
+        t = time.perf_counter()
+        skel = _place_rare(
+            skel,
+            to_skeleton_order(skel, Y, used_labels),
+            cleaned.markers[:, rare],
+            [labels[j] for j in cleaned.used[rare]],
+            report,
+        )
+        _add_time(report, "reassignment", t)
     return skel, report
+
+
+def _place_rare(
+    skel: Skeleton, X: Array, E: Array, labels: list[str], report: FitReport
+) -> Skeleton:
+    """Briefly seen markers onto the fitted skeleton (:func:`solver.reassign.place_markers`);
+    those it cannot place are reported unused, with the evidence."""
+    skel, placements = place_markers(skel, X, E, labels, report.rate)
+    share = 100.0 * np.isfinite(E).all(axis=2).mean(axis=0)
+    for k, p in enumerate(placements):
+        report.placed.append(
+            {
+                "marker": p.label,
+                "body": p.body,
+                "stillest_body": p.stillest,
+                "seen_s": p.seen_s,
+                "motion_m": p.motion_m,
+                "runner_up": p.runner_up,
+                "runner_up_motion_m": p.runner_up_m,
+            }
+        )
+        if p.body is None:
+            if p.stillest is None:
+                why = "never seen on frames where the skeleton could be posed"
+            elif p.motion_m > SKIN_M_PLACE:
+                why = f"it moved {p.motion_m * 1e3:.0f} mm or more in every body's frame"
+            else:
+                why = (
+                    f"it moved {p.motion_m * 1e3:.1f} mm in {p.stillest}'s frame and "
+                    f"{p.runner_up_m * 1e3:.1f} mm in {p.runner_up}'s: its limb barely "
+                    "moved while it was seen"
+                )
+            report.unused_markers[p.label] = (
+                f"seen only {p.seen_s:.1f} s ({share[k]:.0f} % of the take), too briefly "
+                f"to cluster, and not placed afterwards: {why}"
+            )
+    return skel
 
 
 def _fit_from_stats(

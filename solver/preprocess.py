@@ -175,6 +175,29 @@ def trim_and_select(
     return Cleaned(Y, used, unused)
 
 
+RARE_FRACTION = 0.25
+RARE_S = 15.0
+"""A marker seen in less than a quarter of the take *and* for less than 15 s in all is
+judged apart (:func:`rarely_seen_columns`). Step 1 compares each pair over the frames
+where both were seen; a marker seen briefly has its pairs judged on one moment of the
+take, and a moment in which its limb was still makes it rigid with every neighbour. On
+numediart's rolling take two markers seen 2.4 s (18 %) each joined a one-marker thigh,
+and that thigh became the parent of the shank and the foot. 15 s is more than any
+calibration motion leaves a limb still; a quarter keeps long takes' brief markers in."""
+
+
+def rarely_seen_columns(Y: Array, rate: float) -> NDArray[np.intp]:
+    """Columns of ``Y`` (T, K, 3) seen too briefly to take part in step 1 (see
+    :data:`RARE_FRACTION`). None when fewer than four markers would be left: a take of
+    brief markers only is all there is."""
+    T = Y.shape[0]
+    if T == 0:
+        return np.zeros(0, np.intp)
+    n_seen = np.isfinite(Y).all(axis=2).sum(axis=0)
+    rare = np.flatnonzero((n_seen < RARE_FRACTION * T) & (n_seen < RARE_S * rate))
+    return rare if Y.shape[1] - rare.size >= 4 else np.zeros(0, np.intp)
+
+
 def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
     """(T, M): for each True cell the length of the run of True it belongs to, else 0."""
     T, M = mask.shape

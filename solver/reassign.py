@@ -38,6 +38,8 @@ step 2 with the new bodies.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +47,7 @@ from numpy.typing import NDArray
 
 from solver.ik import PoseSolver
 from solver.rotations import matrix_from_quat
-from solver.skeleton import Skeleton
+from solver.skeleton import MarkerModel, Skeleton
 
 Array = NDArray[np.float64]
 
@@ -93,22 +95,30 @@ def marker_motion_in_bodies(skel: Skeleton, markers: Array, n_frames: int = FRAM
     """
     T = markers.shape[0]
     idx = np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
-    X = markers[idx]
+    return _motion_in_frames(skel, markers[idx], markers[idx])[0]
+
+
+def _motion_in_frames(skel: Skeleton, X: Array, E: Array) -> tuple[Array, Array]:
+    """RMS motion (K, B) and median position (K, B, 3) of the points ``E`` (t, K, 3) in
+    each body's IK frame, the poses solved from the skeleton's markers ``X`` (t, M, 3);
+    NaN where a point and a body were posed together fewer than :data:`MIN_SEEN` times."""
     poses = PoseSolver(skel).solve_take(X)
     R = matrix_from_quat(poses.body_rotations)  # (t, B, 3, 3)
     org = np.asarray(poses.body_positions)  # (t, B, 3)
-    ok_body = np.asarray(np.isfinite(org).all(axis=2))
+    ok_body = np.asarray(np.isfinite(org).all(axis=2) & np.isfinite(R).all(axis=(2, 3)))
     # local[t, m, b] = R_b^T (x_m - o_b)
-    d = X[:, :, None, :] - org[:, None, :, :]
+    d = E[:, :, None, :] - org[:, None, :, :]
     local = np.einsum("tbji,tmbj->tmbi", R, d)
     seen = np.asarray(np.isfinite(local).all(axis=3))
     ok = seen & ok_body[:, None, :]
     loc = np.where(ok[..., None], local, np.nan)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(loc, axis=0)
-        r = np.sqrt(np.nanmean(((loc - med) ** 2).sum(axis=3), axis=0))
-    r[ok.sum(axis=0) < MIN_SEEN] = np.nan
-    return np.asarray(r, np.float64)
+    few = ok.sum(axis=0) < MIN_SEEN
+    loc[:, few] = 0.0  # no all-NaN slices: these are NaN'd below
+    med = np.nanmedian(loc, axis=0)
+    r = np.sqrt(np.nanmean(((loc - med) ** 2).sum(axis=3), axis=0))
+    r[few] = np.nan
+    med[few] = np.nan
+    return np.asarray(r, np.float64), np.asarray(med, np.float64)
 
 
 def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
@@ -182,3 +192,86 @@ def _singleton_moves(
         gone.add(b)
         took.add(to)
     return moves, gone
+
+
+PLACE_CONTRAST = 2.0
+"""A briefly seen marker (:func:`solver.preprocess.rarely_seen_columns`) joins the body
+in whose frame it stays stillest only if it moves at least this much more in every other
+body's frame. While a limb is still its marker is still in every frame of the limb, and
+which body it rides on cannot be told: it is then left out, named, rather than guessed."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a briefly seen marker went (``body`` None: left out), and on what evidence."""
+
+    label: str
+    body: str | None
+    stillest: str | None  # the body it moved least in (NaN motion: never posed with one)
+    motion_m: float  # RMS motion in the stillest body's frame
+    runner_up: str | None
+    runner_up_m: float
+    seen_s: float
+
+
+def place_markers(
+    skel: Skeleton, markers: Array, extra: Array, labels: Sequence[str], rate: float
+) -> tuple[Skeleton, list[Placement]]:
+    """Put markers that took no part in the fit onto the body they ride on.
+
+    ``markers`` (T, M, 3) in ``skel``'s marker order, ``extra`` (T, K, 3) the other markers
+    (named ``labels``) on the same frames. The bodies are posed by the IK from the fitted
+    markers on up to :data:`FRAMES` of the frames where an extra marker is seen; a marker
+    joins the body in whose frame it is stillest, at skin level (:data:`SKIN_M`) and by a
+    clear margin over every other body (:data:`PLACE_CONTRAST`). Its offset is its median
+    position in that frame. Joints, bones and the other markers are left as they are: a
+    marker seen this briefly would not have moved them much, and refitting from step 2
+    would cost a whole fit.
+    """
+    seen: NDArray[np.bool_] = np.asarray(np.isfinite(extra).all(axis=2))  # (T, K)
+    frames = np.flatnonzero(seen.any(axis=1))
+    if frames.size == 0 or not labels:
+        return skel, []
+    idx = frames[np.unique(np.linspace(0, frames.size - 1, min(frames.size, FRAMES)).astype(int))]
+    r, med = _motion_in_frames(skel, markers[idx], extra[idx])
+    names = skel.body_names
+    adds: dict[str, list[tuple[str, MarkerModel]]] = {}
+    out: list[Placement] = []
+    floor = float(np.median(skel.marker_sd)) if len(skel.markers) else 0.002
+    for k, lab in enumerate(labels):
+        order = [int(b) for b in np.argsort(np.where(np.isfinite(r[k]), r[k], np.inf))]
+        order = [b for b in order if np.isfinite(r[k, b])]
+        secs = float(seen[:, k].sum()) / rate
+        if not order:
+            out.append(Placement(lab, None, None, float("nan"), None, float("nan"), secs))
+            continue
+        best = order[0]
+        second = order[1] if len(order) > 1 else None
+        r2 = float(r[k, second]) if second is not None else float("inf")
+        ok = r[k, best] <= SKIN_M and r2 >= PLACE_CONTRAST * r[k, best]
+        out.append(
+            Placement(
+                lab,
+                names[best] if ok else None,
+                names[best],
+                float(r[k, best]),
+                names[second] if second is not None else None,
+                r2,
+                secs,
+            )
+        )
+        if ok:
+            model = MarkerModel(
+                body=names[best],
+                offset=tuple(float(v) for v in med[k, best]),  # type: ignore[arg-type]
+                sd=max(float(r[k, best]), floor),
+            )
+            adds.setdefault(names[best], []).append((lab, model))
+    if not adds:
+        return skel, out
+    bodies = tuple(
+        dataclasses.replace(b, markers=b.markers + tuple(lab for lab, _ in adds.get(b.name, [])))
+        for b in skel.bodies
+    )
+    new = tuple(pair for b in skel.bodies for pair in adds.get(b.name, []))
+    return dataclasses.replace(skel, bodies=bodies, markers=skel.markers + new), out

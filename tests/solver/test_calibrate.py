@@ -214,6 +214,35 @@ def test_realskin_soft_markers_rejoin_their_segment() -> None:
         assert any(seg[m] == seg[lab] for m in mates if m != lab), (lab, mates, rep.reassigned)
 
 
+def test_briefly_seen_markers_are_placed_or_named() -> None:
+    """Four markers seen for 2 s each of the 60 s take (3 %): each used to become a
+    one-marker body of its own (ARI 0.93). They now sit out step 1 and are placed on the
+    finished skeleton by where they stay still, or are named as left out."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    labels = list(synth.take.labels)
+    rate = synth.take.rate
+    brief = {"LTHI1": 10.0, "RTOE": 30.0, "LFRA": 45.0, "RSHO": 20.0}  # label -> seen from (s)
+    for lab, t0 in brief.items():
+        hide = np.ones(len(X), bool)
+        hide[int(t0 * rate) : int((t0 + 2.0) * rate)] = False
+        X[hide, labels.index(lab)] = np.nan
+    skel, report = fit_with_report(X, rate, labels)
+    seg = synth.truth.marker_segment
+    assert len(skel.bodies) == len(synth.truth.segments)
+    m = match(skel, synth)
+    assert not m.missing_edges and not m.false_edges
+    placed = [lab for lab in brief if lab in skel.marker_map]
+    assert len(placed) >= 3, report.unused_markers
+    for lab in brief:
+        if lab in skel.marker_map:
+            mates = skel.bodies[skel.body_index[skel.marker_map[lab].body]].markers
+            assert len(mates) >= 2 and all(seg[x] == seg[lab] for x in mates), (lab, mates)
+        else:
+            assert "seen only 2.0 s" in report.unused_markers[lab]
+    assert {p["marker"] for p in report.placed} == set(brief)
+
+
 def test_still_subject_is_not_identifiable() -> None:
     synth = make_case("still", seed=0, duration=10.0)
     with pytest.raises(NotIdentifiableError) as info:

@@ -67,11 +67,44 @@ def test_numediart_fits_without_error(numediart) -> None:
     assert set(skel.marker_labels) <= set(take.labels)
 
 
+def _strict_ancestors(skel, body: str) -> set[str]:
+    out: set[str] = set()
+    parent = skel.bodies[skel.body_index[body]].parent
+    while parent is not None:
+        out.add(parent)
+        parent = skel.bodies[skel.body_index[parent]].parent
+    return out
+
+
+def test_numediart_legs_hang_thigh_shank_foot(numediart) -> None:
+    """Down each leg the bodies follow the labels' segments: pelvis, thigh, shank, foot.
+    Two foot markers seen 2.3 s each (18 %, while the leg was still) had made a body of
+    their own that became the parent of the right shank."""
+    _, skel, _ = numediart
+    mm = skel.marker_map
+    for side in "LR":
+        level: dict[str, int] = {}
+        for lab in skel.marker_labels:
+            key = lab.replace("-", "_")
+            if key.startswith(f"L{side}_TH"):
+                level[lab] = 0
+            elif key.startswith(f"L{side}_SK"):
+                level[lab] = 1
+            elif key.startswith(f"L{side}_FM") or key in (f"L{side}_{x}" for x in ("FCC", "TAM")):
+                level[lab] = 2
+        assert sum(v == 0 for v in level.values()) >= 2 and sum(v == 2 for v in level.values()) >= 2
+        pelvis = mm[f"L{side}_IAS"].body
+        for a, la in level.items():
+            assert pelvis in _strict_ancestors(skel, mm[a].body), (side, a)
+            for b, lb in level.items():
+                if la > lb:  # a more distal marker's body must not be above a proximal one's
+                    assert mm[a].body not in _strict_ancestors(skel, mm[b].body), (a, b)
+
+
 @pytest.mark.xfail(
-    reason="measured: 2 of 6 named multi-marker clusters kept whole: the thigh clusters "
-    "deform 10-20 mm while the performer rolls on the floor (pair distances drift), more "
-    "than the knee-line markers move against the shank; LR_FM5 is seen only 2.4 s, while "
-    "that leg was still",
+    reason="measured: 3 of 6 named multi-marker clusters kept whole: each thigh cluster "
+    "splits in two pairs (LR_TH1-TH3 vary 18.7 mm s.d. while the performer rolls on the "
+    "floor, TH1-TH2 2.5 mm), and LL_SK1 rides with the knee-line LL_FLE",
     strict=False,
 )
 def test_numediart_clusters_follow_segment_names(numediart) -> None:
