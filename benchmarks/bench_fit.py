@@ -63,6 +63,32 @@ def main() -> None:
         f"max {1e3 * times[-1]:.2f} ms over {len(times)} chunks"
     )
 
+    # the service's case: 24-frame chunks into a full 60 s window (the ring writes the
+    # chunk only; the shifting window it replaced moved the whole window per chunk, which
+    # the baseline below does on the same array)
+    synth = make_case("human", seed=0, duration=70.0)
+    tk = synth.take
+    cal = IncrementalCalibrator(tk.labels, tk.rate, window_s=60.0)
+    cal.partial_fit(tk.markers[: int(60 * tk.rate)])
+    chunk = 24
+    ring, shift = [], []
+    buf = cal.window_frames().copy()
+    for s in range(int(60 * tk.rate), tk.n_frames - chunk, chunk):
+        c = tk.markers[s : s + chunk]
+        t0 = time.perf_counter()
+        cal.partial_fit(c)
+        ring.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        buf[:-chunk] = buf[chunk:]
+        buf[-chunk:] = c
+        shift.append(time.perf_counter() - t0)
+    print(
+        f"partial_fit of {chunk}-frame chunks into a full 60 s window: median "
+        f"{1e3 * statistics.median(ring):.3f} ms; shifting the whole window, as before the "
+        f"ring, adds {1e3 * statistics.median(shift):.3f} ms per chunk "
+        f"(x{(statistics.median(shift) + statistics.median(ring)) / statistics.median(ring):.1f})"
+    )
+
 
 if __name__ == "__main__":
     main()

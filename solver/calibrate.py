@@ -57,6 +57,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 Progress = Callable[[str, float], None]
 NOISY_FLOOR_M = 0.010  # noise floor above which one body means noise, not stillness
+SPARE_COLUMNS = 16  # marker columns the calibration buffer holds beyond the labels known
 MAX_WINDOW_S = 600.0  # the buffer is allocated up front: 10 min of 100 markers at 1 kHz is 1.4 GB
 
 
@@ -633,7 +634,12 @@ class IncrementalCalibrator:
         self.tolerance_m = tolerance_m
         self.min_seconds = min_seconds
         M = len(self.labels)
-        self._buf = np.full((max(self.window, 1), M, 3), np.nan)
+        # A ring of the newest ``window`` frames, with spare marker columns (kept NaN) for
+        # labels a live source names later: ``partial_fit`` runs on the service's event
+        # loop, where shifting a full 60 s window (9 MB at 120 Hz, 53 markers) on every
+        # chunk, or copying it for every new label, would stall the stream.
+        self._buf = np.full((max(self.window, 1), M + SPARE_COLUMNS, 3), np.nan)
+        self._head = 0  # ring index of the oldest frame held
         self._n = 0  # frames held in the buffer
         self.frames_seen_ = 0
         self._rng = np.random.default_rng(self.settings.seed)
@@ -669,18 +675,14 @@ class IncrementalCalibrator:
                 self._next[k] += self._step * self._rng.uniform(0.6, 1.4)
             if idx:
                 st.update(chunk[np.clip(idx, 0, F - 1)])
-        # ring-less window: keep the newest ``window`` frames
-        if F >= len(self._buf):
-            self._buf[:] = chunk[-len(self._buf) :]
-            self._n = len(self._buf)
-        else:
-            room = len(self._buf) - self._n
-            if F > room:
-                shift = F - room
-                self._buf[: self._n - shift] = self._buf[shift : self._n]
-                self._n -= shift
-            self._buf[self._n : self._n + F] = chunk
-            self._n += F
+        # the ring keeps the newest ``window`` frames
+        W = len(self._buf)
+        keep = chunk[-W:]
+        pos = (self._head + self._n + np.arange(F - len(keep), F)) % W
+        self._buf[pos, : len(self.labels)] = keep
+        over = max(0, self._n + F - W)
+        self._head = (self._head + over) % W
+        self._n = min(W, self._n + F)
         self.frames_seen_ += F
         return self
 
@@ -696,19 +698,28 @@ class IncrementalCalibrator:
         if not new:
             return self
         k = len(new)
-        self._buf = np.concatenate([self._buf, np.full((len(self._buf), k, 3), np.nan)], axis=1)
+        need = len(self.labels) + k
+        if need > self._buf.shape[1]:  # out of spare columns: grow by half at least
+            wider = np.full((len(self._buf), max(need, self._buf.shape[1] * 3 // 2), 3), np.nan)
+            wider[:, : len(self.labels)] = self._buf[:, : len(self.labels)]
+            self._buf = wider
         for st in self._stats:
             st.grow(k)
         self.labels = [*self.labels, *new]
         return self
 
+    def window_frames(self) -> Array:
+        """The buffered frames, oldest first, as a new (frames, markers, 3) array."""
+        idx = (self._head + np.arange(self._n)) % len(self._buf)
+        return self._buf[idx, : len(self.labels)]
+
     def refit(self) -> Skeleton:
         """Run the full fit on the buffered window (heavy; call from a worker)."""
-        X = self._buf[: self._n]
         if self._n / self.rate < self.min_seconds:
             raise TooFewFramesError(
                 f"{self._n / self.rate:.1f} s buffered; need {self.min_seconds:g} s to fit"
             )
+        X = self.window_frames()
         skel, report = fit_with_report(X, self.rate, self.labels, self.settings)
         prev = self.skeleton_
         self.skeleton_ = skel

@@ -293,6 +293,34 @@ def test_never_seen_marker_is_set_aside() -> None:
     assert report.unused_markers == {"GHOST": "never seen"}
 
 
+def test_calibration_window_keeps_the_newest_frames_in_order() -> None:
+    """The window is a ring with spare marker columns (no shift or copy of the whole
+    window per chunk on the service's loop): whatever the chunk sizes and however many
+    labels are named late, it must hold exactly the newest frames, oldest first, with
+    late markers NaN before they were named."""
+    rng = np.random.default_rng(3)
+    cal = IncrementalCalibrator(["a", "b"], rate=10.0, window_s=5.0)  # 50 frames
+    rows: list[np.ndarray] = []  # reference: every frame, padded to the final width
+    width = 2
+    for step in range(40):
+        if step in (5, 17, 30):  # name 9 markers at once: past the spare columns too
+            new = [f"m{step}_{i}" for i in range(9)]
+            cal.add_labels(new)
+            width += len(new)
+        chunk = rng.normal(size=(int(rng.integers(1, 23)), width, 3))
+        cal.partial_fit(chunk)
+        rows.extend(chunk)
+    full = np.full((len(rows), width, 3), np.nan)
+    for k, row in enumerate(rows):
+        full[k, : len(row)] = row
+    got = cal.window_frames()
+    assert got.shape == (50, width, 3)
+    np.testing.assert_array_equal(got, full[-50:])
+    last = rng.normal(size=(120, width, 3))  # one chunk longer than the window
+    cal.partial_fit(last)
+    np.testing.assert_array_equal(cal.window_frames(), last[-50:])
+
+
 def test_incremental_calibrator_converges_like_batch() -> None:
     synth = make_case("chain", seed=2, duration=30.0)
     tk = synth.take
