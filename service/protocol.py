@@ -743,7 +743,8 @@ def _unpack(data: Any) -> dict[str, Any]:
     except ProtocolError:
         raise
     except Exception as exc:  # msgpack raises several unrelated types for bad bytes
-        raise ProtocolError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
+        why = str(exc) or "the bytes do not decode"  # msgpack's FormatError says nothing
+        raise ProtocolError(f"not a msgpack message: {type(exc).__name__}: {why}") from exc
     if type(obj) is not dict:
         raise ProtocolError(f"payload must be a msgpack map, got {type(obj).__name__}")
     v = obj.get("v")

@@ -41,6 +41,7 @@ import logging
 import multiprocessing
 import os
 import random
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -65,11 +66,21 @@ _MAX_BATCH = 64  # frames solved in one call when a backlog built up
 
 
 def _lower_priority() -> None:
-    """Refit worker initialiser: nice the process (best effort)."""
+    """Refit worker initialiser: nice the process (best effort), and end it when the
+    service is gone. A service killed outright (SIGKILL, OOM killer) cannot shut its pool
+    down, and the worker would live on, orphaned, finishing a refit for nobody."""
     try:
         os.nice(10)
     except OSError:
         pass
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 class _RateLimitedLog:
@@ -587,6 +598,10 @@ class Server:
                             payload = message.payload
                             if not isinstance(payload, bytes | bytearray):
                                 payload = str(payload).encode()
+                            if not payload:
+                                # a zero-length message clears a retained one: nobody's
+                                # command
+                                continue
                             try:
                                 reply = self.session.receive_command(bytes(payload))
                             except Exception as exc:  # never the end of the service

@@ -277,6 +277,7 @@ class Session:
                 "wrong_stage",
                 "poses",
                 "solve_errors",
+                "unknown_markers_only",
                 "refits",
                 "refit_failures",
                 "pending_dropped",
@@ -291,6 +292,7 @@ class Session:
         self._outbox: list[Outgoing] = []
         self._newest: int | None = None
         self._stale_run = 0
+        self._stale_since_ns = 0
         self._rate = self.settings.rate
         # calibration
         self._cal: IncrementalCalibrator | None = None
@@ -462,7 +464,7 @@ class Session:
     def receive_frame(self, msg: P.Markers | bytes, now_ns: int) -> list[Outgoing]:
         """Take one markers payload received at ``now_ns`` (``clock`` time); see the
         ingest rules in the module docstring. Returns what to publish / run."""
-        m = self._admit(msg)
+        m = self._admit(msg, now_ns)
         if m is None:
             return self.take_outgoing()
         if self.state is State.WAITING:
@@ -495,13 +497,13 @@ class Session:
             return out
         batch = []
         for payload, now in items:
-            m = self._admit(payload)
+            m = self._admit(payload, now)
             if m is not None:
                 batch.append((m, now))
         self._track_many(batch)
         return self.take_outgoing()
 
-    def _admit(self, msg: P.Markers | bytes) -> P.Markers | None:
+    def _admit(self, msg: P.Markers | bytes, now_ns: int) -> P.Markers | None:
         """Decode and apply the ingest rules (stage, late/duplicate); counts every case."""
         c = self.counters
         c["received"] += 1
@@ -515,7 +517,7 @@ class Session:
         if msg.stage != self.settings.stage:
             c["wrong_stage"] += 1
             return None
-        if not self._accept_number(msg.frame):
+        if not self._accept_number(msg.frame, msg.rate, now_ns):
             c["dropped"] += 1
             return None
         c["accepted"] += 1
@@ -523,13 +525,22 @@ class Session:
             self._rate = msg.rate
         return msg
 
-    def _accept_number(self, frame: int) -> bool:
+    def _accept_number(self, frame: int, rate: float | None, now_ns: int) -> bool:
         if self._newest is None or frame > self._newest:
             self._newest = frame
             self._stale_run = 0
             return True
+        if self._stale_run == 0:
+            self._stale_since_ns = now_ns
         self._stale_run += 1
-        if self._stale_run >= max(1, int(self.settings.stale_restart_s * self._rate)):
+        # ``stale_restart_s`` of stale frames, counted at the rate the stale frames declare
+        # (a restarted source may run at another rate than the one it replaced: 2 s at an
+        # old 2000 Hz kept a 120 Hz source out for 33 s) or measured on the clock
+        r = rate if rate is not None and 0 < rate <= MAX_RATE_HZ else self._rate
+        wait = self.settings.stale_restart_s
+        if self._stale_run >= max(1, int(wait * r)) or (
+            self._stale_run >= 2 and now_ns - self._stale_since_ns >= wait * 1e9
+        ):
             self._outbox.append(
                 self._event(
                     "source_restarted",
@@ -719,12 +730,39 @@ class Session:
         self._queue_status()
 
     def _reorder_for(self, ids: tuple[str, ...]) -> Callable[[Any], NDArray[np.float64]]:
-        assert self._solver is not None
+        assert self._solver is not None and self.skeleton is not None
         reorder = self._reorder.get(ids)
         if reorder is None:
             if len(self._reorder) > 64:
                 self._reorder.clear()
-            reorder = self._reorder[ids] = self._solver.order(ids)
+            known = self.skeleton.marker_map
+            if any(i in known for i in ids):
+                reorder = self._solver.order(ids)
+            else:
+                reorder = self._nothing_seen(ids)
+            self._reorder[ids] = reorder
+        return reorder
+
+    def _nothing_seen(self, ids: tuple[str, ...]) -> Callable[[Any], NDArray[np.float64]]:
+        """A frame naming none of the skeleton's markers still gets its pose (PROTOCOL.md:
+        one per input frame; an absent marker is a marker not seen), held like a frame of
+        NaN. Named markers that are all unknown are counted and reported: a source sending
+        another subject's or marker set's labels would otherwise look merely occluded."""
+        assert self.skeleton is not None
+        n = len(self.skeleton.markers)
+        name = self.skeleton.id
+        expects = list(self.skeleton.marker_labels[:4])
+
+        def reorder(xyz: Any) -> NDArray[np.float64]:
+            if ids:
+                self.counters["unknown_markers_only"] += 1
+                self.last_error = (
+                    f"a frame named none of skeleton {name!r}'s markers (expects "
+                    f"e.g. {expects}, got e.g. {list(ids[:4])}): pose held; wrong skeleton "
+                    "for this source?"
+                )
+            return np.full((n, 3), np.nan)
+
         return reorder
 
     def _track(self, msg: P.Markers, now_ns: int) -> None:
@@ -904,7 +942,9 @@ class Session:
         try:
             skel.save(path)
         except OSError as exc:
-            raise CommandError(f"cannot save the skeleton to {path}: {exc}") from exc
+            # the message, not str(exc): that names the temporary file of the atomic write
+            why = exc.strerror or type(exc).__name__
+            raise CommandError(f"cannot save the skeleton to {path}: {why}") from exc
         return {"path": str(path), "skel": skel.id, "sver": skel.skeleton_version}
 
     def _cmd_load(self, args: Mapping[str, Any]) -> Any:

@@ -120,6 +120,14 @@ def test_retained_status_commands_and_last_will(broker: int) -> None:
             await c.publish(cmd_topic, b"garbage", qos=1)
             r = await _next(c, reply_topic, lambda r, m: r.id == "")
             assert not r.ok and "malformed" in r.error
+            # a zero-length message (what clears a retained one) is nobody's command:
+            # no reply to it, and the next reply is the next command's
+            await c.publish(cmd_topic, b"", qos=1)
+            await c.publish(
+                cmd_topic, P.encode(P.Command(stage=stage, cmd="status", id="a4")), qos=1
+            )
+            r = await _next(c, reply_topic, lambda r, m: True)
+            assert r.id == "a4" and r.ok
             # a path no file system takes once stopped the service; now it is one reply
             bad = P.Command(stage=stage, cmd="load", args={"path": "/tmp/a\x00b"}, id="a3")
             await c.publish(cmd_topic, P.encode(bad), qos=1)

@@ -362,6 +362,14 @@ def test_garbage_is_a_protocol_error(payload: bytes) -> None:
         decode(payload)
 
 
+def test_undecodable_bytes_say_so() -> None:
+    """msgpack's FormatError carries no message; the error must still say something
+    after its colon (it is what a status line and a reply show)."""
+    with pytest.raises(ProtocolError) as info:
+        decode(b"\xc1")
+    assert str(info.value).split(":")[-1].strip()
+
+
 def test_specific_malformations_of_a_markers_frame() -> None:
     good = msgpack.unpackb(encode(_markers50()))
     cases = {

@@ -477,3 +477,57 @@ def test_config_file_then_flags_and_loopback_defaults(tmp_path: Path) -> None:
     assert load_config(f, {"axes": "yup"}).axes == "yup"
     with pytest.raises(ConfigError, match="axes must be one of"):
         load_config(None, {"axes": "z-up-ish"})
+
+
+_ORPHAN_PARENT = """
+import concurrent.futures, multiprocessing, os, sys, time
+from service.server import _lower_priority
+if __name__ == "__main__":
+    pool = concurrent.futures.ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
+    )
+    print(pool.submit(os.getpid).result(), flush=True)
+    pool.submit(time.sleep, 120)  # a long refit in progress
+    time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie waiting for its new parent to reap it."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "\nState:\tZ" not in status
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to watch the worker")
+def test_refit_worker_ends_when_the_service_is_killed(tmp_path: Path) -> None:
+    """A service killed outright (SIGKILL, the OOM killer) cannot shut its pool down; its
+    refit worker must not live on as an orphan burning a core for nobody."""
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    proc = subprocess.Popen(
+        [sys.executable, str(script)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+    )
+    try:
+        assert proc.stdout is not None
+        worker = int(proc.stdout.readline())
+        assert _alive(worker)
+        time.sleep(0.5)  # the sleep task is running in the worker
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 15
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _alive(worker), "the refit worker outlived its service"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()  # type: ignore[union-attr]

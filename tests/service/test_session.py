@@ -481,3 +481,68 @@ def test_poses_and_skeleton_go_out_in_the_consumers_axes(
         np.testing.assert_allclose(expect, p.joints[k], atol=tol)
     for b, nb in zip(doc["bones"], docs[0]["bones"], strict=True):
         assert b["length"] == pytest.approx(nb["length"] * ps.scale)
+
+
+def test_a_faster_old_source_does_not_keep_a_restarted_one_out(take) -> None:  # type: ignore[no-untyped-def]
+    """The restart wait is counted at the rate the new frames declare: after a 2 kHz
+    source, a 120 Hz one restarting its numbering is taken after ``stale_restart_s`` of
+    its own frames, not after that many 2 kHz frames (33 s at 120 Hz)."""
+    s = Session(SessionSettings(stale_restart_s=1.0))
+    m = next(frames(take))
+    for k in range(3000, 3100):
+        s.receive_frame(P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=2000.0), NOW)
+    events = []
+    for f in frames(take, n=200, first_number=0):
+        events += of(P.Event, s.receive_frame(f, NOW))
+    assert [e.event for e in events] == ["source_restarted"]
+    assert s.counters["dropped"] == 119  # one second at 120 Hz, not 2000 frames
+
+
+def test_a_restart_is_also_seen_on_the_clock(take) -> None:  # type: ignore[no-untyped-def]
+    """A source declaring no rate after one that did: stale frames arriving over
+    ``stale_restart_s`` of clock time are a restart even if fewer than the rate implies."""
+    s = Session(SessionSettings(stale_restart_s=2.0))
+    m = next(frames(take))
+    for k in range(1000, 1010):
+        s.receive_frame(P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=2000.0), NOW)
+    events = []
+    for k in range(5):  # one frame every second, no rate
+        msg = P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz)
+        events += of(P.Event, s.receive_frame(msg, NOW + k * 1_000_000_000))
+    assert [e.event for e in events] == ["source_restarted"]
+    assert s.counters["dropped"] == 2  # frames at 0 s and 1 s; the one at 2 s is taken
+
+
+def test_a_frame_naming_no_known_marker_still_gets_a_pose(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """PROTOCOL.md: one pose per input frame, and a marker absent from ``ids`` is not
+    seen. An empty frame, or one naming only labels the skeleton does not have, is a
+    frame where nothing was seen: a held pose, not a solve error. Only foreign labels
+    are counted, with a message that says what the skeleton expects."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    s.take_outgoing()
+    good = list(frames(take, start=600, n=4, first_number=600))
+    poses = of(P.Pose, s.receive_frame(good[0], NOW))
+    empty = P.Markers(frame=601, t_src=1, ids=(), xyz=np.zeros((0, 3), np.float32))
+    poses += of(P.Pose, s.receive_frame(empty, NOW))
+    foreign = P.Markers(frame=602, t_src=2, ids=("X1", "X2"), xyz=np.ones((2, 3), np.float32))
+    poses += of(P.Pose, s.receive_frame(foreign, NOW))
+    poses += of(P.Pose, s.receive_frame(good[3], NOW))
+    assert [p.frame for p in poses] == [600, 601, 602, 603]
+    assert s.counters["solve_errors"] == 0
+    assert s.counters["unknown_markers_only"] == 1
+    assert "X1" in (s.last_error or "") and "wrong skeleton" in (s.last_error or "")
+    assert np.isfinite(poses[-1].joints).all()
+
+
+def test_a_failed_save_names_the_users_path(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    target = tmp_path / "no-such-dir" / "out.json"
+    r = s.receive_command(cmd("save", path=str(target)))
+    assert not r.ok
+    assert str(target) in (r.error or "") and ".tmp" not in (r.error or "")
