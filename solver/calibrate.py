@@ -24,11 +24,15 @@ from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
 from solver.ik import to_skeleton_order
 from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
 from solver.preprocess import (
+    SMOOTH_ABOVE_M,
+    SMOOTH_S,
     check_labels,
     check_rate,
     drop_excursions,
+    marker_noise,
     noisy_columns,
     rarely_seen_columns,
+    smooth_tracks,
     trim_and_select,
     unlabelled_columns,
     validate_markers,
@@ -89,6 +93,8 @@ class FitReport:
     rate: float = 0.0
     unused_markers: dict[str, str] = field(default_factory=dict)
     noise_floor_m: float = 0.0
+    white_noise_m: float = 0.0  # the typical marker's, per axis (preprocess.marker_noise)
+    smoothed_s: float = 0.0  # s.d. of the low-pass the tracks got; 0 when they needed none
     sampling_agreement: float = 1.0
     pair_scores_m: list[list[float]] = field(default_factory=list)
     cut_edges: list[tuple[str, str]] = field(default_factory=list)
@@ -117,6 +123,8 @@ class FitReport:
                 "unused_markers": self.unused_markers,
                 "excursions_removed": self.excursions,
                 "noise_floor_m": self.noise_floor_m,
+                "white_noise_m": self.white_noise_m,
+                "smoothed_s": self.smoothed_s,
                 "sampling_agreement": self.sampling_agreement,
                 "pair_scores_m": self.pair_scores_m,
                 "cut_edges": self.cut_edges,
@@ -175,12 +183,14 @@ def fit_with_report(
     X, removed = drop_excursions(X, rate)
     report.excursions = {labels[j]: n for j, n in removed.items()}
     exclude = {} if settings.use_unlabelled else unlabelled_columns(labels)
-    if not settings.keep_noisy:
-        # judged among the markers that will be fitted: hundreds of short ghost fragments
-        # would otherwise be some markers' "steadiest partners"
-        keep = np.array([j for j in range(X.shape[1]) if j not in exclude], np.intp)
-        if keep.size:
-            noisy = noisy_columns(X[:, keep])
+    # judged among the markers that will be fitted: hundreds of short ghost fragments
+    # would otherwise be some markers' "steadiest partners"
+    keep = np.array([j for j in range(X.shape[1]) if j not in exclude], np.intp)
+    levels = marker_noise(X[:, keep]) if keep.size else None
+    if levels is not None:
+        report.white_noise_m = levels[1]
+        if not settings.keep_noisy:
+            noisy = noisy_columns(X[:, keep], levels)
             exclude = {**{int(keep[j]): why for j, why in noisy.items()}, **exclude}
     cleaned = trim_and_select(X, rate, settings.trim_frames, settings.min_run_s, exclude=exclude)
     report.unused_markers = {labels[j]: why for j, why in cleaned.unused.items()}
@@ -193,6 +203,9 @@ def fit_with_report(
     rare = rarely_seen_columns(cleaned.markers, rate)
     main = np.setdiff1d(np.arange(cleaned.used.size), rare)
     Y = cleaned.markers[:, main]
+    if report.white_noise_m >= SMOOTH_ABOVE_M:
+        Y = smooth_tracks(Y, rate)
+        report.smoothed_s = SMOOTH_S if SMOOTH_S * rate >= 0.5 else 0.0
     used_labels = [labels[j] for j in cleaned.used[main]]
     report.stage_seconds["preprocess"] = time.perf_counter() - t0
     progress("clustering", 0.0)

@@ -450,15 +450,9 @@ NOISE_TRIPLETS = 400  # runs of three consecutive frames the noise is measured o
 _HALF_NORMAL_MEDIAN = 0.6745  # median of |N(0, 1)|
 
 
-def noisy_columns(X: Array) -> dict[int, str]:
-    """Columns whose noise is far above the take's typical noise, with why; none when
-    fewer than two markers would be left.
-
-    Why: one marker with 4 mm of white noise among markers with 1 mm splits off as a body
-    of its own, and the joint fitted to it put the hip 110 mm off (synthetic human, seed
-    0; 3 mm was harmless). Such a marker (a loose marker, one seen by a badly calibrated
-    camera) is not part of any rigid body the data can show, so it is set aside and
-    reported rather than fitted.
+def marker_noise(X: Array) -> tuple[Array, float] | None:
+    """Each marker's white noise (per-axis s.d., metres; NaN where not measurable) and the
+    take's typical marker's; None when fewer than three markers can be measured.
 
     How: motion must not count as noise (a hand at 30 Hz moves centimetres between frames
     with accelerations that a still pelvis does not have), so the measure is the second
@@ -470,7 +464,7 @@ def noisy_columns(X: Array) -> dict[int, str]:
     """
     T, M, _ = X.shape
     if T < 3 or M < 3:
-        return {}
+        return None
     # triplets of consecutive frames spread over the take
     mid = np.unique(np.linspace(1, T - 2, min(T - 2, NOISE_TRIPLETS)).astype(np.intp))
     frames = X[np.stack([mid - 1, mid, mid + 1], axis=1)]  # (K, 3, M, 3)
@@ -495,10 +489,31 @@ def noisy_columns(X: Array) -> dict[int, str]:
         own_pairs = np.nanmedian(np.where(ok, v, np.nan), axis=1)  # (M,) s_m² + a partner's
     known = np.isfinite(own_pairs)
     if known.sum() < 3:
-        return {}
+        return None
     typical_var = 0.5 * float(np.median(own_pairs[known]))
     own = np.sqrt(np.maximum(own_pairs - typical_var, 0.0))
     typical = np.sqrt(typical_var)
+    return np.where(known, own, np.nan), typical
+
+
+def noisy_columns(X: Array, levels: tuple[Array, float] | None = None) -> dict[int, str]:
+    """Columns whose noise is far above the take's typical noise, with why; none when
+    fewer than two markers would be left.
+
+    Why: one marker with 4 mm of white noise among markers with 1 mm splits off as a body
+    of its own, and the joint fitted to it put the hip 110 mm off (synthetic human, seed
+    0; 3 mm was harmless). Such a marker (a loose marker, one seen by a badly calibrated
+    camera) is not part of any rigid body the data can show, so it is set aside and
+    reported rather than fitted. The measure is :func:`marker_noise` (``levels``, when the
+    caller has it already).
+    """
+    M = X.shape[1]
+    if levels is None:
+        levels = marker_noise(X)
+    if levels is None:
+        return {}
+    own, typical = levels
+    known = np.isfinite(own)
     noisy = known & (own > NOISE_FACTOR * typical) & (own - typical > NOISE_EXCESS_M)
     if M - int(noisy.sum()) < 2:
         return {}
@@ -509,3 +524,42 @@ def noisy_columns(X: Array) -> dict[int, str]:
         )
         for j in np.flatnonzero(noisy)
     }
+
+
+SMOOTH_S = 0.015
+"""Gaussian s.d. (seconds) of the low-pass applied to the tracks the fit uses
+(:func:`smooth_tracks`)."""
+SMOOTH_ABOVE_M = 0.0012
+"""Tracks are smoothed when the take's typical marker has this much white noise (per
+axis) or more. Measured on the real 44-marker take with white noise added (and 10 % of
+its samples lost in bursts): unsmoothed, 1.0 mm changed nothing and 1.5 mm merged the
+hips with the torso and hung an arm from the head; smoothed, 2 and 3 mm changed nothing.
+Below the threshold the low-pass is left out because it is not free: it shrinks the
+fastest moments, and on 1 mm synthetic takes it moved single soft-tissue markers between
+one-marker bodies (real-skin case) and lumbar and thigh edges (sparse case). The real
+takes here have 0.02-0.09 mm (their systems filter already)."""
+
+
+def smooth_tracks(X: Array, rate: float, sigma_s: float = SMOOTH_S) -> Array:
+    """A zero-phase Gaussian low-pass of every track, where its whole window is seen.
+
+    Why: camera noise is white, a body's motion is not. Every step of the method measures
+    how a distance *varies*, and white noise adds to that variance on every pair: with
+    2 mm of it the real 44-marker take's hips merged with its torso and two limbs hung
+    from the wrong bodies. A 15 ms Gaussian keeps 87 % of a 5 Hz movement and removes
+    60 % of white noise's s.d.
+
+    Samples whose window (2.5 s.d. either side) is not fully seen are left as they are: a
+    one-sided average next to a gap lags behind a moving marker (12 mm at 1 m/s).
+    """
+    sig = sigma_s * rate
+    if sig < 0.5 or X.shape[0] < 3:
+        return X
+    from scipy.ndimage import gaussian_filter1d, minimum_filter1d
+
+    half = max(1, int(np.ceil(2.5 * sig)))
+    seen = np.all(np.isfinite(X), axis=2)
+    whole = minimum_filter1d(seen.astype(np.uint8), 2 * half + 1, axis=0, mode="constant")
+    filled = np.where(seen[..., None], X, 0.0)
+    smooth = gaussian_filter1d(filled, sig, axis=0, mode="constant", truncate=half / sig)
+    return np.where(whole.astype(bool)[..., None], smooth, X)

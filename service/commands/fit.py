@@ -48,6 +48,11 @@ def summary(skel: Skeleton, report: FitReport) -> str:
         lines.append(f"  joint {j.name}: " + "; ".join(why))
     if report.unused_markers:
         lines.append("markers set aside: " + _grouped(report.unused_markers))
+    if report.smoothed_s > 0:
+        lines.append(
+            f"camera noise {report.white_noise_m * 1e3:.1f} mm (typical marker, per axis): "
+            f"tracks low-passed ({report.smoothed_s * 1e3:.0f} ms Gaussian) before fitting"
+        )
     if report.excursions:
         lines.append(
             "samples removed as label swaps or ghosts (a marker jumping away and back): "

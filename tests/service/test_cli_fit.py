@@ -119,3 +119,23 @@ def test_fit_of_a_short_take_warns(tmp_path, capsys) -> None:
     capsys.readouterr()
     assert main(["fit", str(short), "--out", str(tmp_path / "s.json")]) == 0
     assert "warning: only 4.0 s of motion" in capsys.readouterr().out
+
+
+def test_fit_says_when_it_low_passed_a_noisy_take(chain_c3d, tmp_path, capsys) -> None:
+    """Every rod marker with 2 mm of white noise, through a real TRC: the fit still finds
+    the three rods and the summary says the tracks were filtered and for what noise."""
+    import numpy as np
+
+    from replay_tools.take import load_take
+    from replay_tools.trc import write_trc
+
+    take = load_take(chain_c3d)
+    X = take.markers + np.random.default_rng(1).normal(scale=0.002, size=take.markers.shape)
+    trc = tmp_path / "noisy.trc"
+    write_trc(trc, X, list(take.labels), take.rate)
+    rep = tmp_path / "r.json"
+    assert main(["fit", str(trc), "--out", str(tmp_path / "a.json"), "--report", str(rep)]) == 0
+    out = capsys.readouterr().out
+    assert "3 bodies" in out and "low-passed (15 ms Gaussian)" in out, out
+    assert "camera noise 2." in out
+    assert json.loads(rep.read_text())["smoothed_s"] == pytest.approx(0.015)

@@ -9,7 +9,9 @@ from replay_tools.synth import make_case
 from solver.calibrate import FitSettings, fit_with_report
 from solver.preprocess import (
     drop_excursions,
+    marker_noise,
     noisy_columns,
+    smooth_tracks,
     trim_and_select,
     unlabelled_columns,
 )
@@ -294,3 +296,54 @@ def test_fit_sets_a_noisy_marker_aside() -> None:
         assert len({seg[lab] for lab in b.markers}) == 1, b.markers
     assert m.joint_errors_mm["hip_l"] <= 15.0, m.joint_errors_mm
     assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
+
+
+def test_smoothing_takes_out_white_noise_keeps_motion_and_never_lags_at_a_gap() -> None:
+    """A 2 Hz swing of 10 cm with 2 mm of white noise: after the low-pass the error to
+    the true track is under half the noise; next to a gap (where a one-sided average
+    would lag behind the moving marker) the samples are the raw ones; unseen stays NaN."""
+    rate = 120.0
+    t = np.arange(1200) / rate
+    true = np.zeros((t.size, 2, 3))
+    true[:, 0, 0] = 0.1 * np.sin(2 * np.pi * 2.0 * t)
+    true[:, 1, 1] = 0.05 * np.sin(2 * np.pi * 0.7 * t)
+    noisy = true + np.random.default_rng(0).normal(scale=0.002, size=true.shape)
+    noisy[600:650, 0] = np.nan
+    out = smooth_tracks(noisy, rate)
+    assert np.isnan(out[600:650, 0]).all() and np.isfinite(out[:600]).all()
+    inner = np.r_[10:590, 660:1190]
+    err = np.sqrt(np.mean((out[inner] - true[inner]) ** 2))
+    assert err < 0.5 * 0.002, err
+    # the swing itself survives: amplitude within 3 %
+    assert 0.097 <= np.abs(out[inner, 0, 0]).max() <= 0.103
+    near = np.r_[596:600, 650:654]  # within the kernel's reach of the gap
+    np.testing.assert_array_equal(out[near, 0], noisy[near, 0])
+    # a low rate (the kernel under half a frame) is left alone
+    np.testing.assert_array_equal(smooth_tracks(noisy[::4], 30.0), noisy[::4])
+
+
+def test_camera_noise_is_measured_and_only_a_noisy_take_is_smoothed() -> None:
+    """2 mm of camera noise is measured as 2 mm and the tracks are low-passed; the 1 mm
+    take, which the fit handles as it is, is left alone."""
+    noisy = make_case("human", seed=0, duration=15, noise=0.002)
+    levels = marker_noise(noisy.take.markers)
+    assert levels is not None and 0.0017 <= levels[1] <= 0.0023, levels[1]
+    _, report = fit_with_report(noisy.take.markers, noisy.take.rate, noisy.take.labels)
+    assert report.smoothed_s > 0 and report.to_dict()["white_noise_m"] > 0.0017
+    plain = make_case("human", seed=0, duration=15)
+    _, report = fit_with_report(plain.take.markers, plain.take.rate, plain.take.labels)
+    assert report.smoothed_s == 0 and 0.0008 <= report.white_noise_m <= 0.0012
+
+
+@pytest.mark.parametrize("seed", [3])
+def test_occluded_noisy_take_is_clustered_exactly(seed: int) -> None:
+    """15 % occlusion and 2 mm of camera noise, seed 3: two markers changed body, two
+    edges were wrong (ARI 0.96) and a joint was 55 mm off (6.7 mm median) before the
+    tracks were low-passed; now exact, 4.1 mm median and 10.6 mm worst."""
+    synth = make_case("human_occluded", seed=seed)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
+    errs = np.array(list(m.joint_errors_mm.values()))
+    assert np.median(errs) <= 5.0 and errs.max() <= 15.0, m.joint_errors_mm

@@ -54,6 +54,35 @@ def test_fullbody_17_groups(real_data_dir) -> None:
     assert _ari(take, skel, _groups(real_data_dir, name)) == pytest.approx(1.0)
 
 
+def test_fullbody_with_camera_noise_and_occlusion_keeps_bodies_and_tree(real_data_dir) -> None:
+    """The real 44-marker take with 2 mm of white noise and 10 % of its samples lost in
+    0.1-0.5 s bursts, as a cheaper or unfiltered system would give it: as many bodies as
+    from the clean take, and every edge between neighbouring segments of the file's tree.
+    Before the tracks were low-passed the hips merged with the torso, an upper arm hung
+    from the head and one thigh from the other."""
+    name = "jointloc_fullbody_44Markers_clean_120fps"
+    take = read_c3d(real_data_dir / f"{name}.c3d")
+    doc = json.loads((real_data_dir / f"{name}.groups.json").read_text())
+    groups = doc["groups"]
+    rng = np.random.default_rng(0)
+    X = take.markers + rng.normal(scale=0.002, size=take.markers.shape)
+    F, M, _ = X.shape
+    for _ in range(int(0.10 * F * M / (0.3 * take.rate))):
+        m, n = rng.integers(M), int(rng.uniform(0.1, 0.5) * take.rate)
+        s = rng.integers(0, F - n)
+        X[s : s + n, m] = np.nan
+    skel, report = fit_with_report(X, take.rate, take.labels)
+    assert report.smoothed_s > 0
+    assert _ari(take, skel, groups) >= 0.7
+    assert len(skel.bodies) >= 15
+    group_of = {take.labels[i]: g for g, idx in groups.items() for i in idx}
+    near = {frozenset(e) for e in doc["probable_tree_edges"]}
+    for j in skel.joints:
+        a = {group_of[m] for m in skel.bodies[skel.body_index[j.parent]].markers}
+        b = {group_of[m] for m in skel.bodies[skel.body_index[j.child]].markers}
+        assert any(frozenset((x, y)) in near for x in a for y in b), (sorted(a), sorted(b))
+
+
 @pytest.fixture(scope="module")
 def numediart(real_data_dir):
     return _fit(real_data_dir, "numediart_03_rolling")
