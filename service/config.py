@@ -11,6 +11,7 @@ level of the file or in a ``[serve]`` table::
     zmq_pub = "tcp://127.0.0.1:5560"
     zmq_cmd = "tcp://127.0.0.1:5561"
     osc_out = ["127.0.0.1:9001"]
+    vmc_out = ["127.0.0.1:39539"]
     mqtt = "mqtt://127.0.0.1:1883"
     window = 60.0
 
@@ -60,6 +61,8 @@ class ServeConfig:
     zmq_pub: str = "tcp://127.0.0.1:5560"
     zmq_cmd: str = "tcp://127.0.0.1:5561"
     osc_out: tuple[tuple[str, int], ...] = ()
+    vmc_out: tuple[tuple[str, int], ...] = ()  # VMC protocol targets (service.vmc)
+    vmc_hz: float = 60.0  # VMC receivers animate at display rate: decimated to this
     mqtt: MqttTarget | None = None
     mqtt_pose_hz: float = 0.0
     window: float = 60.0
@@ -121,7 +124,7 @@ def _coerce(key: str, v: Any) -> Any:
         if not isinstance(v, list | tuple) or not all(isinstance(a, str) for a in v):
             raise ConfigError(f"{key} must be a list of ZeroMQ addresses, got {v!r}")
         return tuple(v)
-    if key == "osc_out":
+    if key in ("osc_out", "vmc_out"):
         if isinstance(v, str):
             v = [v]
         if not isinstance(v, list | tuple):
@@ -166,7 +169,7 @@ def _coerce(key: str, v: Any) -> Any:
         if w > MAX_WINDOW_S:  # the calibrator allocates its whole window up front
             raise ConfigError(f"window must be at most {MAX_WINDOW_S:g} s, got {v!r}")
         return w
-    if key in ("rate", "status_interval", "refit_every"):
+    if key in ("rate", "status_interval", "refit_every", "vmc_hz"):
         return _pos_float(v, key)
     if key in ("min_seconds", "mqtt_pose_hz"):
         return _pos_float(v, key, zero_ok=True)

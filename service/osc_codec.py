@@ -61,6 +61,7 @@ __all__ = [
     "encode_pose_packets",
     "encode_pose_packets_reference",
     "markers_from_osc_args",
+    "pack_bundles",
     "parse_packet",
 ]
 
@@ -336,6 +337,12 @@ def _frame_prefix() -> bytes:
 
 _FRAME_PREFIX = _frame_prefix()
 _BUNDLE_START = bytes(OscBundleBuilder(IMMEDIATELY).build().dgram)  # "#bundle\0" + timetag
+
+
+def pack_bundles(msgs: Iterable[bytes], max_bytes: int = MAX_BUNDLE_BYTES) -> list[bytes]:
+    """Encoded OSC messages into as few bundles under ``max_bytes`` as keep each whole
+    (the VMC output shares the bundling of the pose output)."""
+    return _bundles_fast(msgs, max_bytes)
 
 
 def _bundles_fast(msgs: Iterable[bytes], max_bytes: int) -> list[bytes]:

@@ -54,6 +54,9 @@ from service import protocol as P
 from service.config import ServeConfig
 from service.session import Outgoing, RefitRequest, Session, readable_id, refit_job
 from service.states import State
+from service.vmc import VmcEncoder
+from solver.humanoid import NotHumanoidError, map_humanoid
+from solver.skeleton import Skeleton
 
 __all__ = ["Server", "run_server"]
 
@@ -150,6 +153,9 @@ class Server:
         self._mqtt_seq = P.Sequencer()
         self._transports: list[asyncio.DatagramTransport] = []
         self._osc_out: asyncio.DatagramTransport | None = None
+        self._vmc: VmcEncoder | None = None
+        self._vmc_for: tuple[str, int] | None = None  # (skeleton id, version) it was built for
+        self._last_vmc = 0.0
         self._mqtt_q: asyncio.Queue[tuple[str, bytes, int, bool]] = asyncio.Queue(256)
         self._mqtt_connected = False
         self._last_mqtt_pose = 0.0
@@ -219,16 +225,19 @@ class Server:
                 )
                 self._transports.append(tr)
                 self.endpoints["osc_in"] = tr.get_extra_info("sockname")[1]
-            if cfg.osc_out:
+            if cfg.osc_out or cfg.vmc_out:
                 # send-only; bound to loopback unless a destination is on another host,
                 # so the default set-up has nothing on a public interface
-                local = all(_is_loopback(h) for h, _ in cfg.osc_out)
+                local = all(_is_loopback(h) for h, _ in (*cfg.osc_out, *cfg.vmc_out))
                 tr, _ = await loop.create_datagram_endpoint(
                     asyncio.DatagramProtocol, local_addr=("127.0.0.1" if local else "0.0.0.0", 0)
                 )
                 self._transports.append(tr)
                 self._osc_out = tr
-                self.endpoints["osc_out"] = [f"{h}:{p}" for h, p in cfg.osc_out]
+                if cfg.osc_out:
+                    self.endpoints["osc_out"] = [f"{h}:{p}" for h, p in cfg.osc_out]
+                if cfg.vmc_out:
+                    self.endpoints["vmc_out"] = [f"{h}:{p}" for h, p in cfg.vmc_out]
             if cfg.mqtt:
                 self.endpoints["mqtt"] = f"mqtt://{cfg.mqtt.host}:{cfg.mqtt.port}"
         except BaseException:
@@ -400,7 +409,9 @@ class Server:
     def _publish_pose(self, pose: P.Pose) -> None:
         self._send_zmq(pose, "pose")
         skel = self.session.skeleton
-        if self._osc_out is not None and skel is not None:
+        if self._osc_out is not None and skel is not None and self.config.vmc_out:
+            self._send_vmc(pose, skel)
+        if self._osc_out is not None and skel is not None and self.config.osc_out:
             try:
                 packets = osc_codec.encode_pose_packets(pose, skel.body_names)
             except ValueError as exc:  # frame beyond int32 etc.
@@ -417,6 +428,35 @@ class Server:
                 self._mqtt_put(
                     P.topic(self.config.stage, "pose"), self._mqtt_encode(pose), 0, False
                 )
+
+    def _send_vmc(self, pose: P.Pose, skel: Skeleton) -> None:
+        """The pose as VMC bundles (service.vmc), at ``vmc_hz``. The humanoid mapping is
+        made once per skeleton; a skeleton that is not a humanoid's is said once, as a
+        warning event, and sends nothing."""
+        now = time.monotonic()
+        if now - self._last_vmc < 1.0 / self.config.vmc_hz:
+            return
+        self._last_vmc = now
+        key = (skel.id, skel.skeleton_version)
+        if self._vmc_for != key:
+            self._vmc_for = key
+            try:
+                self._vmc = VmcEncoder(skel, map_humanoid(skel), self.config.axes)
+            except NotHumanoidError as exc:
+                self._vmc = None
+                msg = f"no VMC output for skeleton {skel.id!r}: {exc}"
+                log.warning(msg)
+                self._publish(P.Event(stage=self.config.stage, event="warning", message=msg))
+        if self._vmc is None or self._osc_out is None:
+            return
+        try:
+            packets = self._vmc.encode(pose)
+        except Exception as exc:  # one pose's output, never the service
+            self.bad_input(f"cannot send pose over VMC: {exc}")
+            return
+        for host, port in self.config.vmc_out:
+            for pkt in packets:
+                self._osc_out.sendto(pkt, (host, port))
 
     async def _xpub_watch(self) -> None:
         """A new subscriber gets the current skeleton and status at once (sent to all

@@ -25,6 +25,8 @@ _FLAGS = (
     "zmq_pub",
     "zmq_cmd",
     "osc_out",
+    "vmc_out",
+    "vmc_hz",
     "mqtt",
     "mqtt_pose_hz",
     "window",
@@ -83,6 +85,19 @@ def register(subparsers: Any) -> None:
         metavar="HOST:PORT",
         action="append",
         help="send per-body OSC bundles to this target (repeatable)",
+    )
+    a(
+        "--vmc-out",
+        metavar="HOST:PORT",
+        action="append",
+        help="send the pose as VMC protocol (humanoid bones, Unity axes) to this target "
+        "(repeatable; VMC receivers listen on 39539)",
+    )
+    a(
+        "--vmc-hz",
+        metavar="HZ",
+        type=float,
+        help="VMC output rate (default 60; poses in between are not sent)",
     )
     a(
         "--mqtt",

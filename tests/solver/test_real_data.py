@@ -153,3 +153,19 @@ def test_numediart_clusters_follow_segment_names(numediart) -> None:
             agree += len(set(bodies)) == 1
     assert total >= 3
     assert agree / total >= 0.75, (agree, total)
+
+
+def test_numediart_humanoid_sides_read_through_the_subject_prefix(numediart) -> None:
+    """Every label starts with the subject's "L" (``LL_TH2`` left thigh, ``LR_TH1``
+    right): the side is read after it, and the rolling performer's limbs get their own
+    side's humanoid roles."""
+    from solver.humanoid import map_humanoid
+
+    _, skel, _ = numediart
+    hm = map_humanoid(skel)
+    assert hm.sides_from == "labels"
+    for role, body in hm.roles.items():
+        labels = skel.bodies[skel.body_index[body]].markers
+        if role.startswith(("Left", "Right")):
+            side = "L" if role.startswith("Left") else "R"
+            assert all(m[1] == side for m in labels if m[2:3] in ("_", "-")), (role, labels)
