@@ -9,6 +9,7 @@ from typing import Any
 
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, FitSettings, fit_with_report
+from solver.humanoid import NotHumanoidError, map_humanoid
 from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
 
@@ -29,9 +30,11 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             "moving every joint through its range (bodies and tree from a short take may be "
             "wrong)"
         )
+    role = humanoid_roles(skel)
     for b in skel.bodies:
         parent = b.parent or "(root)"
-        lines.append(f"  {b.name:<5} <- {parent:<7} markers: {' '.join(b.markers)}")
+        name = f"{b.name} {role[b.name]}" if b.name in role else b.name
+        lines.append(f"  {name:<19} <- {parent:<7} markers: {' '.join(b.markers)}")
     if skel.bones:
         lines.append("bones (m): " + ", ".join(f"{b.body} {b.length:.3f}" for b in skel.bones))
     weak = [j for j in skel.joints if not j.identifiable or j.coverage < 0.5 or j.hinge_axis]
@@ -68,6 +71,15 @@ def summary(skel: Skeleton, report: FitReport) -> str:
     return "\n".join(lines)
 
 
+def humanoid_roles(skel: Skeleton) -> dict[str, str]:
+    """Body name -> humanoid role (``LeftUpperLeg``...; solver.humanoid), or nothing for a
+    skeleton that is not a humanoid's: a person reads a summary by segments, not ``b7``."""
+    try:
+        return {body: role for role, body in map_humanoid(skel).roles.items()}
+    except NotHumanoidError:
+        return {}
+
+
 def _grouped(why_of: dict[str, str], show: int = 6) -> str:
     """``label (why)`` for a few; a reason shared by many labels (hundreds of unlabelled
     fragments in a raw export) once, with a count and the first labels."""
@@ -101,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
     doc: dict[str, Any] = report.to_dict()
     doc["source"] = str(args.recording)
     doc["reader_notes"] = list(take.notes)
+    doc["humanoid_roles"] = humanoid_roles(skel)  # body -> role; {} when not a humanoid
     if args.report:
         Path(args.report).write_text(json.dumps(doc, indent=1), encoding="utf-8")
     if take.notes:  # what the reader inferred or fixed (units, gaps, model outputs...)

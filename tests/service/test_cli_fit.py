@@ -33,6 +33,7 @@ def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> 
     rep = json.loads(report_path.read_text())
     assert {"clustering", "topology", "joints", "rigid_skeleton"} <= set(rep["stage_seconds"])
     assert len(rep["joints"]) == 2 and all("identifiable" in j for j in rep["joints"])
+    assert rep["humanoid_roles"] == {}  # three rods are not a person
 
 
 @pytest.mark.parametrize(
@@ -139,3 +140,17 @@ def test_fit_says_when_it_low_passed_a_noisy_take(chain_c3d, tmp_path, capsys) -
     assert "3 bodies" in out and "low-passed (15 ms Gaussian)" in out, out
     assert "camera noise 2." in out
     assert json.loads(rep.read_text())["smoothed_s"] == pytest.approx(0.015)
+
+
+def test_fit_summary_names_a_persons_bodies_by_role(tmp_path, capsys) -> None:
+    """A person's bodies are listed with their humanoid roles, and report.json maps them."""
+    take = tmp_path / "human.c3d"
+    assert main(["synth", "human", "--out", str(take), "--duration", "15"]) == 0
+    capsys.readouterr()
+    rep = tmp_path / "r.json"
+    assert main(["fit", str(take), "--out", str(tmp_path / "s.json"), "--report", str(rep)]) == 0
+    out = capsys.readouterr().out
+    thigh = next(line for line in out.splitlines() if "LTHI1" in line and "markers:" in line)
+    assert "LeftUpperLeg" in thigh, out
+    roles = json.loads(rep.read_text())["humanoid_roles"]
+    assert sorted(roles.values())[:3] == ["Chest", "Head", "Hips"] and len(roles) == 18
