@@ -1,7 +1,8 @@
 """``bonestream demo``: the service and a synthetic subject, live, on this machine.
 
 Starts the service in-process (ZeroMQ on loopback, OS-chosen ports), replays
-``make_case("human")`` into its PULL socket from a thread, and watches its output like any
+``make_case("human")`` (or ``--recording FILE``, looped when shorter than ``--duration``)
+into its PULL socket from a thread, and watches its output like any
 consumer would: calibration progress first, then live figures once per second (frames in
 and out per second, latency inside the service and end to end, marker residual).
 """
@@ -28,9 +29,9 @@ def register(subparsers: Any) -> None:
         "demo",
         help="run the service on a synthetic subject and show calibration, then live figures",
         description=(
-            "Start the live service in-process, replay a synthetic human subject into it "
-            "over ZeroMQ on loopback, and show calibration progress and then live figures "
-            "(frames in/out per second, latency, residual)."
+            "Start the live service in-process, replay a synthetic human subject (or a "
+            "recording, --recording) into it over ZeroMQ on loopback, and show calibration "
+            "progress and then live figures (frames in/out per second, latency, residual)."
         ),
     )
     p.add_argument(
@@ -69,6 +70,12 @@ def register(subparsers: Any) -> None:
         "operator would (default 45; 0 = never)",
     )
     p.add_argument("--seed", type=int, default=0, help="synthetic subject seed (default 0)")
+    p.add_argument(
+        "--recording",
+        metavar="FILE",
+        help="replay this C3D, TRC or MCAP take instead of the synthetic subject (looped, "
+        "frame numbers running on, when shorter than --duration)",
+    )
     p.set_defaults(func=run)
 
 
@@ -111,8 +118,15 @@ async def _demo(args: argparse.Namespace) -> int:
     # that from adding milliseconds to the service's latency in this single process.
     sys.setswitchinterval(0.0005)
     out = sys.stdout
-    print(f"generating {args.duration:g} s of a synthetic human subject ...", file=out, flush=True)
-    take = make_case("human", seed=args.seed, duration=args.duration).take
+    if args.recording:
+        from replay_tools.take import load_take
+
+        take = load_take(args.recording)
+        print(f"read {args.recording}: {take.n_frames / take.rate:.1f} s", file=out, flush=True)
+    else:
+        print(f"generating {args.duration:g} s of a synthetic human subject ...", file=out)
+        take = make_case("human", seed=args.seed, duration=args.duration).take
+    loop = take.n_frames / take.rate < args.duration
     cfg = load_config(
         None,
         {
@@ -138,12 +152,13 @@ async def _demo(args: argparse.Namespace) -> int:
     locked_by_us = False
     await asyncio.sleep(0.2)
     sender = _TimedSender(ZmqPushSender(ep["zmq_pull"], linger_s=0))
-    replayer = Replayer(take, sender, speed=args.speed)
+    replayer = Replayer(take, sender, speed=args.speed, loop=loop)
+    wall_s = args.duration / args.speed if loop else replayer.duration_s
     rstop = threading.Event()
     print(
         f"service: pub {ep['zmq_pub']}  cmd {ep['zmq_cmd']}  pull {ep['zmq_pull']}\n"
         f"replaying {take.n_frames} frames, {take.n_markers} markers at {take.rate:g} Hz, "
-        f"speed {args.speed:g} ({replayer.duration_s:.0f} s wall)",
+        f"speed {args.speed:g} ({wall_s:.0f} s wall{', looped' if loop else ''})",
         file=out,
         flush=True,
     )
@@ -160,6 +175,8 @@ async def _demo(args: argparse.Namespace) -> int:
     all_e2e: list[int] = []
     try:
         while not replay.done() or time.monotonic() - t0 < 0.5:
+            if loop and time.monotonic() - t0 >= wall_s:
+                break
             try:
                 first = await asyncio.wait_for(sub.recv_multipart(), 0.25)
             except TimeoutError:
