@@ -67,6 +67,7 @@ from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
 from solver.errors import SkeletonFileError, SolverError
+from solver.humanoid import NotHumanoidError, map_humanoid
 from solver.pose import PoseFrame
 from solver.preprocess import UNLABELLED
 from solver.skeleton import Skeleton
@@ -290,6 +291,8 @@ class Session:
         # set by the shell (it owns the event loop); reported in ``status``
         self.loop_lag_ms: dict[str, float] | None = None
         self._outbox: list[Outgoing] = []
+        self._roles: dict[str, str] = {}
+        self._roles_for: tuple[str, int] | None = None
         self._newest: int | None = None
         self._stale_run = 0
         self._stale_since_ns = 0
@@ -369,7 +372,24 @@ class Session:
         doc = self.skeleton.to_dict()
         if self._axes.name != "native":
             doc = convert_skeleton_doc(doc, self._axes)
+        roles = self._humanoid_roles()
+        if roles:  # which body is the LeftUpperLeg: what a consumer's retargeting needs
+            doc["humanoid"] = roles
         return P.SkeletonMessage(stage=self.settings.stage, doc=doc)
+
+    def _humanoid_roles(self) -> dict[str, str]:
+        """Role -> body name (solver.humanoid), made once per skeleton; {} when the tree is
+        not a humanoid's."""
+        skel = self.skeleton
+        assert skel is not None
+        key = (skel.id, skel.skeleton_version)
+        if self._roles_for != key:
+            self._roles_for = key
+            try:
+                self._roles = dict(map_humanoid(skel).roles)
+            except NotHumanoidError:
+                self._roles = {}
+        return self._roles
 
     def status_message(self) -> P.Status:
         """The status right now (also the ``status`` command's result)."""

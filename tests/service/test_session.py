@@ -333,6 +333,10 @@ def test_load_tracks_save_round_trips_and_state_dir_resumes(take, skeleton, tmp_
     sk = of(P.SkeletonMessage, s.take_outgoing())
     assert len(sk) == 1
     assert Skeleton.from_dict(sk[0].doc).bodies == skeleton.bodies
+    # the document names a person's bodies by humanoid role, for a consumer's retargeting
+    roles = sk[0].doc["humanoid"]
+    thigh = skeleton.bodies[skeleton.body_index[roles["LeftUpperLeg"]]]
+    assert len(roles) == 18 and "LTHI1" in thigh.markers
 
     poses = []
     for m in frames(take, start=600, n=60, first_number=600):
