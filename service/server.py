@@ -442,9 +442,10 @@ class Server:
             self._vmc_for = key
             try:
                 self._vmc = VmcEncoder(skel, map_humanoid(skel), self.config.axes)
-            except NotHumanoidError as exc:
+            except Exception as exc:  # NotHumanoidError says why; anything else: a bug, logged
                 self._vmc = None
-                msg = f"no VMC output for skeleton {skel.id!r}: {exc}"
+                why = str(exc) if isinstance(exc, NotHumanoidError) else repr(exc)
+                msg = f"no VMC output for skeleton {skel.id!r}: {why}"
                 log.warning(msg)
                 self._publish(P.Event(stage=self.config.stage, event="warning", message=msg))
         if self._vmc is None or self._osc_out is None:

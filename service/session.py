@@ -389,6 +389,9 @@ class Session:
                 self._roles = dict(map_humanoid(skel).roles)
             except NotHumanoidError:
                 self._roles = {}
+            except Exception as exc:  # an annotation: never the reason a skeleton is not sent
+                self._roles = {}
+                self.last_error = f"humanoid roles of skeleton {skel.id!r}: {exc!r}"
         return self._roles
 
     def status_message(self) -> P.Status:

@@ -78,6 +78,8 @@ def humanoid_roles(skel: Skeleton) -> dict[str, str]:
         return {body: role for role, body in map_humanoid(skel).roles.items()}
     except NotHumanoidError:
         return {}
+    except Exception:  # an annotation of the summary: never the reason a fit fails
+        return {}
 
 
 def _grouped(why_of: dict[str, str], show: int = 6) -> str:
