@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from solver.errors import BadInputError, TooFewFramesError
 
@@ -546,8 +547,8 @@ def smooth_tracks(X: Array, rate: float, sigma_s: float = SMOOTH_S) -> Array:
     Why: camera noise is white, a body's motion is not. Every step of the method measures
     how a distance *varies*, and white noise adds to that variance on every pair: with
     2 mm of it the real 44-marker take's hips merged with its torso and two limbs hung
-    from the wrong bodies. A 15 ms Gaussian keeps 87 % of a 5 Hz movement and removes
-    60 % of white noise's s.d.
+    from the wrong bodies. A 15 ms Gaussian keeps 89 % of a 5 Hz movement and removes
+    60 % of white noise's s.d. at 120 Hz
 
     Samples whose window (2.5 s.d. either side) is not fully seen are left as they are: a
     one-sided average next to a gap lags behind a moving marker (12 mm at 1 m/s).
@@ -555,8 +556,6 @@ def smooth_tracks(X: Array, rate: float, sigma_s: float = SMOOTH_S) -> Array:
     sig = sigma_s * rate
     if sig < 0.5 or X.shape[0] < 3:
         return X
-    from scipy.ndimage import gaussian_filter1d, minimum_filter1d
-
     half = max(1, int(np.ceil(2.5 * sig)))
     seen = np.all(np.isfinite(X), axis=2)
     whole = minimum_filter1d(seen.astype(np.uint8), 2 * half + 1, axis=0, mode="constant")
