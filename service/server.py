@@ -55,7 +55,6 @@ from service.config import ServeConfig
 from service.session import Outgoing, RefitRequest, Session, readable_id, refit_job
 from service.states import State
 from service.vmc import VmcEncoder
-from solver.humanoid import NotHumanoidError, map_humanoid
 from solver.skeleton import Skeleton
 
 __all__ = ["Server", "run_server"]
@@ -440,11 +439,13 @@ class Server:
         key = (skel.id, skel.skeleton_version)
         if self._vmc_for != key:
             self._vmc_for = key
+            hm = self.session.humanoid()
+            why = self.session.humanoid_problem
             try:
-                self._vmc = VmcEncoder(skel, map_humanoid(skel), self.config.axes)
-            except Exception as exc:  # NotHumanoidError says why; anything else: a bug, logged
-                self._vmc = None
-                why = str(exc) if isinstance(exc, NotHumanoidError) else repr(exc)
+                self._vmc = None if hm is None else VmcEncoder(skel, hm, self.config.axes)
+            except Exception as exc:  # a bug, logged: never the end of the other outputs
+                self._vmc, why = None, repr(exc)
+            if self._vmc is None:
                 msg = f"no VMC output for skeleton {skel.id!r}: {why}"
                 log.warning(msg)
                 self._publish(P.Event(stage=self.config.stage, event="warning", message=msg))

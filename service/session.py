@@ -67,7 +67,7 @@ from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
 from solver.errors import SkeletonFileError, SolverError
-from solver.humanoid import NotHumanoidError, map_humanoid
+from solver.humanoid import HumanoidMap, NotHumanoidError, map_humanoid
 from solver.pose import PoseFrame
 from solver.preprocess import UNLABELLED
 from solver.skeleton import Skeleton
@@ -291,8 +291,9 @@ class Session:
         # set by the shell (it owns the event loop); reported in ``status``
         self.loop_lag_ms: dict[str, float] | None = None
         self._outbox: list[Outgoing] = []
-        self._roles: dict[str, str] = {}
-        self._roles_for: tuple[str, int] | None = None
+        self._humanoid: HumanoidMap | None = None
+        self._humanoid_for: tuple[str, int] | None = None
+        self.humanoid_problem = ""  # why the current skeleton has no humanoid map
         self._newest: int | None = None
         self._stale_run = 0
         self._stale_since_ns = 0
@@ -372,27 +373,30 @@ class Session:
         doc = self.skeleton.to_dict()
         if self._axes.name != "native":
             doc = convert_skeleton_doc(doc, self._axes)
-        roles = self._humanoid_roles()
-        if roles:  # which body is the LeftUpperLeg: what a consumer's retargeting needs
-            doc["humanoid"] = roles
+        hm = self.humanoid()
+        if hm is not None:  # which body is the LeftUpperLeg: what a consumer's retargeting needs
+            doc["humanoid"] = dict(hm.roles)
         return P.SkeletonMessage(stage=self.settings.stage, doc=doc)
 
-    def _humanoid_roles(self) -> dict[str, str]:
-        """Role -> body name (solver.humanoid), made once per skeleton; {} when the tree is
-        not a humanoid's."""
+    def humanoid(self) -> HumanoidMap | None:
+        """The current skeleton's humanoid roles and T-pose turns (solver.humanoid), made
+        once per skeleton for the skeleton document and the VMC output; None, with
+        :attr:`humanoid_problem` saying why, when the tree is not a humanoid's."""
         skel = self.skeleton
-        assert skel is not None
+        if skel is None:
+            return None
         key = (skel.id, skel.skeleton_version)
-        if self._roles_for != key:
-            self._roles_for = key
+        if self._humanoid_for != key:
+            self._humanoid_for = key
+            self._humanoid, self.humanoid_problem = None, ""
             try:
-                self._roles = dict(map_humanoid(skel).roles)
-            except NotHumanoidError:
-                self._roles = {}
+                self._humanoid = map_humanoid(skel)
+            except NotHumanoidError as exc:
+                self.humanoid_problem = str(exc)
             except Exception as exc:  # an annotation: never the reason a skeleton is not sent
-                self._roles = {}
+                self.humanoid_problem = repr(exc)
                 self.last_error = f"humanoid roles of skeleton {skel.id!r}: {exc!r}"
-        return self._roles
+        return self._humanoid
 
     def status_message(self) -> P.Status:
         """The status right now (also the ``status`` command's result)."""

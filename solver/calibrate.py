@@ -204,8 +204,9 @@ def fit_with_report(
     main = np.setdiff1d(np.arange(cleaned.used.size), rare)
     Y = cleaned.markers[:, main]
     if report.white_noise_m >= SMOOTH_ABOVE_M:
-        Y = smooth_tracks(Y, rate)
-        report.smoothed_s = SMOOTH_S if SMOOTH_S * rate >= 0.5 else 0.0
+        smoothed = smooth_tracks(Y, rate)  # the same array back where the rate is too low
+        report.smoothed_s = SMOOTH_S if smoothed is not Y else 0.0
+        Y = smoothed
     used_labels = [labels[j] for j in cleaned.used[main]]
     report.stage_seconds["preprocess"] = time.perf_counter() - t0
     progress("clustering", 0.0)

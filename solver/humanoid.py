@@ -39,7 +39,6 @@ its chain, or to its markers for a hand); hips, feet, toes and head take the hea
 from __future__ import annotations
 
 import os
-import re
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -304,10 +303,6 @@ def _path(adj: list[list[int]], a: int, b: int) -> list[int]:
     return out[::-1]
 
 
-_LEFT = re.compile(r"^(L(?=[A-Z0-9_.\-])|left|l_)", re.IGNORECASE)
-_RIGHT = re.compile(r"^(R(?=[A-Z0-9_.\-])|right|r_)", re.IGNORECASE)
-
-
 def _side_vote(labels: Sequence[str]) -> int:
     """+1 if the labels say left, -1 right, 0 undecided. ``LKNE``, ``L_knee``, ``LeftFoot``
     and ``A:LTHI`` say left; ``Lumbar`` and ``LowerBack`` say nothing (an ``L`` then a
@@ -315,15 +310,13 @@ def _side_vote(labels: Sequence[str]) -> int:
     score = 0
     for lab in labels:
         base = lab.rsplit(":", 1)[-1]
-        first_cap = base[:1].isupper() and (len(base) < 2 or not base[1].islower())
         word = base.lower()
-        left = (base[:1] == "L" and first_cap and bool(_LEFT.match(base))) or word.startswith(
-            ("left", "l_")
-        )
-        right = (base[:1] == "R" and first_cap and bool(_RIGHT.match(base))) or word.startswith(
-            ("right", "r_")
-        )
-        score += int(left) - int(right)
+        if word.startswith(("left", "l_")):
+            score += 1
+        elif word.startswith(("right", "r_")):
+            score -= 1
+        elif base[:1] in ("L", "R") and len(base) > 1 and not base[1].islower():
+            score += 1 if base[0] == "L" else -1
     return int(np.sign(score))
 
 
