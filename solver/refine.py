@@ -56,6 +56,15 @@ HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations belo
 MAX_SLIDE_M = 0.15
 POST_SLIDE_ITERATIONS = 2  # plain refinement steps after the hinge slide
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
+MIN_HINGE_MARKERS = 2
+"""Markers each of the two bodies needs for its hinge to be tested. Two are enough: the
+IK fixes a two-marker body's spin about its marker line by its joints, which its
+neighbours' markers place. Measured on the ``two_per_limb`` case (two markers per limb
+segment, as Plug-in Gait has on the thigh, shank and foot), seeds 0-3: with three
+required, elbows and knees stayed 20-120 mm off along their axes; with two, the median
+joint error 6.2/8.1/5.2/17.7 -> 5.5/6.1/5.0/13.9 mm, worst 48/78/36/122 -> 45/74/31/88 mm
+(what is left are hinges whose two-marker rotations look less hinge-like than
+:data:`HINGE_RATIO`, and ankles). Full marker sets are unchanged."""
 REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
 REFINE_ITERATIONS = 8
 OVER_RELAXATION = 1.5
@@ -385,8 +394,8 @@ def _slide_hinges(
         if par[c] < 0 or par[par[c]] < 0:
             continue  # no bone line above a root's joints (a hip has no joint above it)
         kids = np.flatnonzero(par == c)
-        if min(n_markers[c], n_markers[par[c]]) < 3:
-            continue  # a body's own markers must fix its rotation, or the test sees the model
+        if min(n_markers[c], n_markers[par[c]]) < MIN_HINGE_MARKERS:
+            continue  # the bodies' own markers must take part in their rotations
         ok = full[:, c] & full[:, par[c]]
         if kids.size == 0 or ok.sum() < 20:
             continue
@@ -413,6 +422,12 @@ def _slide_hinges(
         # are constant, and a knee's lie between the hip's and the ankle's. (The point of
         # the axis nearest the hip-ankle line says the same for an exact axis but moves
         # 2-3 cm with flexion when the axis is a few degrees off.)
+        if np.linalg.norm(np.median(B, axis=0)) <= np.linalg.norm(J):
+            # The child's next joint sits nearer the parent's origin than the hinge does:
+            # not a limb folding about a hinge between two bones (a knee would have to
+            # stay flexed past 120 deg), so "midway along the axis" means nothing. Seen
+            # on a real take whose shank was split off as two knee-line markers.
+            continue
         shift = float(np.clip(0.5 * np.median(B @ a) - J @ a, -MAX_SLIDE_M, MAX_SLIDE_M))
         j[c] = J + shift * a
         j[kids] -= shift * a

@@ -1,12 +1,13 @@
 """Synthetic subjects with ground truth: what the solver's accuracy tests stand on.
 
 ``make_case(name, seed=0, **overrides)`` builds a named take (``human``,
-``human_occluded``, ``human_realskin``, ``sparse``, ``chain``, ``two_subjects``,
-``still``) as a :class:`SynthTake`: the :class:`~replay_tools.take.Take` a reader would
-return, plus the :class:`Truth` that produced it. Modules: :mod:`.bodies` (segment trees
-and marker placements), :mod:`.motion` (range of motion, forward kinematics), :mod:`.skin`
-(wobble, joint-line blending, noise, occlusion), :mod:`.truth` (the truth and its files),
-:mod:`.cases` (the named cases and the general :func:`generate`).
+``human_occluded``, ``human_realskin``, ``sparse``, ``two_per_limb``, ``chain``,
+``two_subjects``, ``still``) as a :class:`SynthTake`: the
+:class:`~replay_tools.take.Take` a reader would return, plus the :class:`Truth` that
+produced it. Modules: :mod:`.bodies` (segment trees and marker placements),
+:mod:`.motion` (range of motion, forward kinematics), :mod:`.skin` (wobble, joint-line
+blending, noise, occlusion), :mod:`.truth` (the truth and its files), :mod:`.cases` (the
+named cases and the general :func:`generate`).
 """
 
 from replay_tools.synth.bodies import (

@@ -368,6 +368,35 @@ def _sparse(seed: int, o: Mapping[str, Any]) -> list[Subject]:
     return [Subject(body=body, keep=frozenset(m.label for _, m in body.markers if m.sparse))]
 
 
+# Limb markers the ``two_per_limb`` case keeps, two per segment, as Plug-in Gait has them on
+# the thigh (THI, KNE), shank (TIB, ANK) and foot (HEE, TOE); trunk, head and pelvis
+# keep all theirs.
+_TWO_PER_LIMB = (
+    "SHO",
+    "CLV",
+    "UPA1",
+    "ELB",
+    "WRA",
+    "WRB",
+    "FIN",
+    "MC5",
+    "THI2",
+    "KNE",
+    "TIB",
+    "ANK",
+    "HEE",
+    "TOE",
+)
+
+
+def _two_per_limb(seed: int, o: Mapping[str, Any]) -> list[Subject]:
+    body = _human(seed, o)[0].body
+    limb = {side + m for side in "LR" for m in _TWO_PER_LIMB}
+    trunk = {"thorax", "abdomen", "pelvis", "head"}
+    keep = frozenset(m.label for seg, m in body.markers if seg in trunk or m.label in limb)
+    return [Subject(body=body, keep=keep)]
+
+
 def _two(seed: int, o: Mapping[str, Any]) -> list[Subject]:
     a = human_body(height=1.80, rng=_rng(seed, 0, _BODY)).prefixed("A:")
     b = human_body(height=1.62, rng=_rng(seed, 1, _BODY)).prefixed("B:")
@@ -404,6 +433,12 @@ CASES: Mapping[str, CaseSpec] = {
     "sparse": CaseSpec(
         "the human's motion with one or two markers per segment (25 markers)",
         _sparse,
+        _HUMAN,
+    ),
+    "two_per_limb": CaseSpec(
+        "the human's motion with two markers on every limb segment (Plug-in Gait's thigh, "
+        "shank and foot), trunk, head and pelvis complete (43 markers)",
+        _two_per_limb,
         _HUMAN,
     ),
     "chain": CaseSpec(

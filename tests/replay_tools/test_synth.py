@@ -300,6 +300,20 @@ def test_sparse_case_moves_like_the_human() -> None:
     assert set(sparse.take.labels) < set(full.take.labels)
 
 
+def test_two_per_limb_keeps_two_markers_on_every_limb_segment() -> None:
+    full = make_case("human", seed=7, duration=2.0)
+    two = make_case("two_per_limb", seed=7, duration=2.0)
+    tr = two.truth
+    trunk = {"thorax", "abdomen", "pelvis", "head"}
+    for seg in tr.segments:
+        on = two.truth.markers_on(seg)
+        if seg in trunk:
+            assert on == full.truth.markers_on(seg), seg
+        else:
+            assert len(on) == 2, (seg, on)
+    np.testing.assert_array_equal(tr.joint_centres, full.truth.joint_centres)
+
+
 def test_chain_is_the_papers_linkage() -> None:
     s = make_case("chain", duration=10.0, noise=0.0, occlusion=0.0)
     tr = s.truth
@@ -359,6 +373,7 @@ def test_unknown_case_and_override_are_refused() -> None:
             "human_occluded",
             "human_realskin",
             "sparse",
+            "two_per_limb",
             "chain",
             "two_subjects",
             "still",

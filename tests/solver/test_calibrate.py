@@ -152,6 +152,24 @@ def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 10.0
 
 
+def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
+    """Two markers on every limb segment (Plug-in Gait's thigh, shank and foot): clusters
+    and tree exact, joints within the issue's sparse target (10 mm median). Elbows and
+    knees turn as hinges, whose centre only a convention places along the axis; two-marker
+    bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
+    axis on this seed (measured: 15-18 mm now, median 6.2 -> 5.5 mm)."""
+    synth = make_case("two_per_limb", seed=0)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 10.0, m.joint_errors_mm
+    assert max(m.joint_errors_mm["elbow_l"], m.joint_errors_mm["elbow_r"]) < 22.0, m.joint_errors_mm
+    n = {b.name: len(b.markers) for b in skel.bodies}
+    slid = report.refinement["hinges_slid_m"]
+    assert any(n[j.parent] == n[j.child] == 2 for j in skel.joints if j.name in slid), slid
+
+
 def test_two_subjects_make_a_forest() -> None:
     synth = make_case("two_subjects", seed=0)
     skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
