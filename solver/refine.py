@@ -66,8 +66,17 @@ joint error 6.2/8.1/5.2/17.7 -> 5.5/6.1/5.0/13.9 mm, worst 48/78/36/122 -> 45/74
 (what is left are hinges whose two-marker rotations look less hinge-like than
 :data:`HINGE_RATIO`, and ankles). Full marker sets are unchanged."""
 REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
-REFINE_ITERATIONS = 8
+REFINE_ITERATIONS = 7
 OVER_RELAXATION = 1.5
+RELAXATION_GROWTH = 1.25
+MAX_RELAXATION = 3.0
+"""Each accepted over-relaxed step lengthens the next by this factor, up to
+``MAX_RELAXATION``. Measured on human seeds 0-3 and occluded seeds 0-1 against a fixed
+1.5 with 8 iterations, at the same number of IK solves (7 iterations): the markers' RMS
+residual lower on all six (the alternation gets further), median joint error
+3.39/3.93/3.83/5.14 -> 3.40/3.59/3.80/4.83 mm, worst 8.8/11.2/11.8/10.4 ->
+8.7/11.3/11.8/10.0 mm; occluded worst 9.8/9.8 -> 9.5/9.5 mm. Run to convergence (15-19
+iterations, 2-3 s more) the same takes reach 3.6 and 4.1 mm median on seeds 1 and 3."""
 RIDGE = 1e-6  # relative to the mean diagonal of the normal matrix
 CONVERGED_M = 5e-4  # stop once no offset moved more than this (metres)
 REST_SMOOTH_S = 0.05
@@ -121,14 +130,18 @@ def refine_skeleton(
     poses = first = PoseSolver(current).solve_take(X)
     rep.rms_before_m = _rms(current, X, poses)
     rms = rep.rms_before_m
+    relax = OVER_RELAXATION
     for _ in range(n_iter):
         o_ls, j_ls = _solve_offsets(current, X, poses, ridge)
         o0, j0 = current.marker_offsets, _joint_offsets(current)
         # Over-relaxed step: the alternation zig-zags (the IK rotations absorb part of an
         # offset error, the next solve takes back part of that), so each plain step does
         # only part of the way; 1.5 times the step reached in 8 iterations what 14 plain
-        # ones did on the synthetic human. A step that raises the residual is redone plain.
-        for omega in (OVER_RELAXATION, 1.0):
+        # ones did on the synthetic human. A step that raises the residual is redone plain
+        # (the plain step cannot: it minimises over the offsets at fixed poses, and the IK
+        # then lowers the residual further). While the longer steps keep paying off they
+        # grow (see RELAXATION_GROWTH); an overshoot starts again from 1.5.
+        for omega in (relax, 1.0):
             o = o0 + omega * (o_ls - o0)
             j = j0 + omega * (j_ls - j0)
             trial = _with_offsets(current, o, j)
@@ -136,6 +149,7 @@ def refine_skeleton(
             trial_rms = _rms(trial, X, trial_poses)
             if trial_rms <= rms * (1 + 1e-3) or omega == 1.0:
                 break
+        relax = min(relax * RELAXATION_GROWTH, MAX_RELAXATION) if omega > 1.0 else OVER_RELAXATION
         change = max(float(np.abs(o - o0).max(initial=0.0)), float(np.abs(j - j0).max(initial=0.0)))
         current, poses, rms = trial, trial_poses, trial_rms
         rep.iterations += 1
