@@ -34,9 +34,9 @@ def test_human_clusters_and_tree_exact(human) -> None:
 
 
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
-    """The issue's targets on seed 0: measured 3.2 mm median, 9.8 mm worst, bones 2.3 mm
-    median. (Seeds 1 and 2: 4.0 and 4.2 mm median but 11.7 mm worst, a knee and a
-    sternoclavicular joint: see test_human_other_seeds_joint_median_within_5mm.)"""
+    """The issue's targets on seed 0: measured 3.4 mm median, 8.7 mm worst, bones 2.5 mm
+    median. (Seeds 1 and 2: 3.6 and 3.8 mm median but 11.3 and 11.8 mm worst, knees; seed
+    3: 4.8 mm and 10.0 mm: see test_human_other_seeds_joint_median_within_5mm.)"""
     _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
     assert len(errs) == 17
@@ -49,7 +49,7 @@ def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [1, 2, 3])
 def test_human_other_seeds_joint_median_within_5mm(seed: int) -> None:
     synth = make_case("human", seed=seed)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
