@@ -53,7 +53,7 @@ Array = NDArray[np.float64]
 HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations below which
 # it turned as a hinge: knees and elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68,
 # ball joints 0.43-0.90 (synthetic human, rotations from the refined skeleton's IK)
-MAX_SLIDE_M = 0.15
+MAX_SLIDE_M = 0.15  # a hinge needing a longer slide is left where it is
 POST_SLIDE_ITERATIONS = 2  # plain refinement steps after the hinge slide
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
 MIN_HINGE_MARKERS = 2
@@ -442,7 +442,12 @@ def _slide_hinges(
             # stay flexed past 120 deg), so "midway along the axis" means nothing. Seen
             # on a real take whose shank was split off as two knee-line markers.
             continue
-        shift = float(np.clip(0.5 * np.median(B @ a) - J @ a, -MAX_SLIDE_M, MAX_SLIDE_M))
+        shift = float(0.5 * np.median(B @ a) - J @ a)
+        if abs(shift) > MAX_SLIDE_M:
+            # A centre that far along the axis from the bone line is outside any limb:
+            # what turned like a hinge is not a joint of that line (seen on a real take
+            # between the two halves of a thigh cluster split while the performer rolled).
+            continue
         j[c] = J + shift * a
         j[kids] -= shift * a
         o[mb == c] -= shift * a

@@ -198,7 +198,7 @@ def test_two_subjects_tree_exact() -> None:
     reason="real-skin wobble (1-8 mm): step 1 splits soft thigh and upper-arm markers off "
     "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
     "up (ARI 0.70 -> 0.86 on seed 0), but the abdomen merges with the thorax, a knee-line "
-    "marker stays on the shank and joints are 12 mm median (seed 1: 18 mm)",
+    "marker stays on the shank and joints are 10.4 mm median (seed 1: 17.8 mm)",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:

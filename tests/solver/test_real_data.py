@@ -96,6 +96,21 @@ def test_numediart_fits_without_error(numediart) -> None:
     assert set(skel.marker_labels) <= set(take.labels)
 
 
+def test_numediart_no_hinge_slid_inside_a_named_cluster(numediart) -> None:
+    """The right thigh's four-marker cluster splits in two while the performer rolls, and
+    the joint between the halves turns like a hinge; the hinge convention wanted to slide
+    it 15 cm or more along its axis (outside any limb) and took the knee beside it 11 mm
+    further from the epicondyles' midpoint. Slides that long are refused."""
+    _, skel, report = numediart
+    for name in report.refinement["hinges_slid_m"]:
+        j = next(x for x in skel.joints if x.name == name)
+        sides = []
+        for body in (j.parent, j.child):
+            labs = skel.bodies[skel.body_index[body]].markers
+            sides.append({m.replace("-", "_").rstrip("0123456789") for m in labs})
+        assert not (sides[0] & sides[1] & {"LL_TH", "LR_TH", "LL_SK", "LR_SK"}), (name, sides)
+
+
 def _strict_ancestors(skel, body: str) -> set[str]:
     out: set[str] = set()
     parent = skel.bodies[skel.body_index[body]].parent
