@@ -371,22 +371,7 @@ def _sparse(seed: int, o: Mapping[str, Any]) -> list[Subject]:
 # Limb markers the ``two_per_limb`` case keeps, two per segment, as Plug-in Gait has them on
 # the thigh (THI, KNE), shank (TIB, ANK) and foot (HEE, TOE); trunk, head and pelvis
 # keep all theirs.
-_TWO_PER_LIMB = (
-    "SHO",
-    "CLV",
-    "UPA1",
-    "ELB",
-    "WRA",
-    "WRB",
-    "FIN",
-    "MC5",
-    "THI2",
-    "KNE",
-    "TIB",
-    "ANK",
-    "HEE",
-    "TOE",
-)
+_TWO_PER_LIMB = tuple("SHO CLV UPA1 ELB WRA WRB FIN MC5 THI2 KNE TIB ANK HEE TOE".split())
 
 
 def _two_per_limb(seed: int, o: Mapping[str, Any]) -> list[Subject]:

@@ -157,7 +157,7 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     and tree exact, joints within the issue's sparse target (10 mm median). Elbows and
     knees turn as hinges, whose centre only a convention places along the axis; two-marker
     bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
-    axis on this seed (measured: 15-18 mm now, median 6.2 -> 5.5 mm)."""
+    axis on this seed (measured: 15-17 mm now, median 6.2 -> 5.3 mm)."""
     synth = make_case("two_per_limb", seed=0)
     skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
