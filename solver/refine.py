@@ -392,6 +392,7 @@ def _slide_hinges(
     the markers the IK used in each frame.
     """
     moved: dict[str, float] = {}
+    axes: dict[int, Array] = {}  # joint index -> the hinge axis it was slid along
     pj = skel.proximal_joint_index
     j = _joint_offsets(skel)
     o = skel.marker_offsets.copy()
@@ -452,9 +453,19 @@ def _slide_hinges(
         j[kids] -= shift * a
         o[mb == c] -= shift * a
         moved[skel.joints[pj[c]].name] = shift
+        axes[int(pj[c])] = a
     if not moved:
         return skel, moved
-    return _with_offsets(skel, o, j), moved
+    out = _with_offsets(skel, o, j)
+    # The skeleton says which joints are hinges (their centre is a convention along the
+    # axis): step 4 can tell only from rigid frames of three markers, this test from the IK.
+    joints = tuple(
+        dataclasses.replace(jt, hinge_axis=tuple(map(float, axes[k])))  # type: ignore[arg-type]
+        if k in axes
+        else jt
+        for k, jt in enumerate(out.joints)
+    )
+    return dataclasses.replace(out, joints=joints), moved
 
 
 def _rest_aligned(

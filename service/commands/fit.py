@@ -46,7 +46,12 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             )
         elif j.coverage < 0.5:
             why.append(f"motion coverage only {j.coverage:.0%}")
-        if j.hinge_axis is not None:
+        if j.name in report.refinement.get("hinges_slid_m", {}):
+            why.append(
+                "moved as a hinge: its centre along the axis, which no motion fixes, is set "
+                "midway between its neighbouring joints"
+            )
+        elif j.hinge_axis is not None:
             why.append("moved as a hinge: centre fixed only up to a slide along its axis")
         lines.append(f"  joint {j.name}: " + "; ".join(why))
     if report.unused_markers:

@@ -63,6 +63,24 @@ def test_human_other_seeds_joint_median_within_5mm(seed: int) -> None:
     assert np.median(m.bone_errors_mm) <= 5.0, m.bone_errors_mm
 
 
+def test_hinges_set_by_convention_are_marked_and_said(human) -> None:
+    """Knees and elbows, whose centre along the axis is set by the convention, carry their
+    axis in the skeleton (file included) and the fit summary says how the centre was set.
+    Before, the refinement slid them but no joint of the human was marked a hinge."""
+    from service.commands.fit import summary
+
+    _, skel, report, _ = human
+    slid = report.refinement["hinges_slid_m"]
+    assert slid
+    back = Skeleton.from_json(skel.to_json())
+    text = summary(skel, report).splitlines()
+    for name in slid:
+        j = next(x for x in back.joints if x.name == name)
+        assert j.hinge_axis is not None and abs(np.linalg.norm(j.hinge_axis) - 1) < 1e-6
+        line = next(t for t in text if t.strip().startswith(f"joint {name}:"))
+        assert "midway between its neighbouring joints" in line, line
+
+
 def test_report_has_stages_and_joints(human) -> None:
     _, skel, report, _ = human
     doc = report.to_dict()
@@ -168,6 +186,25 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     n = {b.name: len(b.markers) for b in skel.bodies}
     slid = report.refinement["hinges_slid_m"]
     assert any(n[j.parent] == n[j.child] == 2 for j in skel.joints if j.name in slid), slid
+    # The skeleton calls them hinges, with the generator's axis (rest frame, parent body)
+    # within 15 deg: measured 4-13 deg here and 2-11 deg on the full-marker human, whose
+    # knees also turn 3-5 deg about their other axes. Before, no joint was marked.
+    from scipy.spatial.transform import Rotation
+
+    tr = synth.truth
+    seg = dict(zip(tr.marker_labels, tr.marker_segments, strict=True))
+    pairs = [frozenset(p) for p in tr.joint_pairs]
+    rf = skel.rest_frame or 0
+    for j in skel.joints:
+        if j.name not in slid:
+            continue
+        assert j.hinge_axis is not None, j.name
+        segs = [seg[skel.bodies[skel.body_index[b]].markers[0]] for b in (j.parent, j.child)]
+        k = pairs.index(frozenset(segs))
+        parent = tr.segments.index(tr.joint_pairs[k][0])
+        true_axis = Rotation.from_quat(tr.segment_rotations[rf, parent]).apply(tr.hinge_axes[k])
+        cos = abs(float(np.dot(j.hinge_axis, true_axis)))
+        assert cos > np.cos(np.radians(15.0)), (tr.joints[k], np.degrees(np.arccos(min(cos, 1))))
 
 
 def test_two_subjects_make_a_forest() -> None:
