@@ -64,7 +64,8 @@ segment, as Plug-in Gait has on the thigh, shank and foot), seeds 0-3: with thre
 required, elbows and knees stayed 20-120 mm off along their axes; with two, the median
 joint error 6.2/8.1/5.2/17.7 -> 5.5/6.1/5.0/13.9 mm, worst 48/78/36/122 -> 45/74/31/88 mm
 (what is left are hinges whose two-marker rotations look less hinge-like than
-:data:`HINGE_RATIO`, and ankles). Full marker sets are unchanged."""
+:data:`HINGE_RATIO`, and ankles). The full-marker human is unchanged; real-skin seed 0,
+whose fit has two-marker thigh and shoulder bodies, went from 12.2 to 10.4 mm median."""
 REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
 REFINE_ITERATIONS = 7
 OVER_RELAXATION = 1.5
