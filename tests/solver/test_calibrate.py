@@ -14,7 +14,7 @@ from replay_tools.synth import make_case
 from solver.calibrate import IncrementalCalibrator, fit_with_report
 from solver.errors import BadInputError, NotIdentifiableError, SkeletonFileError, TooFewFramesError
 from solver.skeleton import Skeleton
-from tests.solver.truth_match import match
+from tests.solver.truth_match import fit_case, match
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +51,7 @@ def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_human_other_seeds_joint_median_within_5mm(seed: int) -> None:
-    synth = make_case("human", seed=seed)
-    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
-    m = match(skel, synth)
+    _, _, _, m = fit_case("human", seed=seed)
     # seed 2 has the near-tie of clavicle-clavicle and clavicle-thorax (0.3 % apart)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
@@ -176,9 +174,7 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     knees turn as hinges, whose centre only a convention places along the axis; two-marker
     bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
     axis on this seed (measured: 15-17 mm now, median 6.2 -> 5.3 mm)."""
-    synth = make_case("two_per_limb", seed=0)
-    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
-    m = match(skel, synth)
+    synth, skel, report, m = fit_case("two_per_limb", seed=0)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 10.0, m.joint_errors_mm
@@ -192,15 +188,12 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     from scipy.spatial.transform import Rotation
 
     tr = synth.truth
-    seg = dict(zip(tr.marker_labels, tr.marker_segments, strict=True))
-    pairs = [frozenset(p) for p in tr.joint_pairs]
     rf = skel.rest_frame or 0
     for j in skel.joints:
         if j.name not in slid:
             continue
         assert j.hinge_axis is not None, j.name
-        segs = [seg[skel.bodies[skel.body_index[b]].markers[0]] for b in (j.parent, j.child)]
-        k = pairs.index(frozenset(segs))
+        k = m.joint_index[j.name]
         parent = tr.segments.index(tr.joint_pairs[k][0])
         true_axis = Rotation.from_quat(tr.segment_rotations[rf, parent]).apply(tr.hinge_axes[k])
         cos = abs(float(np.dot(j.hinge_axis, true_axis)))

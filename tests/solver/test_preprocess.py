@@ -15,7 +15,7 @@ from solver.preprocess import (
     trim_and_select,
     unlabelled_columns,
 )
-from tests.solver.truth_match import match
+from tests.solver.truth_match import fit_case, match
 
 
 def _moving(T: int = 600, M: int = 4) -> np.ndarray:
@@ -340,9 +340,7 @@ def test_occluded_noisy_take_is_clustered_exactly(seed: int) -> None:
     """15 % occlusion and 2 mm of camera noise, seed 3: two markers changed body, two
     edges were wrong (ARI 0.96) and a joint was 55 mm off (6.7 mm median) before the
     tracks were low-passed; now exact, 4.1 mm median and 10.6 mm worst."""
-    synth = make_case("human_occluded", seed=seed)
-    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
-    m = match(skel, synth)
+    _, _, _, m = fit_case("human_occluded", seed=seed)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
     errs = np.array(list(m.joint_errors_mm.values()))
