@@ -39,7 +39,7 @@ from solver.preprocess import (
 )
 from solver.reassign import SKIN_M as SKIN_M_PLACE
 from solver.reassign import Move, joint_line_moves, place_markers
-from solver.refine import refine_skeleton
+from solver.refine import BUNDLE_ITERATIONS, refine_skeleton
 from solver.rigid_skeleton import (
     choose_rest_frame,
     fit_body_shape,
@@ -81,6 +81,7 @@ class FitSettings:
     reassign_rounds: int = 2
     use_unlabelled: bool = False  # fit Vicon's unlabelled ``*N`` trajectories too
     keep_noisy: bool = False  # fit markers far noisier than the rest too (noisy_columns)
+    bundle_iterations: int = BUNDLE_ITERATIONS  # 0: the refinement's alternation only
     seed: int = 0
 
 
@@ -376,7 +377,10 @@ def _fit_bodies(
     progress("refinement", 0.9)
     t = time.perf_counter()
     skel, refined = refine_skeleton(
-        skel, to_skeleton_order(skel, Y, labels), rate=report.rate or None
+        skel,
+        to_skeleton_order(skel, Y, labels),
+        rate=report.rate or None,
+        n_bundle=settings.bundle_iterations,
     )
     report.refinement = {
         "kept": refined.kept,
@@ -385,6 +389,8 @@ def _fit_bodies(
         "marker_rms_after_m": refined.rms_after_m,
         "last_change_m": refined.last_change_m,
         "hinges_slid_m": refined.slid,
+        "bundle_rms_m": refined.bundle_rms_m,
+        "bundle_held": refined.bundle_held,
         "note": refined.reason,
     }
     _add_time(report, "refinement", t)

@@ -27,6 +27,14 @@ neighbours. A small ridge towards the current offsets keeps directions the data 
 see where they are: above all the slide of a hinge's centre along its axis, which no
 amount of flexion determines and which :func:`_slide_hinges` sets by convention.
 
+The alternation gets most of the way in a few iterations but then crawls (and, run long,
+wanders: it is not a descent on one cost, the IK having its own priors), so it is
+followed by a bundle adjustment proper (:mod:`solver.bundle`): Gauss-Newton steps on
+poses and offsets together, each frame's pose eliminated by its Schur complement.
+Measured on the synthetic human, seeds 0-3 (60 s): median joint error 3.4/3.6/3.8/4.8 ->
+2.1/2.3/2.6/3.7 mm, worst 8.7/11.3/11.8/10.0 -> 8.5/8.8/8.4/6.8 mm; with two markers per
+limb segment the knees that stayed 46-72 mm off come within 8-22 mm.
+
 The refined offsets are kept only when they lower the markers' RMS residual over the
 subsample; otherwise step 4's are. Either way hinges are then slid along their axis to
 midway between their neighbouring joints (:func:`_slide_hinges`), the one choice the
@@ -42,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from solver.bundle import bundle_adjust
 from solver.ik import PoseSolver
 from solver.pose import HELD, Poses
 from solver.rigid_skeleton import joint_too_few_markers
@@ -67,7 +76,20 @@ joint error 6.2/8.1/5.2/17.7 -> 5.5/6.1/5.0/13.9 mm, worst 48/78/36/122 -> 45/74
 :data:`HINGE_RATIO`, and ankles). The full-marker human is unchanged; real-skin seed 0,
 whose fit has two-marker thigh and shoulder bodies, went from 12.2 to 10.4 mm median."""
 REFINE_FRAMES = 600  # frames the alternation runs on (evenly spread over the take)
-REFINE_ITERATIONS = 7
+REFINE_ITERATIONS = 4
+BUNDLE_ITERATIONS = 4
+BUNDLE_FRAMES = 200
+"""The bundle adjustment's frames (of the alternation's, evenly spread) and iterations.
+Each iteration costs about 0.1 s per 100 frames for 50 markers. Measured on human seeds
+1-2: 200 frames give the joints of 600 within 0.2 mm; the residual falls most in the
+first iteration and by under 0.05 mm after the third. With it the alternation needs
+fewer iterations (4, was 7); at 3 the real-skin case's reassignment, which works on
+the first pass's skeleton, left an upper-arm marker alone."""
+BUNDLE_MAX_NEAREST_M = 0.12
+"""A joint the bundle adjustment leaves further than this from every marker of its two
+bodies (and further than it was) is held (see :func:`_bundle`). Real joint centres sit
+3-10 cm from the nearest marker of their bodies (knee, elbow: the epicondyle marker;
+hip: the pelvis's front markers)."""
 OVER_RELAXATION = 1.5
 RELAXATION_GROWTH = 1.25
 MAX_RELAXATION = 3.0
@@ -97,6 +119,8 @@ class RefineReport:
     last_change_m: float = float("nan")
     reason: str = ""
     slid: dict[str, float] = dataclasses.field(default_factory=dict)  # joint -> metres
+    bundle_rms_m: list[float] = dataclasses.field(default_factory=list)
+    bundle_held: list[str] = dataclasses.field(default_factory=list)
 
 
 def refine_skeleton(
@@ -106,6 +130,7 @@ def refine_skeleton(
     n_iter: int = REFINE_ITERATIONS,
     ridge: float = RIDGE,
     rate: float | None = None,
+    n_bundle: int | None = None,
 ) -> tuple[Skeleton, RefineReport]:
     """Alternate IK and a linear least-squares solve of all offsets (module docstring).
 
@@ -121,6 +146,7 @@ def refine_skeleton(
     rest positions and bone lengths) and a :class:`RefineReport`.
     """
     rep = RefineReport()
+    n_bundle = BUNDLE_ITERATIONS if n_bundle is None else n_bundle
     if not _conventional(skel):
         rep.reason = "skeleton not in the solver's convention"
         return skel, rep
@@ -157,6 +183,8 @@ def refine_skeleton(
         rep.last_change_m = change
         if change < CONVERGED_M:
             break
+    if n_bundle > 0:
+        current, poses, rms = _bundle(current, X, poses, rms, n_bundle, rep)
     rep.rms_after_m = rms
     rep.kept = rep.rms_after_m < rep.rms_before_m
     if not rep.kept:
@@ -164,7 +192,9 @@ def refine_skeleton(
         current, poses = skel, first
     if rep.kept:  # the IK weights markers by these: step 4's included its frames' errors
         current = _with_marker_sd(current, X, poses)
-    current, rep.slid = _slide_hinges(current, poses, _usable(current, X, poses))
+    current, rep.slid = _slide_hinges(
+        current, poses, _usable(current, X, poses), _joint_offsets(skel)
+    )
     if rep.slid:
         # The slide follows an estimated axis: a few degrees off, a 5 cm slide puts the
         # centre 1-2 cm off the true axis, which only the data can pull back (the slide
@@ -180,6 +210,101 @@ def refine_skeleton(
 
 
 # --------------------------------------------------------------------------- internals
+
+
+def _bundle(
+    skel: Skeleton, X: Array, poses: Poses, rms: float, n_iter: int, rep: RefineReport
+) -> tuple[Skeleton, Poses, float]:
+    """Poses and offsets solved together from where the alternation left them
+    (:mod:`solver.bundle`), on :data:`BUNDLE_FRAMES` of its frames, one tree (performer)
+    at a time: trees share no parameter, and the cost grows with the cube of a tree's
+    size. Kept only if the IK then finds a lower marker residual.
+
+    Where the bodies are wrong (two segments in one body, a segment split) the model has
+    freedom the data does not pin, and a joint can run along it far from every marker
+    (measured on a real-skin take whose forearm and hand were one body: the elbow went
+    24 cm along its axis). A joint that ends more than :data:`BUNDLE_MAX_NEAREST_M` from
+    the nearest marker of its two bodies, and further than it was, is held where it was,
+    with its child's markers, and the tree's run repeated (twice at most; then the tree
+    keeps the alternation's offsets).
+    """
+    sub = np.unique(np.linspace(0, len(X) - 1, min(len(X), BUNDLE_FRAMES)).astype(np.intp))
+    w_all = _usable(skel, X, poses)[sub].astype(np.float64)
+    R_all = matrix_from_quat(np.asarray(poses.body_rotations)[sub])
+    posed = np.asarray(np.isfinite(R_all).all(axis=(2, 3)), dtype=bool)
+    R_all = np.where(posed[:, :, None, None], R_all, np.eye(3))
+    pos = np.asarray(poses.body_positions)[sub]
+    o_all, j_all = skel.marker_offsets.copy(), _joint_offsets(skel)
+    free_all = _free_offsets(skel)
+    M = len(skel.markers)
+    mb_all = skel.marker_body_index
+    tree = skel.tree_index
+    near0 = _nearest_marker(skel, o_all, j_all)
+    for k in range(int(tree.max()) + 1):  # a loop over performers
+        bodies = np.flatnonzero(tree == k)
+        marks = np.flatnonzero(tree[mb_all] == k)
+        if not bodies.size or not marks.size:
+            continue
+        local = np.full(len(tree), -1, np.intp)
+        local[bodies] = np.arange(bodies.size)
+        par = np.where(skel.parent_index[bodies] >= 0, local[skel.parent_index[bodies]], -1)
+        mb = local[mb_all[marks]]
+        free_o = free_all[: 3 * M].reshape(M, 3)[marks]
+        free_j = free_all[3 * M :].reshape(-1, 3)[bodies]
+        root = bodies[par < 0]
+        p = np.where(np.isfinite(pos[:, root]), pos[:, root], 0.0)
+        for _ in range(3):
+            free = np.concatenate([free_o.reshape(-1), free_j.reshape(-1)])
+            res = bundle_adjust(
+                R_all[:, bodies],
+                p,
+                o_all[marks],
+                j_all[bodies],
+                X[sub][:, marks],
+                w_all[:, marks],
+                par,
+                skel.path_matrix[np.ix_(bodies, bodies)],
+                mb,
+                np.zeros(bodies.size, np.intp),
+                free,
+                n_iter=n_iter,
+            )
+            o_try, j_try = o_all.copy(), j_all.copy()
+            o_try[marks], j_try[bodies] = res.marker_offsets, res.joint_offsets
+            near = _nearest_marker(skel, o_try, j_try)[bodies]
+            astray = (near > BUNDLE_MAX_NEAREST_M) & (near > near0[bodies] + 1e-3)
+            if not astray.any():
+                o_all, j_all = o_try, j_try
+                rep.bundle_rms_m.extend(res.rms)
+                break
+            pj = skel.proximal_joint_index[bodies[astray]]
+            rep.bundle_held.extend(skel.joints[q].name for q in pj)
+            # hold the joint in its parent and the child's markers about it (a two-marker
+            # child would otherwise carry the joint round its marker line instead)
+            free_j[astray] = False
+            free_o[astray[mb]] = False
+    trial = _with_offsets(skel, o_all, j_all)
+    trial_poses = PoseSolver(trial).solve_take(X)
+    trial_rms = _rms(trial, X, trial_poses)
+    if trial_rms < rms:
+        return trial, trial_poses, trial_rms
+    return skel, poses, rms
+
+
+def _nearest_marker(skel: Skeleton, o: Array, j: Array) -> Array:
+    """(B,) distance from each body's proximal joint to the nearest marker of the joint's
+    two bodies (0 for roots), from offsets ``o`` (M, 3) and ``j`` (B, 3)."""
+    mb = skel.marker_body_index
+    par = skel.parent_index
+    # child markers: the joint is the child's origin; parent markers: relative to j_c
+    d_child = np.linalg.norm(o, axis=1)  # (M,)
+    out = np.zeros(len(par))
+    for c in np.flatnonzero(par >= 0):  # a loop over joints, once per fit
+        dc = d_child[mb == c]
+        dp = np.linalg.norm(o[mb == par[c]] - j[c], axis=1)
+        both = np.concatenate([dc, dp])
+        out[c] = both.min() if both.size else 0.0
+    return out
 
 
 def _conventional(skel: Skeleton) -> bool:
@@ -267,6 +392,25 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
     H -= flat.T @ flat
     g -= np.einsum("tkau,tka->u", S, sx * inv[:, :, None], optimize=True)
     x0 = np.concatenate([skel.marker_offsets.reshape(-1), _joint_offsets(skel).reshape(-1)])
+    free = _free_offsets(skel)
+    scale = float(np.trace(H)) / max(int(free.sum()), 1)
+    lam = ridge * scale + 1e-12
+    # frozen parameters: move their known contribution to the right-hand side
+    fz = ~free
+    g_f = g[free] - H[np.ix_(free, fz)] @ x0[fz]
+    H_f = H[np.ix_(free, free)] + lam * np.eye(int(free.sum()))
+    sol = x0.copy()
+    sol[free] = np.linalg.solve(H_f, g_f + lam * x0[free])
+    sol[3 * M :][~np.repeat(par >= 0, 3)] = 0.0
+    return sol[: 3 * M].reshape(M, 3), sol[3 * M :].reshape(B, 3)
+
+
+def _free_offsets(skel: Skeleton) -> NDArray[np.bool_]:
+    """(3M + 3B,) the offset coordinates the data can move (marker offsets, then joints)."""
+    M, B = len(skel.markers), len(skel.bodies)
+    mb = skel.marker_body_index
+    par = skel.parent_index
+    U = 3 * M + 3 * B
     # Free: marker offsets and the joint offsets expressed in a body's frame, for bodies
     # whose own markers fix their rotation (two or more: with the joints, a frame). A body
     # with one marker gets its rotation from the IK's prior, so its marker's offset and its
@@ -285,16 +429,7 @@ def _solve_offsets(skel: Skeleton, X: Array, poses: Poses, ridge: float) -> tupl
         [k >= 0 and _barely_moved(skel, skel.joints[k]) for k in skel.proximal_joint_index]
     )
     free[3 * M :] = np.repeat((par >= 0) & framed[np.maximum(par, 0)] & ~still, 3)
-    scale = float(np.trace(H)) / max(int(free.sum()), 1)
-    lam = ridge * scale + 1e-12
-    # frozen parameters: move their known contribution to the right-hand side
-    fz = ~free
-    g_f = g[free] - H[np.ix_(free, fz)] @ x0[fz]
-    H_f = H[np.ix_(free, free)] + lam * np.eye(int(free.sum()))
-    sol = x0.copy()
-    sol[free] = np.linalg.solve(H_f, g_f + lam * x0[free])
-    sol[3 * M :][~np.repeat(par >= 0, 3)] = 0.0
-    return sol[: 3 * M].reshape(M, 3), sol[3 * M :].reshape(B, 3)
+    return free
 
 
 def _barely_moved(skel: Skeleton, joint: Joint) -> bool:
@@ -377,7 +512,7 @@ def _bones(skel: Skeleton) -> tuple[Bone, ...]:
 
 
 def _slide_hinges(
-    skel: Skeleton, poses: Poses, usable: NDArray[np.bool_]
+    skel: Skeleton, poses: Poses, usable: NDArray[np.bool_], anchor: Array | None = None
 ) -> tuple[Skeleton, dict[str, float]]:
     """Slide each hinge's centre along its axis to midway between its neighbours.
 
@@ -390,7 +525,8 @@ def _slide_hinges(
     :data:`HINGE_RATIO`): far more cleanly than the rigid frames of three skin markers.
     The slide moves the joint and, by the same amount, the child's markers and distal
     joints, so no marker moves in the world: the fit is unchanged. ``usable`` (T, M) marks
-    the markers the IK used in each frame.
+    the markers the IK used in each frame; ``anchor`` (B, 3), the joint offsets steps 2-4
+    gave, is what the longest slide allowed (:data:`MAX_SLIDE_M`) is measured from.
     """
     moved: dict[str, float] = {}
     axes: dict[int, Array] = {}  # joint index -> the hinge axis it was slid along
@@ -445,7 +581,8 @@ def _slide_hinges(
             # on a real take whose shank was split off as two knee-line markers.
             continue
         shift = float(0.5 * np.median(B @ a) - J @ a)
-        if abs(shift) > MAX_SLIDE_M:
+        start = J if anchor is None else anchor[c]  # where steps 2-4 put it
+        if abs(float((J - start) @ a) + shift) > MAX_SLIDE_M:
             # A centre that far along the axis from the bone line is outside any limb:
             # what turned like a hinge is not a joint of that line (seen on a real take
             # between the two halves of a thigh cluster split while the performer rolled).

@@ -11,13 +11,14 @@ from service.cli import main
 
 @pytest.mark.timeout(240)
 def test_demo_replays_a_recording_into_the_live_service_until_it_tracks(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
-    """A 15 s take written to C3D, replayed looped at 4x for 60 s of motion: the service
+    """A 15 s take written to C3D, replayed looped at 4x for 80 s of motion: the service
     calibrates (or is locked by the demo as an operator would), tracks, and every frame
-    sent is a pose received, none dropped or failed."""
+    sent is a pose received, none dropped or failed. (60 s of motion, 15 s of wall time,
+    left the first refit, a few seconds on a core shared with the replay, little margin.)"""
     take = tmp_path / "human.c3d"
     assert main(["synth", "human", "--out", str(take), "--duration", "15"]) == 0
     capsys.readouterr()
-    args = ["--recording", str(take), "--duration", "60", "--speed", "4", "--window", "15"]
+    args = ["--recording", str(take), "--duration", "80", "--speed", "4", "--window", "15"]
     rc = main(["demo", *args, "--lock-after", "12"])
     out = capsys.readouterr().out
     assert rc == 0, out

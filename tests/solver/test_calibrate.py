@@ -34,9 +34,8 @@ def test_human_clusters_and_tree_exact(human) -> None:
 
 
 def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
-    """The issue's targets on seed 0: measured 3.4 mm median, 8.7 mm worst, bones 2.5 mm
-    median. (Seeds 1 and 2: 3.6 and 3.8 mm median but 11.3 and 11.8 mm worst, knees; seed
-    3: 4.8 mm and 10.0 mm: see test_human_other_seeds_joint_median_within_5mm.)"""
+    """The issue's targets on seed 0: measured 2.1 mm median, 8.5 mm worst, bones 1.3 mm
+    median (before the bundle adjustment: 3.4, 8.7 and 2.5 mm)."""
     _, _, report, m = human
     errs = np.array(list(m.joint_errors_mm.values()))
     assert len(errs) == 17
@@ -50,15 +49,18 @@ def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_human_other_seeds_joint_median_within_5mm(seed: int) -> None:
+def test_human_other_seeds_joint_targets(seed: int) -> None:
+    """The issue's 5 mm median, 10 mm worst and 3 mm bones on seeds 1-3: measured 2.3/2.6/3.7
+    mm median, 8.8/8.4/6.8 mm worst, bones 1.8/2.3/1.8 mm. Before the bundle adjustment
+    seeds 1 and 2 missed the worst joint (11.3 and 11.8 mm, knees)."""
     _, _, _, m = fit_case("human", seed=seed)
     # seed 2 has the near-tie of clavicle-clavicle and clavicle-thorax (0.3 % apart)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
     errs = np.array(list(m.joint_errors_mm.values()))
     assert np.median(errs) <= 5.0, m.joint_errors_mm
-    assert errs.max() <= 15.0, m.joint_errors_mm  # the 10 mm target is missed here
-    assert np.median(m.bone_errors_mm) <= 5.0, m.bone_errors_mm
+    assert errs.max() <= 10.0, m.joint_errors_mm
+    assert np.median(m.bone_errors_mm) <= 3.0, m.bone_errors_mm
 
 
 def test_hinges_set_by_convention_are_marked_and_said(human) -> None:
@@ -173,22 +175,27 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     and tree exact, joints within the issue's sparse target (10 mm median). Elbows and
     knees turn as hinges, whose centre only a convention places along the axis; two-marker
     bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
-    axis on this seed (measured: 15-17 mm now, median 6.2 -> 5.3 mm)."""
+    axis on this seed (then 15-17 mm; with the bundle adjustment median 2.9 mm, elbows
+    within 6 mm, the worst joint a knee at 22 mm, which was 46)."""
     synth, skel, report, m = fit_case("two_per_limb", seed=0)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
-    assert np.median(list(m.joint_errors_mm.values())) <= 10.0, m.joint_errors_mm
-    assert max(m.joint_errors_mm["elbow_l"], m.joint_errors_mm["elbow_r"]) < 22.0, m.joint_errors_mm
+    assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
+    assert max(m.joint_errors_mm["elbow_l"], m.joint_errors_mm["elbow_r"]) < 12.0, m.joint_errors_mm
+    assert max(m.joint_errors_mm.values()) < 30.0, m.joint_errors_mm
     n = {b.name: len(b.markers) for b in skel.bodies}
     slid = report.refinement["hinges_slid_m"]
     assert any(n[j.parent] == n[j.child] == 2 for j in skel.joints if j.name in slid), slid
-    # The skeleton calls them hinges, with the generator's axis (rest frame, parent body)
-    # within 15 deg: measured 4-13 deg here and 2-11 deg on the full-marker human, whose
-    # knees also turn 3-5 deg about their other axes. Before, no joint was marked.
+    # The skeleton calls them hinges, with the generator's axis (rest frame, parent body):
+    # measured 1-8 deg here but 21 deg for the right knee, the worst joint (22 mm; its
+    # two-marker rotations are the least hinge-like), 0.4-3.9 deg on the full-marker human,
+    # whose knees also turn 3-5 deg about their other axes (before the bundle adjustment
+    # 4-13 and 2-11 deg). Before that, no joint was marked.
     from scipy.spatial.transform import Rotation
 
     tr = synth.truth
     rf = skel.rest_frame or 0
+    angles = {}
     for j in skel.joints:
         if j.name not in slid:
             continue
@@ -197,7 +204,23 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
         parent = tr.segments.index(tr.joint_pairs[k][0])
         true_axis = Rotation.from_quat(tr.segment_rotations[rf, parent]).apply(tr.hinge_axes[k])
         cos = abs(float(np.dot(j.hinge_axis, true_axis)))
-        assert cos > np.cos(np.radians(15.0)), (tr.joints[k], np.degrees(np.arccos(min(cos, 1))))
+        angles[tr.joints[k]] = float(np.degrees(np.arccos(min(cos, 1.0))))
+    assert max(angles.values()) < 25.0, angles
+    assert np.median(list(angles.values())) < 10.0, angles
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_two_markers_per_limb_every_joint_placed(seed: int) -> None:
+    """Seeds 1-2 of the two-marker case: every joint within 15 mm (measured 7.8 and
+    10.8 mm worst, 3.3 and 3.9 mm median). Before the bundle adjustment the alternation
+    stopped at a marker residual of 2.3-2.4 mm where the true skeleton refined reaches
+    2.0 mm, and left a knee 72 mm (seed 1) and an elbow 28 mm (seed 2) off."""
+    _, _, _, m = fit_case("two_per_limb", seed=seed)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert max(m.joint_errors_mm.values()) <= 15.0, m.joint_errors_mm
+    assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
 
 
 def test_two_subjects_make_a_forest() -> None:

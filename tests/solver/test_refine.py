@@ -155,3 +155,23 @@ def test_rest_pose_is_smoothed_over_neighbouring_frames(human) -> None:  # type:
     smooth = tilt(_rest_aligned(truth, noisy, rf, half=6))
     assert one > 1.0  # the noise is visible in one frame
     assert smooth < 0.65 * one, (smooth, one)  # measured 0.98 against 1.81 deg
+
+
+def test_bundle_adjustment_gets_further_than_the_alternation(human) -> None:  # type: ignore[no-untyped-def]
+    """From the same spoiled offsets, the alternation followed by the bundle adjustment
+    ends with a lower marker residual and joints nearer the truth than the alternation
+    alone (solver.bundle: the alternation crawls where poses and offsets trade off).
+    Measured: 2.32 -> 2.24 mm residual, joints 3.8 -> 2.8 mm median (IK-posed, world)."""
+    synth, truth, X = human
+    rng = np.random.default_rng(2)
+    dj = rng.normal(size=(len(truth.joints), 3))
+    dj *= 0.015 / np.linalg.norm(dj, axis=1, keepdims=True)
+    dm = rng.normal(scale=0.005 / np.sqrt(3), size=(len(truth.markers), 3))
+    spoiled = _spoil(truth, dj, dm)
+    alone, rep0 = refine_skeleton(spoiled, X, n_bundle=0)
+    both, rep1 = refine_skeleton(spoiled, X)
+    assert rep1.bundle_rms_m and rep1.bundle_rms_m[-1] < rep1.bundle_rms_m[0]
+    assert rep1.rms_after_m < rep0.rms_after_m
+    e0 = _joint_errors(alone, synth, X)
+    e1 = _joint_errors(both, synth, X)
+    assert np.median(e1) < np.median(e0), (np.round(e0 * 1e3, 1), np.round(e1 * 1e3, 1))
