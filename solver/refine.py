@@ -33,7 +33,7 @@ followed by a bundle adjustment proper (:mod:`solver.bundle`): Gauss-Newton step
 poses and offsets together, each frame's pose eliminated by its Schur complement.
 Measured on the synthetic human, seeds 0-3 (60 s): median joint error 3.4/3.6/3.8/4.8 ->
 2.1/2.3/2.6/3.7 mm, worst 8.7/11.3/11.8/10.0 -> 8.5/8.8/8.4/6.8 mm; with two markers per
-limb segment the knees that stayed 46-72 mm off come within 8-22 mm.
+limb segment the knees that stayed 46-72 mm off come within 11-22 mm.
 
 The refined offsets are kept only when they lower the markers' RMS residual over the
 subsample; otherwise step 4's are. Either way hinges are then slid along their axis to

@@ -176,7 +176,7 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     knees turn as hinges, whose centre only a convention places along the axis; two-marker
     bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
     axis on this seed (then 15-17 mm; with the bundle adjustment median 2.9 mm, elbows
-    within 6 mm, the worst joint a knee at 22 mm, which was 46)."""
+    within 10 mm, the worst joint a knee at 22 mm, which was 46)."""
     synth, skel, report, m = fit_case("two_per_limb", seed=0)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
@@ -212,8 +212,8 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2])
 def test_two_markers_per_limb_every_joint_placed(seed: int) -> None:
-    """Seeds 1-2 of the two-marker case: every joint within 15 mm (measured 7.8 and
-    10.8 mm worst, 3.3 and 3.9 mm median). Before the bundle adjustment the alternation
+    """Seeds 1-2 of the two-marker case: every joint within 15 mm (measured 10.6 and
+    10.9 mm worst, 3.2 and 3.8 mm median). Before the bundle adjustment the alternation
     stopped at a marker residual of 2.3-2.4 mm where the true skeleton refined reaches
     2.0 mm, and left a knee 72 mm (seed 1) and an elbow 28 mm (seed 2) off."""
     _, _, _, m = fit_case("two_per_limb", seed=seed)
@@ -250,8 +250,9 @@ def test_two_subjects_tree_exact() -> None:
 @pytest.mark.xfail(
     reason="real-skin wobble (1-8 mm): step 1 splits soft thigh and upper-arm markers off "
     "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
-    "up (ARI 0.70 -> 0.86 on seed 0), but the abdomen merges with the thorax, a knee-line "
-    "marker stays on the shank and joints are 10.4 mm median (seed 1: 17.8 mm)",
+    "up (ARI 0.70 -> 0.90 on seed 0), but the abdomen merges with the thorax (ARI 0.90; "
+    "joints 7.1 mm median with the bundle adjustment, 10.4 before; seed 1: forearm and hand "
+    "merge, ARI 0.85, 9.8 mm)",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:
