@@ -33,7 +33,7 @@ from solver.rotations import exp_so3, skew
 Array = NDArray[np.float64]
 
 CHUNK_FRAMES = 128  # frames per block of the batched products (bounds the memory)
-LAMBDA_START = 1e-3  # damping, relative to each block's mean diagonal
+LAMBDA_START = 1e-3  # Marquardt damping: lambda times each diagonal element of the system
 LAMBDA_UP = 4.0
 LAMBDA_DOWN = 3.0
 
