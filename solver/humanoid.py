@@ -17,7 +17,8 @@ what does not move, the tree and the bone lengths (:func:`_find_limbs`):
 * every pair of branch bodies (three neighbours or more) is tried as hips and chest; the
   hips' two longest other branches are the legs, the chest's two longest the arms and its
   next the neck and head; the pair kept has the longest legs, longer than the arms, and a
-  head shorter than the arms;
+  head shorter than the arms; where no pair qualifies, one arm may branch off the spine
+  body just under the chest if the legs and the arms each match in length (within 20 %);
 * chains are named in order from the hips: the spine bodies up to and including the chest
   are ``Spine, Chest, UpperChest``; a neck-head chain of two bodies or more starts with
   ``Neck`` and ends with ``Head``; arms are ``Shoulder, UpperArm, LowerArm, Hand`` from
@@ -120,7 +121,31 @@ def map_humanoid(skel: Skeleton) -> HumanoidMap:
             adj[int(p)].append(b)
     origin = np.asarray(skel.rest_positions, np.float64)
     centroid = _marker_centroids(skel, origin)
-    hips, chest, legs, arms, neck = _find_limbs(adj, origin, centroid)
+    try:
+        hips, chest, legs, arms, neck = _find_limbs(adj, origin, centroid)
+    except NotHumanoidError:
+        # The arms may leave the trunk from two bodies (numediart, rolling: an acromion
+        # marker that rode with its upper arm put that shoulder one body further out);
+        # only a bilaterally matched shape is taken then, or the first error stands.
+        try:
+            hips, chest, legs, arms, neck = _find_limbs(adj, origin, centroid, along_spine=True)
+        except NotHumanoidError:
+            pass
+        else:
+            return _mapped(skel, adj, origin, centroid, (hips, chest, legs, arms, neck))
+        raise
+    return _mapped(skel, adj, origin, centroid, (hips, chest, legs, arms, neck))
+
+
+Limbs = tuple[int, int, list[list[int]], list[list[int]], list[int]]
+
+
+def _mapped(
+    skel: Skeleton, adj: list[list[int]], origin: Array, centroid: Array, limbs: Limbs
+) -> HumanoidMap:
+    """The roles, corrections and offsets once the limbs are found."""
+    names = skel.body_names
+    hips, chest, legs, arms, neck = limbs
     spine = _path(adj, hips, chest)[1:]
     feet = [c[-1] for c in legs]
     forward, sides_from, left_leg, left_arm = _sides(skel, legs, arms, feet, hips, centroid)
@@ -195,15 +220,17 @@ def tpose_local_rotations(hm: HumanoidMap, skel: Skeleton, world: Array) -> tupl
 
 
 def _find_limbs(
-    adj: list[list[int]], origin: Array, centroid: Array
-) -> tuple[int, int, list[list[int]], list[list[int]], list[int]]:
+    adj: list[list[int]], origin: Array, centroid: Array, along_spine: bool = False
+) -> Limbs:
     """(hips, chest, two leg chains, two arm chains, neck-head chain), each chain from the
     body next to its branch point out to its end.
 
     See the module docstring: every pair of branch bodies is tried as hips and chest, and
     the pair with the longest legs, longer than the arms, and a head shorter than the arms
     is kept. Lengths are rest joint to joint, then to the end body's markers: bone lengths,
-    the same in any pose.
+    the same in any pose. With ``along_spine`` one arm may branch off the spine body just
+    below the chest; then the two legs and the two arms must each match in length within
+    :data:`MATCHED_LIMBS` (a performer is bilateral: what else fits is a wrong shape).
     """
     B = len(adj)
     hubs = [b for b in range(B) if len(adj[b]) >= 3]
@@ -216,11 +243,26 @@ def _find_limbs(
             toward = _path(adj, h, c)
             down = [_limb(adj, h, v, origin, centroid) for v in adj[h] if v != toward[1]]
             up = [_limb(adj, c, v, origin, centroid) for v in adj[c] if v != toward[-2]]
-            if len(down) < 2 or len(up) < 3:
-                continue
             down.sort(key=lambda x: -x[0])
             up.sort(key=lambda x: -x[0])
-            legs, arms, head = down[:2], up[:2], up[2]
+            if along_spine:
+                if len(down) < 2 or len(up) != 2 or len(toward) < 3:
+                    continue
+                below = toward[-2]  # the spine body under the chest
+                side = [
+                    _limb(adj, below, v, origin, centroid)
+                    for v in adj[below]
+                    if v not in (toward[-3], c)
+                ]
+                if len(side) != 1:
+                    continue
+                legs, arms, head = down[:2], sorted([up[0], side[0]], key=lambda x: -x[0]), up[1]
+                if min(legs[1][0] / legs[0][0], arms[1][0] / arms[0][0]) < MATCHED_LIMBS:
+                    continue
+            else:
+                if len(down) < 2 or len(up) < 3:
+                    continue
+                legs, arms, head = down[:2], up[:2], up[2]
             if min(x[0] for x in legs) <= max(x[0] for x in arms) or head[0] >= arms[1][0]:
                 continue
             score = sum(x[0] for x in legs)
@@ -233,6 +275,12 @@ def _find_limbs(
             + ("" if len(hubs) >= 2 else f" ({len(hubs)} body with three neighbours or more)")
         )
     return best[1]
+
+
+MATCHED_LIMBS = 0.8
+"""Shorter over longer leg, and arm, that a shape whose arms leave the trunk from two
+bodies must reach to be taken as a humanoid's (fitted left and right limbs differ by a
+few per cent)."""
 
 
 def _components(adj: list[list[int]]) -> list[int]:

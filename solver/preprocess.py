@@ -276,8 +276,6 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
     thr = np.maximum(JUMP_ACCEL / rate**2, JUMP_NOISE_FACTOR * np.nan_to_num(typical, nan=0.0))
     jump = np.zeros((T, M), bool)
     jump[2:] = err > thr[None, :]
-    if not jump.any():
-        return out, removed
     seen = np.all(np.isfinite(X), axis=2)
     horizon = round(MAX_EXCURSION_S * rate)
     long_horizon = round(LONG_EXCURSION_S * rate)
@@ -288,7 +286,64 @@ def drop_excursions(X: Array, rate: float) -> tuple[Array, dict[int, int]]:
         if mask.any():
             out[mask, m] = np.nan
             removed[m] = removed.get(m, 0) + int(mask.sum())
+    for m, mask in _relabelled_runs(out, long_horizon).items():
+        out[mask, m] = np.nan
+        removed[m] = removed.get(m, 0) + int(mask.sum())
     return out, removed
+
+
+RELABEL_MADS = 12.0
+"""A run (between gaps, or a gap and the take's end) whose distance to one of the marker's
+steadiest partners sits this many median absolute deviations of that pair (about 8 s.d.)
+and :data:`LONG_DEV_M` from its usual value, while staying within a tenth of that offset
+of its own level, came back under the wrong label: a rigid cluster of markers identified
+the wrong way round after an occlusion keeps its distances but swaps them. Seen on
+numediart (rolling): after a gap 0.9 s before the end two markers of the right thigh's
+four-marker cluster return swapped, 59-61 mm off one mate and steady within 0.4-0.9 mm,
+which made most of the 18.7 mm s.d. that split the cluster. Posture shifts stay within a
+few MADs of their pair (the same take's acromion, 55 mm from the sternum for 3.3 s, is
+8.5 MADs)."""
+
+
+def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]]:
+    """Per column, the samples of runs that came back under the wrong label (see
+    :data:`RELABEL_MADS`): runs up to ``long_horizon`` samples and up to half of the
+    marker's samples (the rest must say what is usual)."""
+    T, M, _ = X.shape
+    seen = np.all(np.isfinite(X), axis=2)
+    out: dict[int, NDArray[np.bool_]] = {}
+    for m in range(M):  # a loop over markers, once per fit
+        starts, ends = _runs(seen[:, m])
+        if starts.size < 2:
+            continue  # one run: nothing else says what is usual
+        total = int(seen[:, m].sum())
+        short = [
+            (int(a), int(b))
+            for a, b in zip(starts, ends, strict=True)
+            if b - a <= long_horizon and 2 * (b - a) <= total
+        ]
+        if not short:
+            continue
+        best, med = _steadiest_partners(X, m)
+        if best.size == 0:
+            continue
+        d = np.linalg.norm(X[:, best] - X[:, m : m + 1], axis=2)  # (T, P)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mad = np.nanmedian(np.abs(d - med), axis=0)
+        mask = np.zeros(T, bool)
+        for a, b in short:  # the few runs between gaps
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                level = np.nanmedian(d[a:b], axis=0)
+                spread = np.nanmedian(np.abs(d[a:b] - level), axis=0)
+            off = np.abs(level - med)
+            bad = (off > np.maximum(LONG_DEV_M, RELABEL_MADS * mad)) & (spread < 0.1 * off)
+            if np.any(bad & np.isfinite(off)):
+                mask[a:b] = True
+        if mask.any():
+            out[m] = mask & seen[:, m]
+    return out
 
 
 def _excursion_mask(

@@ -145,3 +145,38 @@ def test_two_performers_give_one_avatar_from_one_of_them() -> None:
         m.split(":")[0] for b in hm.roles.values() for m in skel.bodies[skel.body_index[b]].markers
     }
     assert subjects == {"A"} and len(hm.roles) == 18
+
+
+def test_arms_leaving_the_trunk_from_two_bodies_are_still_mapped(human) -> None:  # type: ignore[no-untyped-def]
+    """The right clavicle re-hung from the abdomen (as a real take's acromion marker,
+    riding with its upper arm, put one shoulder a body lower): no body has both arms and
+    the head, the first search finds no humanoid, and the second, which lets one arm leave
+    the spine body under the chest, must still give every segment its true role."""
+    import dataclasses
+
+    _, _, seg, skel = human
+    body_seg = {b.name: seg[b.markers[0]] for b in skel.bodies}
+    by_seg = {s: n for n, s in body_seg.items()}
+    bodies = tuple(
+        dataclasses.replace(b, parent=by_seg["abdomen"]) if body_seg[b.name] == "clavicle_r" else b
+        for b in skel.bodies
+    )
+    rest = {b.name: np.asarray(b.rest_position) for b in skel.bodies}
+    joints = tuple(
+        dataclasses.replace(
+            j,
+            parent=by_seg["abdomen"],
+            offset_in_parent=tuple(rest[j.child] - rest[by_seg["abdomen"]]),
+        )
+        if j.child == by_seg["clavicle_r"]
+        else j
+        for j in skel.joints
+    )
+    moved = dataclasses.replace(skel, bodies=bodies, joints=joints)
+    assert (
+        moved.parent_index[moved.body_index[by_seg["clavicle_r"]]]
+        == moved.body_index[by_seg["abdomen"]]
+    )
+    hm = map_humanoid(moved)
+    got = {body_seg[b]: role for role, b in hm.roles.items()}
+    assert got == TRUE_ROLE

@@ -345,3 +345,34 @@ def test_occluded_noisy_take_is_clustered_exactly(seed: int) -> None:
     assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)
     errs = np.array(list(m.joint_errors_mm.values()))
     assert np.median(errs) <= 5.0 and errs.max() <= 15.0, m.joint_errors_mm
+
+
+def test_markers_back_under_swapped_labels_after_a_gap_are_dropped() -> None:
+    """A whole segment hidden for 1 s, then two of its markers back under each other's
+    labels for 3 s before they are lost again (a cluster identified the wrong way round
+    after an occlusion, as on numediart's right thigh): no jump shows it, the distances to
+    the cluster mates do. Three such swaps (head, left thigh, pelvis): the swapped runs go
+    and the fit is exact; kept, they gave ARI 0.92, a missing hip edge and a joint 248 mm
+    off."""
+    synth = make_case("human", seed=0)
+    X = synth.take.markers.copy()
+    labels = list(synth.take.labels)
+    rate = synth.take.rate
+    seg = synth.truth.marker_segment
+    swapped = {}
+    for a, b, t in (("LFHD", "LBHD", 10.0), ("LTHI1", "LKNE", 30.0), ("RASI", "RPSI", 45.0)):
+        mates = [i for i, lab in enumerate(labels) if seg[lab] == seg[a]]
+        t0, t1, t2 = int(t * rate), int((t + 1) * rate), int((t + 4) * rate)
+        X[t0:t1, mates] = np.nan
+        ia, ib = labels.index(a), labels.index(b)
+        X[t1:t2, [ia, ib]] = X[t1:t2, [ib, ia]]
+        X[t2 : t2 + int(0.3 * rate), [ia, ib]] = np.nan
+        swapped[ia] = swapped[ib] = (t1, t2)
+    out, _ = drop_excursions(X, rate)
+    for i, (t1, t2) in swapped.items():
+        seen = np.isfinite(X[t1:t2, i, 0])
+        assert np.isnan(out[t1:t2, i, 0][seen]).mean() > 0.9, labels[i]
+    skel, _ = fit_with_report(X, rate, labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges, (m.missing_edges, m.false_edges)

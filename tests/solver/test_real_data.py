@@ -146,9 +146,10 @@ def test_numediart_legs_hang_thigh_shank_foot(numediart) -> None:
 
 
 @pytest.mark.xfail(
-    reason="measured: 3 of 6 named multi-marker clusters kept whole: each thigh cluster "
-    "splits in two pairs (LR_TH1-TH3 vary 18.7 mm s.d. while the performer rolls on the "
-    "floor, TH1-TH2 2.5 mm), and LL_SK1 rides with the knee-line LL_FLE",
+    reason="measured: 4 of 6 named multi-marker clusters kept whole: the left thigh "
+    "cluster splits in two pairs (it deforms 10-20 mm while the performer rolls on the "
+    "floor), and LL_SK1 rides with the knee-line LL_FLE (the right thigh, split by two "
+    "labels swapped after a gap, is whole since those runs are dropped)",
     strict=False,
 )
 def test_numediart_clusters_follow_segment_names(numediart) -> None:
