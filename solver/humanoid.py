@@ -257,7 +257,8 @@ def _find_limbs(
                 if len(side) != 1:
                     continue
                 legs, arms, head = down[:2], sorted([up[0], side[0]], key=lambda x: -x[0]), up[1]
-                if min(legs[1][0] / legs[0][0], arms[1][0] / arms[0][0]) < MATCHED_LIMBS:
+                ratio = min(legs[1][0] / max(legs[0][0], 1e-9), arms[1][0] / max(arms[0][0], 1e-9))
+                if ratio < MATCHED_LIMBS:
                     continue
             else:
                 if len(down) < 2 or len(up) < 3:

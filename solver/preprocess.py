@@ -305,14 +305,32 @@ few MADs of their pair (the same take's acromion, 55 mm from the sternum for 3.3
 8.5 MADs)."""
 
 
+def _nanmedian0(a: Array) -> Array:
+    """Median over axis 0 ignoring NaN (NaN where a column has none), by one sort:
+    ``np.nanmedian`` goes column by column in Python when NaNs are present."""
+    srt = np.sort(a, axis=0)  # NaN sort last
+    n = np.isfinite(a).sum(axis=0)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[None], axis=0)[0]
+    out = 0.5 * (lo + hi)
+    out[n == 0] = np.nan
+    return np.asarray(out)
+
+
 def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]]:
     """Per column, the samples of runs that came back under the wrong label (see
     :data:`RELABEL_MADS`): runs up to ``long_horizon`` samples and up to half of the
-    marker's samples (the rest must say what is usual)."""
+    marker's samples (the rest must say what is usual).
+
+    Cheap where nothing is wrong: the steadiest partners of every marker come from one
+    batched distance computation, and a marker whose distances never leave their usual
+    value by :data:`LONG_DEV_M` is passed over before any run is looked at.
+    """
     T, M, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
     out: dict[int, NDArray[np.bool_]] = {}
-    for m in range(M):  # a loop over markers, once per fit
+    cand: dict[int, list[tuple[int, int]]] = {}
+    for m in range(M):  # a loop over markers: their runs
         starts, ends = _runs(seen[:, m])
         if starts.size < 2:
             continue  # one run: nothing else says what is usual
@@ -322,23 +340,38 @@ def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]
             for a, b in zip(starts, ends, strict=True)
             if b - a <= long_horizon and 2 * (b - a) <= total
         ]
-        if not short:
-            continue
-        best, med = _steadiest_partners(X, m)
+        if short:
+            cand[m] = short
+    if not cand or M < 2:
+        return out
+    idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
+    P = X[idx]  # (F, M, 3); the Gram form of the distances: no (F, M, M, 3) array
+    sq = (P * P).sum(axis=2)
+    sub = np.sqrt(np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * P @ P.transpose(0, 2, 1), 0))
+    med = _nanmedian0(sub)
+    mad = _nanmedian0(np.abs(sub - med))
+    mad[~np.isfinite(mad)] = np.inf
+    np.fill_diagonal(mad, np.inf)
+    for m, short in cand.items():  # the few markers with runs between gaps
+        best = np.argsort(mad[m])[: min(PARTNERS, M - 1)]
+        best = best[np.isfinite(mad[m, best])]
         if best.size == 0:
             continue
+        coarse = np.linalg.norm(X[::3, best] - X[::3, m : m + 1], axis=2)
+        if not np.any(np.abs(coarse - med[m, best]) > LONG_DEV_M):
+            continue  # never 5 cm from usual (every third frame: runs are longer)
         d = np.linalg.norm(X[:, best] - X[:, m : m + 1], axis=2)  # (T, P)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            mad = np.nanmedian(np.abs(d - med), axis=0)
+        dev = np.abs(d - med[m, best])
         mask = np.zeros(T, bool)
-        for a, b in short:  # the few runs between gaps
+        for a, b in short:
+            if not np.any(dev[a:b] > LONG_DEV_M):
+                continue
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 level = np.nanmedian(d[a:b], axis=0)
                 spread = np.nanmedian(np.abs(d[a:b] - level), axis=0)
-            off = np.abs(level - med)
-            bad = (off > np.maximum(LONG_DEV_M, RELABEL_MADS * mad)) & (spread < 0.1 * off)
+            off = np.abs(level - med[m, best])
+            bad = (off > np.maximum(LONG_DEV_M, RELABEL_MADS * mad[m, best])) & (spread < 0.1 * off)
             if np.any(bad & np.isfinite(off)):
                 mask[a:b] = True
         if mask.any():
