@@ -47,7 +47,6 @@ class BundleResult:
     rotations: Array  # (T, B, 3, 3)
     root_positions: Array  # (T, K, 3)
     rms: list[float]
-    accepted: int
 
 
 def _levers(R: Array, u: Array, j: Array, mb: NDArray[np.intp], via: NDArray[np.intp]) -> Array:
@@ -131,7 +130,6 @@ def bundle_adjust(
     f = cost(R, p, u, j)
     hist = [np.sqrt(f / n_obs)]
     lam = LAMBDA_START
-    accepted = 0
     fz = ~free
     for _ in range(n_iter):
         # ---- normal equations, frame blocks eliminated chunk by chunk
@@ -201,10 +199,9 @@ def bundle_adjust(
             if f_new < f:
                 R, p, u, j, f = R_new, p_new, u_new, j_new, f_new
                 lam = max(lam / LAMBDA_DOWN, 1e-9)
-                accepted += 1
                 break
             lam *= LAMBDA_UP
         else:
             break
         hist.append(np.sqrt(f / n_obs))
-    return BundleResult(u, j, R, p, [float(h) for h in hist], accepted)
+    return BundleResult(u, j, R, p, [float(h) for h in hist])

@@ -322,9 +322,10 @@ def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]
     :data:`RELABEL_MADS`): runs up to ``long_horizon`` samples and up to half of the
     marker's samples (the rest must say what is usual).
 
-    Cheap where nothing is wrong: the steadiest partners of every marker come from one
-    batched distance computation, and a marker whose distances never leave their usual
-    value by :data:`LONG_DEV_M` is passed over before any run is looked at.
+    Cheap where nothing is wrong: the steadiest partners of every candidate come from one
+    batched computation (:func:`_pair_steadiness`), and a marker whose distances never
+    leave their usual value by :data:`LONG_DEV_M` is passed over before any run is looked
+    at.
     """
     T, M, _ = X.shape
     seen = np.all(np.isfinite(X), axis=2)
@@ -344,24 +345,17 @@ def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]
             cand[m] = short
     if not cand or M < 2:
         return out
-    idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
-    P = X[idx]  # (F, M, 3); the Gram form of the distances: no (F, M, M, 3) array
-    sq = (P * P).sum(axis=2)
-    sub = np.sqrt(np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * P @ P.transpose(0, 2, 1), 0))
-    med = _nanmedian0(sub)
-    mad = _nanmedian0(np.abs(sub - med))
-    mad[~np.isfinite(mad)] = np.inf
-    np.fill_diagonal(mad, np.inf)
-    for m, short in cand.items():  # the few markers with runs between gaps
-        best = np.argsort(mad[m])[: min(PARTNERS, M - 1)]
-        best = best[np.isfinite(mad[m, best])]
+    rows = np.fromiter(cand, np.intp)
+    med_all, mad_all = _pair_steadiness(X, rows)
+    for k, (m, short) in enumerate(cand.items()):  # the few markers with runs between gaps
+        best, med, mad = _steadiest(med_all[k], mad_all[k])
         if best.size == 0:
             continue
         coarse = np.linalg.norm(X[::3, best] - X[::3, m : m + 1], axis=2)
-        if not np.any(np.abs(coarse - med[m, best]) > LONG_DEV_M):
+        if not np.any(np.abs(coarse - med) > LONG_DEV_M):
             continue  # never 5 cm from usual (every third frame: runs are longer)
         d = np.linalg.norm(X[:, best] - X[:, m : m + 1], axis=2)  # (T, P)
-        dev = np.abs(d - med[m, best])
+        dev = np.abs(d - med)
         mask = np.zeros(T, bool)
         for a, b in short:
             if not np.any(dev[a:b] > LONG_DEV_M):
@@ -370,8 +364,8 @@ def _relabelled_runs(X: Array, long_horizon: int) -> dict[int, NDArray[np.bool_]
                 warnings.simplefilter("ignore", RuntimeWarning)
                 level = np.nanmedian(d[a:b], axis=0)
                 spread = np.nanmedian(np.abs(d[a:b] - level), axis=0)
-            off = np.abs(level - med[m, best])
-            bad = (off > np.maximum(LONG_DEV_M, RELABEL_MADS * mad[m, best])) & (spread < 0.1 * off)
+            off = np.abs(level - med)
+            bad = (off > np.maximum(LONG_DEV_M, RELABEL_MADS * mad)) & (spread < 0.1 * off)
             if np.any(bad & np.isfinite(off)):
                 mask[a:b] = True
         if mask.any():
@@ -459,18 +453,35 @@ def _steadiest_partners(X: Array, m: int) -> tuple[NDArray[np.intp], Array]:
     """Columns of the :data:`PARTNERS` markers whose distance to ``m`` varies least (median
     absolute deviation over a frame subsample, which a few per cent of swapped or held
     samples cannot move), and those distances' medians."""
-    T, M, _ = X.shape
+    med, mad = _pair_steadiness(X, np.array([m], np.intp))
+    best, med_best, _ = _steadiest(med[0], mad[0])
+    return best, med_best
+
+
+def _pair_steadiness(X: Array, rows: NDArray[np.intp]) -> tuple[Array, Array]:
+    """(n, M) median and median absolute deviation of the distance from each marker in
+    ``rows`` to every marker, over :data:`PARTNER_FRAMES` frames (inf MAD for itself and
+    for pairs never seen together). Distances in the Gram form, medians by one sort
+    (:func:`_nanmedian0`): no (F, n, M, 3) array, no column-by-column ``nanmedian``."""
+    T = X.shape[0]
     idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
-    sub = np.linalg.norm(X[idx] - X[idx, m : m + 1], axis=2)
-    sub[:, m] = np.nan
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(sub, axis=0)
-        mad = np.nanmedian(np.abs(sub - med), axis=0)
+    P = X[idx]  # (F, M, 3)
+    sq = (P * P).sum(axis=2)
+    gram = P[:, rows] @ P.transpose(0, 2, 1)  # (F, n, M)
+    sub = np.sqrt(np.maximum(sq[:, rows, None] + sq[:, None, :] - 2.0 * gram, 0.0))
+    med = _nanmedian0(sub)
+    mad = _nanmedian0(np.abs(sub - med))
     mad[~np.isfinite(mad)] = np.inf
-    best = np.argsort(mad)[: min(PARTNERS, M - 1)]
-    best = best[np.isfinite(mad[best])]
-    return best.astype(np.intp), med[best]
+    mad[np.arange(rows.size), rows] = np.inf
+    return med, mad
+
+
+def _steadiest(med: Array, mad: Array) -> tuple[NDArray[np.intp], Array, Array]:
+    """The :data:`PARTNERS` columns of least ``mad`` (finite only), with their ``med`` and
+    ``mad``, from one row of :func:`_pair_steadiness`."""
+    best = np.argsort(mad)[: min(PARTNERS, mad.size - 1)]
+    best = best[np.isfinite(mad[best])].astype(np.intp)
+    return best, med[best], mad[best]
 
 
 def _nanmedian_or_inf(x: Array) -> float:

@@ -3,15 +3,13 @@ against ground truth."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
 from solver.bundle import bundle_adjust
 from solver.ik import PoseSolver, to_skeleton_order
-from solver.refine import _free_offsets, _joint_offsets, _usable
+from solver.refine import _free_offsets, _joint_offsets, _usable, _with_offsets
 from solver.rotations import matrix_from_quat
 
 pytestmark = [
@@ -43,15 +41,7 @@ def test_exact_markers_give_back_the_true_joints() -> None:
         scale=0.005 / np.sqrt(3), size=truth.marker_offsets.shape
     )
     pj = truth.proximal_joint_index
-    joints = list(truth.joints)
-    for b, k in enumerate(pj):
-        if k >= 0:
-            joints[k] = dataclasses.replace(joints[k], offset_in_parent=tuple(map(float, j0[b])))
-    markers = tuple(
-        (lab, dataclasses.replace(m, offset=tuple(map(float, u0[i]))))
-        for i, (lab, m) in enumerate(truth.markers)
-    )
-    spoiled = dataclasses.replace(truth, joints=tuple(joints), markers=markers)
+    spoiled = _with_offsets(truth, u0, j0)
     poses = PoseSolver(spoiled).solve_take(X)
     R0 = matrix_from_quat(poses.body_rotations)
     roots = np.flatnonzero(truth.parent_index < 0)

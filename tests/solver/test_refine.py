@@ -54,15 +54,20 @@ def _spoil(s: Skeleton, joints: np.ndarray, markers: np.ndarray) -> Skeleton:
     return dataclasses.replace(s, joints=js, markers=ms)
 
 
+def _randomly_spoiled(s: Skeleton, seed: int) -> Skeleton:
+    """Every joint moved 15 mm in a random direction, every marker by 5 mm RMS."""
+    rng = np.random.default_rng(seed)
+    dj = rng.normal(size=(len(s.joints), 3))
+    dj *= 0.015 / np.linalg.norm(dj, axis=1, keepdims=True)
+    dm = rng.normal(scale=0.005 / np.sqrt(3), size=(len(s.markers), 3))
+    return _spoil(s, dj, dm)
+
+
 def test_spoiled_offsets_come_back(human) -> None:  # type: ignore[no-untyped-def]
     """Joints moved 15 mm and markers 5 mm at random (a step 4 body by body on skin
     markers is off by that much): the refinement brings the joints back to a few mm."""
     synth, truth, X = human
-    rng = np.random.default_rng(0)
-    dj = rng.normal(size=(len(truth.joints), 3))
-    dj *= 0.015 / np.linalg.norm(dj, axis=1, keepdims=True)
-    dm = rng.normal(scale=0.005 / np.sqrt(3), size=(len(truth.markers), 3))
-    spoiled = _spoil(truth, dj, dm)
+    spoiled = _randomly_spoiled(truth, seed=0)
     refined, rep = refine_skeleton(spoiled, X)
     assert rep.kept and rep.rms_after_m < rep.rms_before_m
     before = _joint_errors(spoiled, synth, X)
@@ -163,11 +168,7 @@ def test_bundle_adjustment_gets_further_than_the_alternation(human) -> None:  # 
     alone (solver.bundle: the alternation crawls where poses and offsets trade off).
     Measured: 2.32 -> 2.24 mm residual, joints 3.8 -> 2.8 mm median (IK-posed, world)."""
     synth, truth, X = human
-    rng = np.random.default_rng(2)
-    dj = rng.normal(size=(len(truth.joints), 3))
-    dj *= 0.015 / np.linalg.norm(dj, axis=1, keepdims=True)
-    dm = rng.normal(scale=0.005 / np.sqrt(3), size=(len(truth.markers), 3))
-    spoiled = _spoil(truth, dj, dm)
+    spoiled = _randomly_spoiled(truth, seed=2)
     alone, rep0 = refine_skeleton(spoiled, X, n_bundle=0)
     both, rep1 = refine_skeleton(spoiled, X)
     assert rep1.bundle_rms_m and rep1.bundle_rms_m[-1] < rep1.bundle_rms_m[0]
