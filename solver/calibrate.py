@@ -45,6 +45,7 @@ from solver.rigid_skeleton import (
     fit_body_shape,
     joint_motion,
     joint_too_few_markers,
+    locating_rounds,
     too_few_markers,
 )
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
@@ -447,7 +448,46 @@ def _refit_joints(
         centres, _, _, _, _ = best_start_fit(
             Y, bodies, pairs, starts="both", smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
         )
-    return {e: centres[k] for k, e in enumerate(pairs)}
+    out = {e: centres[k] for k, e in enumerate(pairs)}
+    _locate_from_neighbours(Y, bodies, pairs, out, smooth)
+    return out
+
+
+def _locate_from_neighbours(
+    Y: Array,
+    bodies: list[IntArray],
+    pairs: list[tuple[int, int]],
+    out: dict[tuple[int, int], Array],
+    smooth: float,
+) -> None:
+    """Refit, in place, the joints too short of markers to be located on their own, with
+    the trajectory of the parent body's located proximal joint as one more point of the
+    parent (:func:`solver.rigid_skeleton.locating_rounds`), one round after another.
+
+    Measured on the Plug-in Gait walk, whose right thigh carries ``RTHI`` alone: its knee
+    (``RTHI`` | ``RKNE``, ``RTIB``) had come out anywhere on the circle three spheres allow,
+    13 cm medial of PiG's; with the hip as a fourth point it is pinned.
+    """
+    rounds = locating_rounds(pairs, [len(b) for b in bodies])
+    M = Y.shape[1]
+    for this in rounds[1:]:
+        Ya = np.concatenate([Y, np.stack([out[e] for e in pairs], axis=1)], axis=1)
+        # the borrowed joint is one more point of the parent body
+        aug = [np.asarray(b) for b in bodies]
+        for k, helpers in this:
+            p = pairs[k][0]
+            aug[p] = np.union1d(aug[p], M + np.array(helpers, np.intp))
+        centres, _, _, _, _ = best_start_fit(
+            Ya,
+            aug,
+            [pairs[k] for k, _ in this],
+            starts="both",
+            smooth=smooth,
+            distance_weight=REFIT_DISTANCE_WEIGHT,
+            n_iter=REFIT_ITERATIONS,
+        )
+        for (k, _), c in zip(this, centres, strict=True):
+            out[pairs[k]] = c
 
 
 REFIT_DISTANCE_WEIGHT = DISTANCE_WEIGHT
@@ -513,6 +553,8 @@ def _build_skeleton(
             )
     out_joints = []
     report.joints = []
+    # joints short of markers that step 3 placed from the located joint above them
+    placed_from = {k: h for r in locating_rounds(edges, [len(b) for b in bodies])[1:] for k, h in r}
     for p, c in edges:
         k = eidx[(p, c)]
         ps, cs = shapes[p], shapes[c]
@@ -531,6 +573,12 @@ def _build_skeleton(
         resid = float(scores.rms[p, c])
         name = f"{name_of[p]}-{name_of[c]}"
         short = too_few_markers(len(bodies[p]), len(bodies[c]))
+        if short and k in placed_from:
+            above = edges[placed_from[k][0]]
+            short += (
+                f"; placed from the joint above it ({_jname(above, name_of)}) as a fourth "
+                "point, which leaves one constraint per frame"
+            )
         located = mot.identifiable and not short
         why_not = short or (
             "" if mot.identifiable else f"barely moved ({mot.primary_deg:.1f} deg of swing)"

@@ -11,6 +11,7 @@ centre is identifiable are read from the child's direction as seen in the parent
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,10 +27,50 @@ IDENTIFIABLE_DEG = 4.0  # primary angular spread below which a joint is not loca
 HINGE_DEG = 4.0  # secondary spread below which the joint moved as a hinge
 FULL_COVERAGE_DEG = 25.0  # primary spread counted as full coverage
 MIN_JOINT_MARKERS = 4
-"""Markers two bodies must carry between them for their joint to be located. The joint
-is a point per frame held at a constant distance from each of their markers: with three
-markers (2 + 1, 1 + 1 + nothing) three spheres meet in a point for *any* radii, so the
-data cannot tell one joint position from another however the subject moves."""
+"""Points two bodies must carry between them for their joint to be located. The joint
+is a point per frame held at a constant distance from each of their points: with three
+(2 + 1, 1 + 1 + nothing) three spheres meet in a point for *any* radii, so the data
+cannot tell one joint position from another however the subject moves. The parent's
+located proximal joint can stand in as a fourth point (see :func:`locating_rounds`), but
+four points leave one constraint per frame: such a joint is placed, not located."""
+
+
+def locating_rounds(
+    edges: Sequence[tuple[int, int]], n_markers: Sequence[int]
+) -> list[list[tuple[int, tuple[int, ...]]]]:
+    """Which tree joints can be located, and from what, in the order they can be fitted.
+
+    ``edges`` are (parent, child) body pairs. Round 0 holds the joints whose two bodies
+    carry :data:`MIN_JOINT_MARKERS` markers between them. The parent's proximal joint,
+    once located, is one more point rigid on the parent (the other end of its bone): the
+    hip keeps a constant distance, the femur, from the knee, so a knee between a
+    one-marker thigh and a two-marker shank (Plug-in Gait's ``THI`` | ``KNE``, ``TIB``)
+    has four spheres to meet and is located in the next round, and so on out along a
+    limb, as a chain is calibrated from the trunk out. Only that joint is borrowed, not
+    every located neighbour: on the rolling take (numediart) an acromion body that also
+    borrowed the shoulder below it and the chest's neck joint put its sternoclavicular
+    joint 35 cm from the shoulder, and the humanoid mapper could not read the arm.
+    Each round's entries are ``(edge index, the located joints it uses)``; joints in no
+    round cannot be located from these markers.
+    """
+    proximal = {c: k for k, (_, c) in enumerate(edges)}
+    located: set[int] = set()
+    rounds: list[list[tuple[int, tuple[int, ...]]]] = []
+    pending = list(range(len(edges)))
+    while pending:
+        this: list[tuple[int, tuple[int, ...]]] = []
+        for k in pending:
+            p, c = edges[k]
+            h = proximal.get(p)
+            helpers = (h,) if h is not None and h in located else ()
+            if n_markers[p] + n_markers[c] + len(helpers) >= MIN_JOINT_MARKERS:
+                this.append((k, helpers))
+        if not this:
+            break
+        rounds.append(this)
+        located.update(k for k, _ in this)
+        pending = [k for k in pending if k not in located]
+    return rounds
 
 
 def too_few_markers(n_parent: int, n_child: int) -> str:

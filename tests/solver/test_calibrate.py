@@ -159,8 +159,9 @@ def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
 
 @pytest.mark.xfail(
     reason="sparse: lumbar single marker merges with the thorax; joint centres "
-    "~65 mm median (target 10 mm): a joint between bodies with fewer than 4 markers in "
-    "all cannot be located (reported as not identifiable)",
+    "51-64 mm median on seeds 0-1 (target 10 mm; 68-73 before knees and ankles were "
+    "placed from the joint above them): a joint between bodies with fewer than 4 markers "
+    "in all cannot be located (reported as not identifiable)",
     strict=False,
 )
 def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
@@ -251,8 +252,8 @@ def test_two_subjects_tree_exact() -> None:
     reason="real-skin wobble (1-8 mm): step 1 splits soft thigh and upper-arm markers off "
     "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
     "up (ARI 0.70 -> 0.90 on seed 0), but the abdomen merges with the thorax (ARI 0.90; "
-    "joints 7.1 mm median with the bundle adjustment, 10.4 before; seed 1: forearm and hand "
-    "merge, ARI 0.85, 9.8 mm)",
+    "joints 7.1 mm median with the bundle adjustment, 10.4 before; seed 1: ARI 0.74, "
+    "10.3 mm)",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:
