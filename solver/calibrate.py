@@ -449,11 +449,11 @@ def _refit_joints(
             Y, bodies, pairs, starts="both", smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
         )
     out = {e: centres[k] for k, e in enumerate(pairs)}
-    _locate_from_neighbours(Y, bodies, pairs, out, smooth)
+    _place_from_joint_above(Y, bodies, pairs, out, smooth)
     return out
 
 
-def _locate_from_neighbours(
+def _place_from_joint_above(
     Y: Array,
     bodies: list[IntArray],
     pairs: list[tuple[int, int]],
@@ -464,9 +464,12 @@ def _locate_from_neighbours(
     the trajectory of the parent body's located proximal joint as one more point of the
     parent (:func:`solver.rigid_skeleton.locating_rounds`), one round after another.
 
-    Measured on the Plug-in Gait walk, whose right thigh carries ``RTHI`` alone: its knee
-    (``RTHI`` | ``RKNE``, ``RTIB``) had come out anywhere on the circle three spheres allow,
-    13 cm medial of PiG's; with the hip as a fourth point it is pinned.
+    Four points leave one constraint per frame, so such a joint is placed, not located
+    (it stays not identifiable), but its trajectory is now rigid on the parent, and the
+    parent's shape and both neighbours follow: on a synthetic one-marker thigh the hip
+    went from 23.5 to 2.9 mm and the ankle from 41.1 to 4.8 mm, while the knee itself
+    stays 14 cm off (was 18). On the Plug-in Gait walk (``RTHI`` alone) the right knee
+    went from 134 to 100 mm off PiG's and the hip from 52 to 35 mm.
     """
     rounds = locating_rounds(pairs, [len(b) for b in bodies])
     M = Y.shape[1]

@@ -38,20 +38,22 @@ four points leave one constraint per frame: such a joint is placed, not located.
 def locating_rounds(
     edges: Sequence[tuple[int, int]], n_markers: Sequence[int]
 ) -> list[list[tuple[int, tuple[int, ...]]]]:
-    """Which tree joints can be located, and from what, in the order they can be fitted.
+    """Which tree joints step 3 can fit, and from what, in the order they can be fitted.
 
     ``edges`` are (parent, child) body pairs. Round 0 holds the joints whose two bodies
     carry :data:`MIN_JOINT_MARKERS` markers between them. The parent's proximal joint,
-    once located, is one more point rigid on the parent (the other end of its bone): the
+    once fitted, is one more point rigid on the parent (the other end of its bone): the
     hip keeps a constant distance, the femur, from the knee, so a knee between a
     one-marker thigh and a two-marker shank (Plug-in Gait's ``THI`` | ``KNE``, ``TIB``)
-    has four spheres to meet and is located in the next round, and so on out along a
-    limb, as a chain is calibrated from the trunk out. Only that joint is borrowed, not
-    every located neighbour: on the rolling take (numediart) an acromion body that also
-    borrowed the shoulder below it and the chest's neck joint put its sternoclavicular
-    joint 35 cm from the shoulder, and the humanoid mapper could not read the arm.
-    Each round's entries are ``(edge index, the located joints it uses)``; joints in no
-    round cannot be located from these markers.
+    has four spheres to meet and is placed in the next round, and so on out along a
+    limb, as a chain is calibrated from the trunk out (placed, not located: four points
+    leave one constraint per frame, and the joint stays not identifiable). Only that
+    joint is borrowed, not every fitted neighbour: on the rolling take (numediart) an
+    acromion body that also borrowed the shoulder below it and the chest's neck joint put
+    its sternoclavicular joint 35 cm from the shoulder, and the humanoid mapper could not
+    read the arm.
+    Each round's entries are ``(edge index, the joints above it that it uses)``; joints in
+    no round are left where step 3's markers alone put them.
     """
     proximal = {c: k for k, (_, c) in enumerate(edges)}
     located: set[int] = set()
