@@ -169,7 +169,7 @@ def _coerce(key: str, v: Any) -> Any:
         if w > MAX_WINDOW_S:  # the calibrator allocates its whole window up front
             raise ConfigError(f"window must be at most {MAX_WINDOW_S:g} s, got {v!r}")
         return w
-    if key in ("rate", "status_interval", "refit_every", "vmc_hz"):
+    if key in ("rate", "status_interval", "refit_every", "vmc_hz", "max_backlog_ms"):
         return _pos_float(v, key)
     if key in ("min_seconds", "mqtt_pose_hz"):
         return _pos_float(v, key, zero_ok=True)

@@ -22,10 +22,11 @@ Ingest rules
 * Every payload counts as ``received``. Undecodable ones count as ``malformed``, frames of
   another stage as ``wrong_stage``; neither changes anything else.
 * A frame whose number is not newer than the newest accepted one (late or duplicate) is
-  dropped and counted as ``dropped``. Exception: if ``stale_restart_s`` seconds' worth of
-  consecutive frames are all stale, the source evidently restarted its numbering; the
-  session accepts the new numbering and emits a ``source_restarted`` event (otherwise a
-  restarted capture system would be ignored forever).
+  dropped and counted as ``dropped``. Exceptions, where the source evidently restarted its
+  numbering: a frame more than ``stale_restart_s`` seconds' worth of frames older than the
+  newest (a take replayed from its start), or that many consecutive stale frames. The
+  session then accepts the new numbering at once and emits a ``source_restarted`` event
+  (otherwise a restarted capture system would be ignored forever).
 * Markers are matched by label. Calibration starts on the first frame naming two markers
   or more; later frames may list labels in any order, omit some (not seen) or name new
   ones, which join the calibration (a source may send only what it sees, so the first
@@ -565,8 +566,14 @@ class Session:
         # old 2000 Hz kept a 120 Hz source out for 33 s) or measured on the clock
         r = rate if rate is not None and 0 < rate <= MAX_RATE_HZ else self._rate
         wait = self.settings.stale_restart_s
-        if self._stale_run >= max(1, int(wait * r)) or (
-            self._stale_run >= 2 and now_ns - self._stale_since_ns >= wait * 1e9
+        window = max(1, int(wait * r))
+        # A frame further back than that window is no late frame (no network holds one for
+        # seconds): the source restarted (a take replayed from its start, a capture system
+        # restarted), and waiting would only cost the consumers poses.
+        if (
+            self._newest - frame > window
+            or self._stale_run >= window
+            or (self._stale_run >= 2 and now_ns - self._stale_since_ns >= wait * 1e9)
         ):
             self._outbox.append(
                 self._event(
@@ -924,6 +931,13 @@ class Session:
 
     def _cmd_lock(self, args: Mapping[str, Any]) -> Any:
         next_state(self.state, "lock")
+        if self.state is State.TRACKING:  # locked already (by convergence or a lock)
+            assert self.skeleton is not None
+            return {
+                "skel": self.skeleton.id,
+                "sver": self.skeleton.skeleton_version,
+                "already_tracking": True,
+            }
         if self._fit is None:
             raise CommandError(
                 "no fit yet: the first refit needs "
@@ -931,7 +945,11 @@ class Session:
             )
         self._lock(self._fit, "lock")
         assert self.skeleton is not None
-        return {"skel": self.skeleton.id, "sver": self.skeleton.skeleton_version}
+        return {
+            "skel": self.skeleton.id,
+            "sver": self.skeleton.skeleton_version,
+            "already_tracking": False,
+        }
 
     def _cmd_recalibrate(self, args: Mapping[str, Any]) -> Any:
         self.state = next_state(self.state, "recalibrate")

@@ -9,6 +9,9 @@ Rules
    so does ``lock``, which takes the latest fit as it is. ``lock`` before any fit exists is
    refused (there is nothing to lock).
 3. ``tracking``: every frame is solved into a pose. The skeleton is fixed: no refit runs.
+   ``lock`` here changes nothing and answers with the locked skeleton: the service may
+   have locked a converged fit by itself just before a client's ``lock`` arrived, and
+   that client must not read a refusal.
 4. ``recalibrate`` is allowed everywhere and goes back to ``waiting`` with a fresh
    calibrator (the old fit is forgotten; the saved skeleton file stays until a new lock, so
    a crash during recalibration still restarts into a usable skeleton).
@@ -59,6 +62,7 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (_T, "frame"): _T,
     (_C, "converged"): _T,
     (_C, "lock"): _T,
+    (_T, "lock"): _T,
     (_W, "recalibrate"): _W,
     (_C, "recalibrate"): _W,
     (_T, "recalibrate"): _W,
@@ -75,8 +79,6 @@ TRANSITIONS: dict[tuple[State, str], State] = {
 _WHY: dict[tuple[State, str], str] = {
     (_W, "lock"): "no frames have arrived yet, so there is no fit to lock; "
     "stream markers and wait for the first fit (status.progress), or 'load' a skeleton",
-    (_T, "lock"): "already tracking with a locked skeleton; "
-    "send 'recalibrate' first to fit a new one",
     (_W, "save"): "there is no skeleton to save yet; stream markers until a fit exists",
     (_W, "converged"): "a refit result arrived while waiting",
     (_T, "converged"): "a refit result arrived while tracking",

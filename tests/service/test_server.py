@@ -477,6 +477,27 @@ def test_config_file_then_flags_and_loopback_defaults(tmp_path: Path) -> None:
     assert load_config(f, {"axes": "yup"}).axes == "yup"
     with pytest.raises(ConfigError, match="axes must be one of"):
         load_config(None, {"axes": "z-up-ish"})
+    f.write_text("max_backlog_ms = 250\n")  # every setting has its TOML twin
+    assert load_config(f).max_backlog_ms == 250.0
+    with pytest.raises(ConfigError, match="max_backlog_ms must be > 0"):
+        load_config(None, {"max_backlog_ms": -5})
+
+
+def test_every_setting_takes_its_own_default_as_a_value() -> None:
+    """A field the TOML table accepts but the value check did not know (``max_backlog_ms``
+    was one) would refuse every value, its default included."""
+    from dataclasses import fields
+
+    from service.config import ServeConfig
+
+    d = ServeConfig()
+    for f in fields(ServeConfig):
+        v = getattr(d, f.name)
+        if f.name == "extra" or v is None:
+            continue
+        if f.name in ("osc_out", "vmc_out"):
+            v = [f"{h}:{p}" for h, p in v]
+        assert getattr(load_config(None, {f.name: v}), f.name) == getattr(d, f.name), f.name
 
 
 _ORPHAN_PARENT = """

@@ -76,8 +76,8 @@ def test_transition_table_rules() -> None:
         assert next_state(s, "recalibrate") is State.WAITING
         assert next_state(s, "load") is State.TRACKING
         assert next_state(s, "status") is s
-    with pytest.raises(IllegalCommandError, match="already tracking"):
-        next_state(State.TRACKING, "lock")
+    # a lock that arrives after the service locked by itself is no error
+    assert next_state(State.TRACKING, "lock") is State.TRACKING
     with pytest.raises(IllegalCommandError, match="unknown command 'dance'"):
         next_state(State.WAITING, "dance")
     assert all(isinstance(v, State) for v in TRANSITIONS.values())
@@ -132,15 +132,37 @@ def test_late_and_duplicate_frames_are_dropped_and_counted(take) -> None:  # typ
 
 
 def test_restarted_source_numbering_is_accepted_after_a_while(take) -> None:  # type: ignore[no-untyped-def]
+    """Numbering restarted a little below the newest (within ``stale_restart_s`` of
+    frames) looks like late frames until that many have come in a row."""
     s = Session(SessionSettings(stale_restart_s=0.1))  # 12 frames at 120 Hz
+    for m in frames(take, n=100, first_number=1000):
+        s.receive_frame(m, NOW)
+    m = next(frames(take))
+    events = []
+    for k in [1099] * 30:  # a source repeating one number: 12 in a row are a restart
+        msg = P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=120.0)
+        events += of(P.Event, s.receive_frame(msg, NOW))
+    assert [e.event for e in events][:1] == ["source_restarted"]
+    assert s.counters["dropped"] >= 11
+    assert s.counters["accepted"] >= 101
+
+
+def test_numbering_restarted_far_back_is_accepted_at_once(take) -> None:  # type: ignore[no-untyped-def]
+    """A take replayed from its start: its first frame is seconds older than the newest,
+    which no late frame is. The session takes it at once, so no pose is lost."""
+    s = Session(SessionSettings(stale_restart_s=2.0))
     for m in frames(take, n=100, first_number=1000):
         s.receive_frame(m, NOW)
     events = []
     for m in frames(take, n=30, first_number=0):
         events += of(P.Event, s.receive_frame(m, NOW))
     assert [e.event for e in events] == ["source_restarted"]
-    assert s.counters["dropped"] == 11
-    assert s.counters["accepted"] == 100 + 19
+    assert s.counters["dropped"] == 0
+    assert s.counters["accepted"] == 130
+    # ... while a frame a few frames late is still dropped
+    late = next(frames(take, n=1, first_number=20))
+    s.receive_frame(late, NOW)
+    assert s.counters["dropped"] == 1
 
 
 def test_malformed_and_foreign_frames_are_counted(take) -> None:  # type: ignore[no-untyped-def]
@@ -307,7 +329,14 @@ def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # t
     sk = of(P.SkeletonMessage, out)
     assert sk and sk[0].sver == 1 and sk[0].skel == "default"
     assert (tmp_path / "skeleton.json").exists()
-    assert not s.receive_command(cmd("lock")).ok  # already tracking
+    assert r.result["already_tracking"] is False
+    # Locking again (a client racing the service's own lock on convergence) is answered
+    # with the locked skeleton and changes nothing: no new version, no new document.
+    again = s.receive_command(cmd("lock"))
+    assert again.ok, again.error
+    assert again.result == {"skel": "default", "sver": 1, "already_tracking": True}
+    assert s.state is State.TRACKING
+    assert not of(P.SkeletonMessage, s.take_outgoing())
 
 
 def test_result_of_a_replaced_calibrator_is_ignored(take, skeleton) -> None:  # type: ignore[no-untyped-def]
@@ -488,18 +517,18 @@ def test_poses_and_skeleton_go_out_in_the_consumers_axes(
 
 
 def test_a_faster_old_source_does_not_keep_a_restarted_one_out(take) -> None:  # type: ignore[no-untyped-def]
-    """The restart wait is counted at the rate the new frames declare: after a 2 kHz
-    source, a 120 Hz one restarting its numbering is taken after ``stale_restart_s`` of
-    its own frames, not after that many 2 kHz frames (33 s at 120 Hz)."""
+    """The restart window is counted at the rate the new frames declare: after a 2 kHz
+    source, a 120 Hz one restarting 200 frames back is more than ``stale_restart_s`` of
+    its own frames back and is taken at once, not after 2000 frames (17 s at 120 Hz)."""
     s = Session(SessionSettings(stale_restart_s=1.0))
     m = next(frames(take))
     for k in range(3000, 3100):
         s.receive_frame(P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=2000.0), NOW)
     events = []
-    for f in frames(take, n=200, first_number=0):
+    for f in frames(take, n=200, first_number=2899):
         events += of(P.Event, s.receive_frame(f, NOW))
     assert [e.event for e in events] == ["source_restarted"]
-    assert s.counters["dropped"] == 119  # one second at 120 Hz, not 2000 frames
+    assert s.counters["dropped"] == 0
 
 
 def test_a_restart_is_also_seen_on_the_clock(take) -> None:  # type: ignore[no-untyped-def]
