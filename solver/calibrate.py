@@ -53,6 +53,7 @@ from solver.topology import (
     PairScores,
     Tree,
     best_start_fit,
+    rejoin_short_edges,
     relative_motion,
     score_pairs,
     spanning_forest,
@@ -362,6 +363,7 @@ def _fit_bodies(
     scores = score_pairs(Y[top_idx], bodies)
     motion = relative_motion(clus.sd, bodies)
     tree = spanning_forest(scores, np.array([len(b) for b in bodies]), motion)
+    tree = rejoin_short_edges(Y[top_idx], bodies, tree, scores)
     _add_time(report, "topology", t)
     progress("joints", 0.5)
     t = time.perf_counter()

@@ -26,6 +26,7 @@ from solver.jointfit import (
     pack_pairs,
     sphere_fit_start,
 )
+from solver.rigid_skeleton import MIN_JOINT_MARKERS
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -329,6 +330,14 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
         too_far = not np.isfinite(d) or d > max(CUT_DISTANCE_FACTOR * med_d, MIN_CUT_DISTANCE)
         too_bad = s >= big or s > CUT_SCORE_FACTOR * med_w
         (cut if (too_far or too_bad) else keep).append((a, b))
+    return rooted_tree(B, keep, cut, n_markers)
+
+
+def rooted_tree(
+    B: int, keep: list[tuple[int, int]], cut: list[tuple[int, int]], n_markers: IntArray
+) -> Tree:
+    """The forest of the ``keep`` edges over ``B`` bodies, each tree rooted at its centre
+    (ties to the body with more markers) and listed parents first."""
     adj = np.zeros((B, B))
     for a, b in keep:
         adj[a, b] = adj[b, a] = 1
@@ -356,3 +365,60 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
                     queue.append(int(v))
     tree_edges = tuple((int(parent[c]), int(c)) for c in order if parent[c] >= 0)
     return Tree(parent, np.array(order, np.intp), tree_edges, tuple(cut))
+
+
+def rejoin_short_edges(
+    markers: Array, bodies: list[IntArray], tree: Tree, scores: PairScores
+) -> Tree:
+    """Put back cut edges that only lacked a fourth point to be judged by.
+
+    A pair with three markers between its bodies (a one-marker thigh and a two-marker
+    shank, ``THI`` | ``TIB``, ``ANK``) has no joint score, so only its relative motion
+    weighs it, and markers far from the knee move a lot: on a synthetic human with the
+    left thigh cut down to one marker that edge weighed 6.6 times the tree's median and
+    was cut, leaving shank and foot as a second performer. The located joint at the other
+    end of either body (the hip) is a fourth point rigid on it; a true joint meets all
+    four spheres, an edge between unrelated bodies does not. The edge goes back when that
+    fit scores within :data:`CUT_SCORE_FACTOR` of the tree's trusted edges and its joint
+    is near the markers; ``markers`` are the frames ``scores`` were fitted on.
+    """
+    n = np.array([len(b) for b in bodies])
+    short = [(a, b) for a, b in tree.cut if n[a] + n[b] < MIN_JOINT_MARKERS]
+    kept = list(tree.edges)
+    trusted = [
+        scores.score[a, b]
+        for a, b in kept
+        if n[a] + n[b] >= TRUSTED_JOINT_MARKERS and np.isfinite(scores.score[a, b])
+    ]
+    if not short or not trusted:
+        return tree
+    limit = CUT_SCORE_FACTOR * float(np.median(trusted))
+    dists = [scores.mean_distance[a, b] for a, b in kept]
+    far = max(CUT_DISTANCE_FACTOR * float(np.nanmedian(dists)), MIN_CUT_DISTANCE)
+    M = markers.shape[1]
+    back: list[tuple[int, int]] = []
+    for a, b in short:  # a cut edge or two, each with a handful of candidate helpers
+        helpers = [
+            (x, y)
+            for x, y in kept
+            if {x, y} & {a, b}
+            and n[x] + n[y] >= MIN_JOINT_MARKERS
+            and (min(x, y), max(x, y)) in scores.centres
+        ]
+        best = np.inf
+        for x, y in helpers:
+            traj = scores.centres[(min(x, y), max(x, y))]
+            Ya = np.concatenate([markers, traj[:, None]], axis=1)
+            aug = [np.asarray(g) for g in bodies]
+            side = a if a in (x, y) else b
+            aug[side] = np.append(aug[side], M)
+            _, _, score, dist, _ = best_start_fit(Ya, aug, [(a, b)])
+            if np.isfinite(score[0]) and dist[0] <= far:
+                best = min(best, float(score[0]))
+        if best <= limit:
+            back.append((a, b))
+    if not back:
+        return tree
+    cut = [e for e in tree.cut if e not in back]
+    keep = [*kept, *back]
+    return rooted_tree(len(bodies), keep, cut, n)

@@ -82,3 +82,28 @@ def test_one_marker_thigh_knee_placed_from_the_hip(one_marker_thigh) -> None:  #
     why = {j["name"]: j for j in report.joints}[knee]
     assert not why["identifiable"]
     assert "placed from the joint above" in why["why_not_identifiable"], why
+
+
+def test_one_marker_thigh_is_not_cut_from_its_shank() -> None:
+    """The left thigh down to ``LTHI1``, its shank to ``LTIB`` and ``LANK``: three markers
+    give the knee no joint score, and the relative motion of markers that far from the
+    knee (6.6 times the tree's median edge) had the edge cut, so shank and foot came out
+    as a second performer. With the hip as a fourth point the edge is judged, and kept."""
+    synth = make_case("human", seed=0, duration=30.0)
+    drop = {"LTHI2", "LKNE", "LFIB"}
+    keep = [i for i, lab in enumerate(synth.take.labels) if lab not in drop]
+    labels = [synth.take.labels[i] for i in keep]
+    skel, report = fit_with_report(synth.take.markers[:, keep], synth.take.rate, labels)
+    assert len(skel.roots) == 1 and not report.cut_edges, report.cut_edges
+
+    class _View:  # what ``match`` reads of a synthetic take
+        pass
+
+    view = _View()
+    view.truth = synth.truth  # type: ignore[attr-defined]
+    view.take = _View()  # type: ignore[attr-defined]
+    view.take.labels = labels  # type: ignore[attr-defined]
+    m = match(skel, view)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert m.joint_errors_mm["ankle_l"] < 10.0, m.joint_errors_mm
