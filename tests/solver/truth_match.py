@@ -39,7 +39,10 @@ def match(skel: Skeleton, synth) -> Match:  # type: ignore[no-untyped-def]
     body_seg = {}
     for b in skel.bodies:
         segs = [seg[m] for m in b.markers]
-        body_seg[b.name] = max(set(segs), key=segs.count)
+        # the majority segment; a tie (a knee-line marker and a shank marker) goes to
+        # the segment named first, not to whatever order a set of strings iterates in
+        # (that changed with PYTHONHASHSEED and made a fit look different run to run)
+        body_seg[b.name] = max(sorted(set(segs)), key=segs.count)
     true_edges = {frozenset(p) for p in truth.joint_pairs}
     est = {j.name: frozenset((body_seg[j.parent], body_seg[j.child])) for j in skel.joints}
     est_edges = set(est.values())
