@@ -931,24 +931,19 @@ class Session:
 
     def _cmd_lock(self, args: Mapping[str, Any]) -> Any:
         next_state(self.state, "lock")
-        if self.state is State.TRACKING:  # locked already (by convergence or a lock)
-            assert self.skeleton is not None
-            return {
-                "skel": self.skeleton.id,
-                "sver": self.skeleton.skeleton_version,
-                "already_tracking": True,
-            }
-        if self._fit is None:
-            raise CommandError(
-                "no fit yet: the first refit needs "
-                f"{self.settings.min_seconds:g} s of motion; watch status.progress and retry"
-            )
-        self._lock(self._fit, "lock")
+        already = self.state is State.TRACKING  # locked by convergence or an earlier lock
+        if not already:
+            if self._fit is None:
+                raise CommandError(
+                    "no fit yet: the first refit needs "
+                    f"{self.settings.min_seconds:g} s of motion; watch status.progress and retry"
+                )
+            self._lock(self._fit, "lock")
         assert self.skeleton is not None
         return {
             "skel": self.skeleton.id,
             "sver": self.skeleton.skeleton_version,
-            "already_tracking": False,
+            "already_tracking": already,
         }
 
     def _cmd_recalibrate(self, args: Mapping[str, Any]) -> Any:

@@ -41,6 +41,7 @@ from solver.reassign import SKIN_M as SKIN_M_PLACE
 from solver.reassign import Move, joint_line_moves, place_markers
 from solver.refine import BUNDLE_ITERATIONS, refine_skeleton
 from solver.rigid_skeleton import (
+    Rounds,
     choose_rest_frame,
     fit_body_shape,
     joint_motion,
@@ -53,6 +54,7 @@ from solver.topology import (
     PairScores,
     Tree,
     best_start_fit,
+    fit_with_borrowed_points,
     rejoin_short_edges,
     relative_motion,
     score_pairs,
@@ -371,11 +373,14 @@ def _fit_bodies(
     ref_idx = np.arange(0, T, step)
     Yr = Y[ref_idx]
     start = _interpolated_starts(scores, tree, top_idx, ref_idx)
-    joint_traj = _refit_joints(Yr, bodies, tree, step, start)
+    rounds = locating_rounds(list(tree.edges), [len(b) for b in bodies])
+    joint_traj = _refit_joints(Yr, bodies, tree, rounds, step, start)
     _add_time(report, "joints", t)
     progress("rigid skeleton", 0.8)
     t = time.perf_counter()
-    skel = _build_skeleton(Yr, labels, bodies, tree, joint_traj, scores, clus, report, ref_idx)
+    skel = _build_skeleton(
+        Yr, labels, bodies, tree, rounds, joint_traj, scores, clus, report, ref_idx
+    )
     _add_time(report, "rigid_skeleton", t)
     progress("refinement", 0.9)
     t = time.perf_counter()
@@ -420,7 +425,12 @@ def _interpolated_starts(
 
 
 def _refit_joints(
-    Y: Array, bodies: list[IntArray], tree: Tree, step: int = 1, start: Array | None = None
+    Y: Array,
+    bodies: list[IntArray],
+    tree: Tree,
+    rounds: Rounds,
+    step: int = 1,
+    start: Array | None = None,
 ) -> dict[tuple[int, int], Array]:
     """Step 3: refit every tree joint on (nearly) all frames; returns (F, 3) per edge.
 
@@ -451,7 +461,7 @@ def _refit_joints(
             Y, bodies, pairs, starts="both", smooth=smooth, distance_weight=REFIT_DISTANCE_WEIGHT
         )
     out = {e: centres[k] for k, e in enumerate(pairs)}
-    _place_from_joint_above(Y, bodies, pairs, out, smooth)
+    _place_from_joint_above(Y, bodies, pairs, rounds, out, smooth)
     return out
 
 
@@ -459,6 +469,7 @@ def _place_from_joint_above(
     Y: Array,
     bodies: list[IntArray],
     pairs: list[tuple[int, int]],
+    rounds: Rounds,
     out: dict[tuple[int, int], Array],
     smooth: float,
 ) -> None:
@@ -473,19 +484,13 @@ def _place_from_joint_above(
     stays 14 cm off (was 18). On the Plug-in Gait walk (``RTHI`` alone) the right knee
     went from 134 to 100 mm off PiG's and the hip from 52 to 35 mm.
     """
-    rounds = locating_rounds(pairs, [len(b) for b in bodies])
-    M = Y.shape[1]
     for this in rounds[1:]:
-        Ya = np.concatenate([Y, np.stack([out[e] for e in pairs], axis=1)], axis=1)
-        # the borrowed joint is one more point of the parent body
-        aug = [np.asarray(b) for b in bodies]
-        for k, helpers in this:
-            p = pairs[k][0]
-            aug[p] = np.union1d(aug[p], M + np.array(helpers, np.intp))
-        centres, _, _, _, _ = best_start_fit(
-            Ya,
-            aug,
+        centres, _, _, _, _ = fit_with_borrowed_points(
+            Y,
+            bodies,
             [pairs[k] for k, _ in this],
+            [pairs[k][0] for k, _ in this],  # the parent carries its proximal joint
+            [out[pairs[h[0]]] for _, h in this],
             starts="both",
             smooth=smooth,
             distance_weight=REFIT_DISTANCE_WEIGHT,
@@ -509,6 +514,7 @@ def _build_skeleton(
     labels: list[str],
     bodies: list[IntArray],
     tree: Tree,
+    rounds: Rounds,
     joint_traj: dict[tuple[int, int], Array],
     scores: PairScores,
     clus: Clustering,
@@ -559,7 +565,7 @@ def _build_skeleton(
     out_joints = []
     report.joints = []
     # joints short of markers that step 3 placed from the located joint above them
-    placed_from = {k: h for r in locating_rounds(edges, [len(b) for b in bodies])[1:] for k, h in r}
+    placed_from = {k: h for r in rounds[1:] for k, h in r}
     for p, c in edges:
         k = eidx[(p, c)]
         ps, cs = shapes[p], shapes[c]

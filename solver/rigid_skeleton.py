@@ -35,9 +35,11 @@ located proximal joint can stand in as a fourth point (see :func:`locating_round
 four points leave one constraint per frame: such a joint is placed, not located."""
 
 
-def locating_rounds(
-    edges: Sequence[tuple[int, int]], n_markers: Sequence[int]
-) -> list[list[tuple[int, tuple[int, ...]]]]:
+Rounds = list[list[tuple[int, tuple[int, ...]]]]
+"""Per round, ``(edge index, the joints above it that it uses)`` (:func:`locating_rounds`)."""
+
+
+def locating_rounds(edges: Sequence[tuple[int, int]], n_markers: Sequence[int]) -> Rounds:
     """Which tree joints step 3 can fit, and from what, in the order they can be fitted.
 
     ``edges`` are (parent, child) body pairs. Round 0 holds the joints whose two bodies
@@ -57,7 +59,7 @@ def locating_rounds(
     """
     proximal = {c: k for k, (_, c) in enumerate(edges)}
     located: set[int] = set()
-    rounds: list[list[tuple[int, tuple[int, ...]]]] = []
+    rounds: Rounds = []
     pending = list(range(len(edges)))
     while pending:
         this: list[tuple[int, tuple[int, ...]]] = []

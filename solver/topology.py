@@ -127,6 +127,32 @@ def best_start_fit(
     return fit.centres, fit.rms, score, fit.mean_distance, fit.radii
 
 
+def fit_with_borrowed_points(
+    markers: Array,
+    bodies: list[IntArray],
+    pairs: list[tuple[int, int]],
+    on: list[int],
+    borrowed: list[Array],
+    starts: str = "both",
+    **fit_kw: float,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """:func:`best_start_fit` for pairs short of markers, each with one more point: body
+    ``on[k]`` of pair ``k`` also carries the trajectory ``borrowed[k]`` (F, 3), a joint
+    already fitted on it (rigid on that body, so a fourth sphere for the pair's joint).
+
+    All pairs are fitted in one batch; a body borrowing different points for different
+    pairs gets a copy per pair.
+    """
+    M = markers.shape[1]
+    Ya = np.concatenate([markers, np.stack(borrowed, axis=1)], axis=1)
+    aug = list(bodies)
+    sub = []
+    for k, ((a, b), side) in enumerate(zip(pairs, on, strict=True)):
+        aug.append(np.append(bodies[side], M + k))
+        sub.append((len(aug) - 1, b) if side == a else (a, len(aug) - 1))
+    return best_start_fit(Ya, aug, sub, starts, **fit_kw)
+
+
 def candidate_pairs(markers: Array, bodies: list[IntArray], k: int = 6) -> list[tuple[int, int]]:
     """Body pairs worth scoring: each body with its ``k`` nearest bodies.
 
@@ -395,28 +421,21 @@ def rejoin_short_edges(
     limit = CUT_SCORE_FACTOR * float(np.median(trusted))
     dists = [scores.mean_distance[a, b] for a, b in kept]
     far = max(CUT_DISTANCE_FACTOR * float(np.nanmedian(dists)), MIN_CUT_DISTANCE)
-    M = markers.shape[1]
-    back: list[tuple[int, int]] = []
-    for a, b in short:  # a cut edge or two, each with a handful of candidate helpers
-        helpers = [
-            (x, y)
-            for x, y in kept
-            if {x, y} & {a, b}
-            and n[x] + n[y] >= MIN_JOINT_MARKERS
-            and (min(x, y), max(x, y)) in scores.centres
-        ]
-        best = np.inf
-        for x, y in helpers:
-            traj = scores.centres[(min(x, y), max(x, y))]
-            Ya = np.concatenate([markers, traj[:, None]], axis=1)
-            aug = [np.asarray(g) for g in bodies]
-            side = a if a in (x, y) else b
-            aug[side] = np.append(aug[side], M)
-            _, _, score, dist, _ = best_start_fit(Ya, aug, [(a, b)])
-            if np.isfinite(score[0]) and dist[0] <= far:
-                best = min(best, float(score[0]))
-        if best <= limit:
-            back.append((a, b))
+    # every (cut edge, located joint on either of its bodies) in one batch
+    tried, on, borrowed = [], [], []
+    for a, b in short:
+        for x, y in kept:
+            key = (min(x, y), max(x, y))
+            if {x, y} & {a, b} and n[x] + n[y] >= MIN_JOINT_MARKERS and key in scores.centres:
+                tried.append((a, b))
+                on.append(a if a in (x, y) else b)
+                borrowed.append(scores.centres[key])
+    if not tried:
+        return tree
+    _, _, score, dist, _ = fit_with_borrowed_points(markers, bodies, tried, on, borrowed)
+    ok = np.isfinite(score) & (dist <= far) & (score <= limit)
+    good = {t for t, k in zip(tried, ok, strict=True) if k}
+    back = [e for e in short if e in good]
     if not back:
         return tree
     cut = [e for e in tree.cut if e not in back]

@@ -8,6 +8,8 @@ against the generator's ground truth.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -39,31 +41,24 @@ def test_nothing_to_borrow_leaves_a_joint_unplaced() -> None:
     assert locating_rounds([(0, 1), (1, 2)], [1, 2, 4]) == [[(1, ())]]
 
 
+def _fit_without(drop: set[str]):  # type: ignore[no-untyped-def]
+    """Fit the 30 s synthetic human with the ``drop`` markers removed; returns
+    ``(skeleton, report, match against the truth, truth)``."""
+    synth = make_case("human", seed=0, duration=30.0)
+    keep = [i for i, lab in enumerate(synth.take.labels) if lab not in drop]
+    labels = [synth.take.labels[i] for i in keep]
+    skel, report = fit_with_report(synth.take.markers[:, keep], synth.take.rate, labels)
+    # what ``match`` reads of a synthetic take: its truth and the fitted labels
+    view = SimpleNamespace(truth=synth.truth, take=SimpleNamespace(labels=labels))
+    return skel, report, match(skel, view), synth.truth
+
+
 @pytest.fixture(scope="module")
 def one_marker_thigh():  # type: ignore[no-untyped-def]
     """The human with the right thigh's ``RTHI2`` alone and the right knee-line and fibula
     markers gone (the shank keeps ``RTIB`` and ``RANK``), as Plug-in Gait's right side came
     out of the uqam walk's clustering."""
-    synth = make_case("human", seed=0, duration=30.0)
-    drop = {"RTHI1", "RKNE", "RFIB"}
-    keep = [i for i, lab in enumerate(synth.take.labels) if lab not in drop]
-    labels = [synth.take.labels[i] for i in keep]
-    markers = synth.take.markers[:, keep]
-    skel, report = fit_with_report(markers, synth.take.rate, labels)
-
-    class _Take:  # what ``match`` reads of a take
-        pass
-
-    take = _Take()
-    take.labels = labels  # type: ignore[attr-defined]
-
-    class _Synth:
-        pass
-
-    view = _Synth()
-    view.truth = synth.truth  # type: ignore[attr-defined]
-    view.take = take  # type: ignore[attr-defined]
-    return skel, report, match(skel, view), synth.truth
+    return _fit_without({"RTHI1", "RKNE", "RFIB"})
 
 
 def test_one_marker_thigh_knee_placed_from_the_hip(one_marker_thigh) -> None:  # type: ignore[no-untyped-def]
@@ -89,21 +84,8 @@ def test_one_marker_thigh_is_not_cut_from_its_shank() -> None:
     give the knee no joint score, and the relative motion of markers that far from the
     knee (6.6 times the tree's median edge) had the edge cut, so shank and foot came out
     as a second performer. With the hip as a fourth point the edge is judged, and kept."""
-    synth = make_case("human", seed=0, duration=30.0)
-    drop = {"LTHI2", "LKNE", "LFIB"}
-    keep = [i for i, lab in enumerate(synth.take.labels) if lab not in drop]
-    labels = [synth.take.labels[i] for i in keep]
-    skel, report = fit_with_report(synth.take.markers[:, keep], synth.take.rate, labels)
+    skel, report, m, _ = _fit_without({"LTHI2", "LKNE", "LFIB"})
     assert len(skel.roots) == 1 and not report.cut_edges, report.cut_edges
-
-    class _View:  # what ``match`` reads of a synthetic take
-        pass
-
-    view = _View()
-    view.truth = synth.truth  # type: ignore[attr-defined]
-    view.take = _View()  # type: ignore[attr-defined]
-    view.take.labels = labels  # type: ignore[attr-defined]
-    m = match(skel, view)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert m.joint_errors_mm["ankle_l"] < 10.0, m.joint_errors_mm
