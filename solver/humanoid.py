@@ -122,19 +122,16 @@ def map_humanoid(skel: Skeleton) -> HumanoidMap:
     origin = np.asarray(skel.rest_positions, np.float64)
     centroid = _marker_centroids(skel, origin)
     try:
-        hips, chest, legs, arms, neck = _find_limbs(adj, origin, centroid)
-    except NotHumanoidError:
+        limbs = _find_limbs(adj, origin, centroid)
+    except NotHumanoidError as first:
         # The arms may leave the trunk from two bodies (numediart, rolling: an acromion
         # marker that rode with its upper arm put that shoulder one body further out);
         # only a bilaterally matched shape is taken then, or the first error stands.
         try:
-            hips, chest, legs, arms, neck = _find_limbs(adj, origin, centroid, along_spine=True)
+            limbs = _find_limbs(adj, origin, centroid, along_spine=True)
         except NotHumanoidError:
-            pass
-        else:
-            return _mapped(skel, adj, origin, centroid, (hips, chest, legs, arms, neck))
-        raise
-    return _mapped(skel, adj, origin, centroid, (hips, chest, legs, arms, neck))
+            raise first from None
+    return _mapped(skel, adj, origin, centroid, limbs)
 
 
 Limbs = tuple[int, int, list[list[int]], list[list[int]], list[int]]
