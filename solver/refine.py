@@ -273,6 +273,9 @@ def _bundle(
             o_try[marks], j_try[bodies] = res.marker_offsets, res.joint_offsets
             near = _nearest_marker(skel, o_try, j_try)[bodies]
             astray = (near > BUNDLE_MAX_NEAREST_M) & (near > near0[bodies] + 1e-3)
+            # A held joint only seems to move as its parent's markers do (a millimetre):
+            # counted again, it was held three times over and the tree's run discarded.
+            astray &= free_j.any(axis=1)
             if not astray.any():
                 o_all, j_all = o_try, j_try
                 rep.bundle_rms_m.extend(res.rms)

@@ -78,7 +78,9 @@ def best_start_fit(
 
     ``starts``: ``"both"`` (the bodies' midpoint and the rigid-frame sphere fit, the better
     kept per pair) or ``"sphere"`` (the sphere fit where a body has a frame, else the
-    midpoint: half the work, for the refit of known joints).
+    midpoint: half the work, for the refit of known joints). A pair with no sphere start
+    (neither body has three markers) is also fitted from both sides of its markers' plane
+    (:func:`mirror_starts`).
     Returns ``(centres (P,F,3), rms (P,), score (P,), mean_distance (P,), radii (P,N))``.
     """
     groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in pairs]
@@ -89,7 +91,8 @@ def best_start_fit(
     frames = {b: anchor_frame(markers[:, bodies[b]]) for b in used if len(bodies[b]) >= 3}
     mid = []
     sph = []
-    for a, b in pairs:
+    no_sphere = []
+    for k, (a, b) in enumerate(pairs):
         mid.append(0.5 * (centroid[a] + centroid[b]))
         s = None
         for anchor, moving in ((a, b), (b, a)):
@@ -99,32 +102,90 @@ def best_start_fit(
                 )
                 if s is not None:
                     break
+        if s is None and len(groups[k]) >= MIN_JOINT_MARKERS:
+            no_sphere.append(k)
         sph.append(s if s is not None else mid[-1])
     start_list = [np.stack(sph)] if starts == "sphere" else [np.stack(mid), np.stack(sph)]
-    best = None
+    best: tuple[FreeJointFit, Array] | None = None
     for start in start_list:
         fit = fit_free_joints(X, W, start, **fit_kw)  # type: ignore[arg-type]
-        score = dof_corrected(fit)
-        if best is None:
-            best = (fit, score)
-            continue
-        better = score < best[1]
-        f0 = best[0]
-        best = (
-            FreeJointFit(
-                centres=np.where(better[:, None, None], fit.centres, f0.centres),
-                radii=np.where(better[:, None], fit.radii, f0.radii),
-                rms=np.where(better, fit.rms, f0.rms),
-                mean_distance=np.where(better, fit.mean_distance, f0.mean_distance),
-                frame_rms=np.where(better[:, None], fit.frame_rms, f0.frame_rms),
-                n_markers=fit.n_markers,
-                cost=np.where(better, fit.cost, f0.cost),
-            ),
-            np.minimum(score, best[1]),
-        )
+        best = (fit, dof_corrected(fit)) if best is None else _better(best, fit, None)
     assert best is not None
+    if no_sphere:
+        sel = np.array(no_sphere, np.intp)
+        for side in mirror_starts(markers, [groups[k] for k in sel]):
+            fit = fit_free_joints(X[sel], W[sel], side, **fit_kw)  # type: ignore[arg-type]
+            best = _better(best, fit, sel)
     fit, score = best
     return fit.centres, fit.rms, score, fit.mean_distance, fit.radii
+
+
+def _better(
+    best: tuple[FreeJointFit, Array], fit: FreeJointFit, sel: IntArray | None
+) -> tuple[FreeJointFit, Array]:
+    """Per pair, the lower-scoring of ``best`` and ``fit`` (which covers pairs ``sel``,
+    or all of them when None)."""
+    f0, s0 = best
+    idx = np.arange(len(s0)) if sel is None else sel
+    score = dof_corrected(fit)
+    won = idx[score < s0[idx]]
+    if not won.size:
+        return best
+    pos = np.searchsorted(idx, won) if sel is not None else won
+
+    def put(old: Array, new: Array) -> Array:
+        out = old.copy()
+        out[won] = new[pos]
+        return out
+
+    merged = FreeJointFit(
+        centres=put(f0.centres, fit.centres),
+        radii=put(f0.radii, fit.radii),
+        rms=put(f0.rms, fit.rms),
+        mean_distance=put(f0.mean_distance, fit.mean_distance),
+        frame_rms=put(f0.frame_rms, fit.frame_rms),
+        n_markers=f0.n_markers,
+        cost=put(f0.cost, fit.cost),
+    )
+    return merged, put(s0, score)
+
+
+MIRROR_OFFSET = 0.6
+"""Distance of the mirror starts from the markers' plane, in units of the markers' RMS
+distance from their centroid (about 12 cm for a pelvis with two markers and a thigh with
+two)."""
+
+
+def mirror_starts(markers: Array, groups: list[IntArray]) -> tuple[Array, Array]:
+    """Two starts ``(P, F, 3)`` per pair of marker columns, on either side of the plane
+    that best fits the pair's markers in each frame.
+
+    Why: four markers (two two-marker bodies) leave the joint a near-mirror twin through
+    their plane, and the midpoint start sits on that plane, so the fit falls to whichever
+    side its first steps lean; the better side shows in the cost. (Three markers leave an
+    exact twin with the same cost, so :func:`best_start_fit` does not try these there.)
+    Measured with the true bodies handed in: the ball joints between two-marker bodies of
+    the ``two_per_limb`` subject, seed 1, 4-37 mm off from the midpoint (median 20) and
+    4-8 mm with these starts as well; the sparse subject's hips (a two-marker pelvis and
+    two-marker thighs) 64 and 178 mm off, and 35 and 163 mm. The plane's normal keeps one
+    side over time (its sign follows the previous frame's).
+    """
+    plus, minus = [], []
+    for g in groups:
+        pts = markers[:, g]
+        c = fill_nan_time(nan_centroid(pts))
+        seen = np.asarray(np.isfinite(pts).all(axis=2))
+        ok = np.asarray(seen.sum(axis=1) >= 3)  # a plane needs three points
+        q = np.where(seen[..., None], pts - c[:, None], 0.0)
+        _, vec = np.linalg.eigh(np.einsum("tni,tnj->tij", q, q))
+        n = fill_nan_time(np.where(ok[:, None], vec[:, :, 0], np.nan))
+        flip = np.sign(np.einsum("ti,ti->t", n[1:], n[:-1]))
+        n[1:] *= np.cumprod(np.where(flip == 0, 1.0, flip))[:, None]
+        spread = np.sqrt((q**2).sum(axis=2).sum(axis=1) / np.maximum(seen.sum(axis=1), 1))
+        d = MIRROR_OFFSET * float(np.median(spread[ok])) if ok.any() else 0.0
+        plus.append(c + d * n)
+        minus.append(c - d * n)
+    return np.stack(plus), np.stack(minus)
 
 
 def fit_with_borrowed_points(

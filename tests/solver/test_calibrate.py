@@ -134,14 +134,14 @@ def test_occluded_clusters_and_tree() -> None:
 @pytest.fixture(scope="module")
 def sparse():
     synth = make_case("sparse", seed=0)
-    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
-    return synth, skel, match(skel, synth)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    return synth, skel, match(skel, synth), report
 
 
 def test_sparse_tree_nearly_exact(sparse) -> None:
     """One or two markers per bone: measured 17 of 18 bodies (the lumbar marker rides with
     the thorax: 9-11 deg of trunk motion) and every other edge right."""
-    _, _, m = sparse
+    _, _, m, _ = sparse
     assert m.ari >= 0.85
     assert len(m.missing_edges) <= 2 and len(m.false_edges) <= 1
 
@@ -149,7 +149,7 @@ def test_sparse_tree_nearly_exact(sparse) -> None:
 def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
     """A joint between bodies carrying fewer than 4 markers in all cannot be located
     (three spheres meet for any radii): the skeleton must say so, not pass it off."""
-    _, skel, _ = sparse
+    _, skel, _, _ = sparse
     n = {b.name: len(b.markers) for b in skel.bodies}
     short = [j for j in skel.joints if n[j.parent] + n[j.child] < 4]
     assert short, "the sparse case has one-marker bodies next to each other"
@@ -157,15 +157,29 @@ def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
     assert any(j.identifiable for j in skel.joints if n[j.parent] + n[j.child] >= 4)
 
 
+def test_sparse_bundle_adjustment_runs_with_a_joint_held(sparse) -> None:
+    """The bundle adjustment holds a joint that runs far from its markers (here the thorax
+    to one-marker shoulder joint) and runs again; a held joint then cannot be "astray" a
+    second time. It was, as the parent's markers moved by a millimetre: three runs each
+    held the same joint and the whole tree fell back to the alternation's offsets, on every
+    take where a joint was held (the real-skin seed 2: joints 12.3 mm median, 7.0 with the
+    bundle)."""
+    *_, report = sparse
+    held = report.refinement["bundle_held"]
+    assert held, "this take holds a joint: the test needs one"
+    assert len(held) == len(set(held)), held
+    assert report.refinement["bundle_rms_m"], "the bundle adjustment's result was dropped"
+
+
 @pytest.mark.xfail(
     reason="sparse: lumbar single marker merges with the thorax; joint centres "
-    "51-64 mm median on seeds 0-1 (target 10 mm; 68-73 before knees and ankles were "
+    "54-60 mm median on seeds 0-1 (target 10 mm; 68-73 before knees and ankles were "
     "placed from the joint above them): a joint between bodies with fewer than 4 markers "
     "in all cannot be located (reported as not identifiable)",
     strict=False,
 )
 def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
-    _, _, m = sparse
+    _, _, m, _ = sparse
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 10.0
@@ -177,13 +191,14 @@ def test_two_markers_per_limb_exact_and_hinges_placed() -> None:
     knees turn as hinges, whose centre only a convention places along the axis; two-marker
     bodies were left out of the hinge test and their elbows stayed 28-31 mm off along the
     axis on this seed (then 15-17 mm; with the bundle adjustment median 2.9 mm, elbows
-    within 10 mm, the worst joint a knee at 22 mm, which was 46)."""
+    within 10 mm, the worst joint a knee at 22 mm, which was 46; with the pairs of two-marker
+    bodies also fitted from both sides of their markers' plane, the worst is 7 mm)."""
     synth, skel, report, m = fit_case("two_per_limb", seed=0)
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 5.0, m.joint_errors_mm
     assert max(m.joint_errors_mm["elbow_l"], m.joint_errors_mm["elbow_r"]) < 12.0, m.joint_errors_mm
-    assert max(m.joint_errors_mm.values()) < 30.0, m.joint_errors_mm
+    assert max(m.joint_errors_mm.values()) < 15.0, m.joint_errors_mm
     n = {b.name: len(b.markers) for b in skel.bodies}
     slid = report.refinement["hinges_slid_m"]
     assert any(n[j.parent] == n[j.child] == 2 for j in skel.joints if j.name in slid), slid
@@ -253,7 +268,7 @@ def test_two_subjects_tree_exact() -> None:
     "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
     "up (ARI 0.70 -> 0.90 on seed 0), but the abdomen merges with the thorax (ARI 0.90; "
     "joints 7.1 mm median with the bundle adjustment, 10.4 before; seed 1: ARI 0.74, "
-    "10.3 mm)",
+    "10.3 mm; seeds 2 / 3: ARI 0.95 / 0.90, 7.0 / 4.0 mm)",
     strict=False,
 )
 def test_realskin_clusters_and_tree_exact() -> None:

@@ -51,3 +51,33 @@ def test_a_joint_elsewhere_on_the_sibling_keeps_the_chain() -> None:
     # an upper arm hangs from its clavicle 15 cm from the clavicle's thorax joint: kept
     tree = spanning_forest(_clavicles(0.15), np.array([4, 2, 2]), _MOTION)
     assert frozenset((1, 2)) in {frozenset(e) for e in tree.edges}
+
+
+def test_two_marker_pairs_are_fitted_from_both_sides_of_their_markers_plane() -> None:
+    """Two two-marker bodies (Plug-in Gait's limbs) give four markers, which leave the
+    joint a near-mirror twin through their plane. Fitted from the bodies' midpoint alone,
+    the ball joints of the synthetic ``two_per_limb`` subject (shoulders, wrists, ankles;
+    the true bodies handed in) came out 4-37 mm off, median 20 mm; from both sides of the
+    plane as well, 4-8 mm. Hinges (knees, elbows) are left out: their centre slides along
+    the axis whatever the start."""
+    from replay_tools.synth import make_case
+    from solver.topology import best_start_fit
+
+    synth = make_case("two_per_limb", seed=1)
+    tr = synth.truth
+    seg = dict(zip(tr.marker_labels, tr.marker_segments, strict=True))
+    labels = list(synth.take.labels)
+    X = synth.take.markers[::30]
+    centres = np.asarray(tr.joint_centres)[::30]
+    names = sorted(set(tr.segments))
+    bodies = [np.array([i for i, lab in enumerate(labels) if seg[lab] == g]) for g in names]
+    errors = {}
+    for k, (a, b) in enumerate(tr.joint_pairs):
+        ia, ib = names.index(a), names.index(b)
+        if len(bodies[ia]) != 2 or len(bodies[ib]) != 2 or tr.joints[k][:4] in ("knee", "elbo"):
+            continue
+        c, *_ = best_start_fit(X, bodies, [(ia, ib)])
+        errors[tr.joints[k]] = float(np.nanmedian(np.linalg.norm(c[0] - centres[:, k], axis=1)))
+    assert len(errors) == 6, errors
+    assert np.median(list(errors.values())) < 0.012, errors
+    assert max(errors.values()) < 0.020, errors
