@@ -19,7 +19,8 @@ def pig(real_data_dir):  # type: ignore[no-untyped-def]
 
 def test_pig_centres_are_placed(pig) -> None:  # type: ignore[no-untyped-def]
     """Sanity only (units, placement): each PiG centre has a fitted joint within 20 cm.
-    Measured: hips 40-54, knees 58-122, ankles 23-98, elbows 132-155 mm. A 5 s walk is
+    Measured (benchmarks/report_pig.py, 2026-12-18): hips 33-54, knees 56-71, ankles
+    24-86, elbows 77-140 mm (first: 40-54, 58-122, 23-98, 132-155). A 5 s walk is
     little range of motion, and these figures move by centimetres with any change to the
     fit (the ankles were 100-213 mm with 40 refit iterations instead of 20)."""
     assert {"LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO"} <= set(pig)
