@@ -9,9 +9,16 @@ near the joint. So each sampling is clustered by a *rigidity-tested agglomeratio
 
 * groups merge in order of average linkage (mean deviation over all cross pairs, which a
   single low pair near a joint cannot fake);
-* a merge is accepted only if the median cross deviation is within ``merge_factor`` times
-  the larger of the two groups' own internal deviation (or the take's noise floor for a
-  singleton): the threshold comes from the groups themselves, never from the user;
+* a merge is accepted only if the upper quartile of the cross deviations is within
+  ``merge_factor`` times the groups' own internal deviation (or the take's noise floor for
+  a singleton): the threshold comes from the groups themselves, never from the user. A
+  marker joining a group is judged against the group's deviation; two groups against the
+  RMS of their two, not the larger: a wobbly group, or one a joint-line marker has
+  widened (an elbow marker riding on both forearm and upper arm), would otherwise swallow
+  a stiff neighbour (a hand). Measured on the real-skin synthetic human, seeds 0-3: step
+  1's ARI 0.70 / 0.67 / 0.74 / 0.70 with the larger, 0.79 / 0.73 / 0.80 / 0.78 with the
+  RMS; the clean, occluded, two-marker, sparse, chain and two-subject cases and the real
+  takes unchanged (the smaller of the two instead split numediart's clusters further);
 * the noise floor is the median over markers of each marker's nearest-neighbour deviation.
 
 Spectral clustering with an eigengap is kept as ``method="spectral"`` for comparison.
@@ -124,6 +131,8 @@ steadiest skin pairs only: at 0.3 mm camera noise and 2 mm soft tissue it fell t
 do not keep their distance better than about 1.5 mm s.d., so the floor is not let below
 it; articulated pairs vary by centimetres."""
 
+SQRT2 = float(np.sqrt(2.0))
+
 QUANTILE = 0.75
 """Upper quartile of pair deviations, for both the cross pairs and the group's own pairs:
 an articulation shows in the pairs far from the joint, which a median can outvote."""
@@ -155,12 +164,17 @@ def rigid_agglomerate(sd: Array, merge_factor: float = 2.5) -> IntArray:
             break
         cross = s[np.ix_(members[a], members[b])]
         q = float(np.quantile(cross, QUANTILE))
-        tau = merge_factor * max(internal[a], internal[b], floor)
+        multi = len(members[a]) > 1 and len(members[b]) > 1
+        if multi:
+            # two groups: both must be as rigid as their common tolerance says (module doc)
+            tau = merge_factor * max(float(np.hypot(internal[a], internal[b])) / SQRT2, floor)
+        else:
+            tau = merge_factor * max(internal[a], internal[b], floor)
         if q > tau:
             blocked[a, b] = blocked[b, a] = True
             continue
         merged = members[a] + members[b]
-        if len(members[a]) > 1 and len(members[b]) > 1:
+        if multi:
             new_internal = max(internal[a], internal[b])
         else:
             # bounded growth: a wobbly marker may widen its group's tolerance by at most

@@ -263,16 +263,35 @@ def test_two_subjects_tree_exact() -> None:
     assert not m.missing_edges and not m.false_edges
 
 
+@pytest.fixture(scope="module")
+def realskin():  # type: ignore[no-untyped-def]
+    synth = make_case("human_realskin", seed=0)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    return synth, skel, report, match(skel, synth)
+
+
+def test_realskin_clusters_and_tree_exact(realskin) -> None:  # type: ignore[no-untyped-def]
+    """Real-skin wobble (1-8 mm per marker, joint-line markers riding 20-30 % on the
+    neighbour): the issue's target, met on seed 0 (measured ARI 1.0, tree exact, joints
+    6.4 mm median). Before two groups were merged on the RMS of their own deviations
+    rather than the larger, the abdomen merged with the thorax here (ARI 0.90, 7.1 mm);
+    before the reassignment step 1 alone gave ARI 0.70."""
+    _, _, _, m = realskin
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
 @pytest.mark.xfail(
-    reason="real-skin wobble (1-8 mm): step 1 splits soft thigh and upper-arm markers off "
-    "as one-marker bodies; the reassignment folds them back and brings joint-line markers "
-    "up (ARI 0.70 -> 0.90 on seed 0), but the abdomen merges with the thorax (ARI 0.90; "
-    "joints 7.1 mm median with the bundle adjustment, 10.4 before; seed 1: ARI 0.74, "
-    "10.3 mm; seeds 2 / 3: ARI 0.95 / 0.90, 7.0 / 4.0 mm)",
+    reason="measured: joint-line markers ride with the distal body and split their own "
+    "segment in two: seed 1 LELB with the forearm and RKNE with RFIB (ARI 0.88, 3 false "
+    "edges, 5.6 mm median, right knee 75 mm), seed 2 RELB with the forearm (ARI 0.94, one "
+    "false edge, 9.5 mm); seeds 3-6: ARI 0.91-0.95, trees exact, 4.7-6.9 mm",
     strict=False,
 )
-def test_realskin_clusters_and_tree_exact() -> None:
-    synth = make_case("human_realskin", seed=0)
+@pytest.mark.parametrize("seed", [1, 2])
+def test_realskin_other_seeds_exact(seed: int) -> None:
+    synth = make_case("human_realskin", seed=seed)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
     assert m.ari == pytest.approx(1.0)
@@ -291,11 +310,10 @@ def test_low_noise_system_clusters_and_tree_exact() -> None:
     assert not m.missing_edges and not m.false_edges
 
 
-def test_realskin_soft_markers_rejoin_their_segment() -> None:
+def test_realskin_soft_markers_rejoin_their_segment(realskin) -> None:  # type: ignore[no-untyped-def]
     """Thigh and upper-arm skin markers that step 1 leaves as one-marker bodies (their
     pair distances drift 11-16 mm) end on a body with another marker of their segment."""
-    synth = make_case("human_realskin", seed=0)
-    skel, rep = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    synth, skel, rep, _ = realskin
     seg = synth.truth.marker_segment
     for lab in ("LTHI1", "LTHI2", "RTHI1", "RTHI2", "LUPA1", "RUPA1"):
         mates = skel.bodies[skel.body_index[skel.marker_map[lab].body]].markers
