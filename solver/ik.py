@@ -40,6 +40,11 @@ body and its parent both had one). Each frame:
    ``max(reject_k σ_m, reject_min)`` is rejected (and reported), one that fits again is
    taken back. A frame stops when its last step was below ``tol_rot``/``tol_pos`` and its
    kept markers did not change (one or two steps for most frames).
+4. **Retry of a failed frame.** A frame whose pose fits under ``retry_below`` of its seen
+   markers (a body's markers all wrong together pass the rigidity screen and the pose
+   compromised between the two places) is solved again, alone, with the bodies that
+   break their joints set aside (:func:`_joint_screen`), and the retry kept if it fits
+   more markers. Normal frames never fail.
 
 Live and batch give the same results, and a batch is one vectorised pass. A frame takes
 from the frames before it only *data*: the prior targets (closed-form local rotations,
@@ -118,6 +123,18 @@ class IKSettings:
     reject_k, reject_min : a seen marker is rejected when its residual exceeds
         ``max(reject_k * sd, reject_min)`` (m). Also the tolerance of the rigidity screen on
         pairwise distances (combined sd).
+    retry_below : a frame whose final pose fits (within the rejection tolerance) fewer
+        than this fraction of its seen markers failed, and is solved again with the joint
+        screen (:func:`_joint_screen`); the retry is kept if it fits more markers.
+        Measured with fitted skeletons: the Plug-in Gait walk, numediart, the 44-marker
+        take and the synthetic real-skin and sparse subjects never fit below 87 % of a
+        frame's markers; the 9-marker arm take fits under 80 % in 0.2 % of its frames
+        (two markers of nine).
+    joint_break : in that retry, a joint whose two bodies, posed from their own markers,
+        put it further apart than this (m) is broken: the markers of one side are not
+        where the skeleton can be (another performer's markers under these labels, a
+        limb's labels swapped, a body's markers offset together). Measured on real takes
+        with their fitted skeletons: at most 0.12-0.29 m (99.9th percentiles 0.11-0.29 m).
     prior_sd : strength (rad) of the pull towards the last local rotation the markers
         determined, for bodies with at most ``prior_max_markers`` usable markers.
     prior_max_markers : bodies with this many usable markers or fewer get the prior.
@@ -152,6 +169,8 @@ class IKSettings:
     """
 
     sd_floor: float = 0.001
+    retry_below: float = 0.8
+    joint_break: float = 0.15
     reject_k: float = 5.0
     reject_min: float = 0.012
     prior_sd: float = 0.3
@@ -172,6 +191,8 @@ class IKSettings:
     def __post_init__(self) -> None:
         for name in (
             "sd_floor",
+            "retry_below",
+            "joint_break",
             "reject_k",
             "reject_min",
             "prior_sd",
@@ -454,6 +475,24 @@ class _Model:
         self.slot_static = np.concatenate([self.slot_model, self.slot_nb_off], axis=-1)
         self.roots_tree = np.arange(R)
 
+        # Joint screen (_joint_screen): per joint (child c, parent p), the markers of each
+        # side padded to a common width, with their rest distance to the joint.
+        ec = np.flatnonzero(par >= 0)
+        ep = par[ec]
+        self.scr_child, self.scr_parent = ec, ep
+        width = max([1] + [int((mbody == b).sum()) for b in range(B)])
+        self.scr_cm = np.zeros((len(ec), width), np.intp)  # child's markers
+        self.scr_pm = np.zeros((len(ec), width), np.intp)  # parent's markers
+        self.scr_cd = np.full((len(ec), width), np.nan)  # their rest distances to the joint
+        self.scr_pd = np.full((len(ec), width), np.nan)
+        for e, (c, pb) in enumerate(zip(ec.tolist(), ep.tolist(), strict=True)):
+            for ms, to, idx, dist in (
+                (np.flatnonzero(mbody == c), jc[c], self.scr_cm, self.scr_cd),
+                (np.flatnonzero(mbody == pb), jp[c], self.scr_pm, self.scr_pd),
+            ):
+                idx[e, : len(ms)] = ms
+                dist[e, : len(ms)] = np.linalg.norm(u[ms] - to, axis=-1)
+
     def h_flat(self, n: int) -> NDArray[np.intp]:
         """Flat indices of the normal-matrix blocks in an (n, P, P) stack (cached for the
         live size and the chunk size: one scatter per step instead of a strided one)."""
@@ -543,9 +582,9 @@ def _local(md: _Model, Q: F64) -> F64:
     return Qx.take(md.par_or_self, axis=1).swapaxes(-1, -2) @ Q
 
 
-def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64, F64, Bool]:
-    """Kabsch passes: rotations Q (N, B, 3, 3), origins (N, B, 3) and which bodies they
-    determined (N, B).
+def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64, F64, Bool, Bool]:
+    """Kabsch passes: rotations Q (N, B, 3, 3), origins (N, B, 3), which bodies they
+    determined (N, B) and which of those their own markers determined (the first pass).
 
     Pass 1 uses each body's markers. Each next pass takes the bodies still undetermined,
     adding as points the joints to neighbours determined so far; the first of them also
@@ -558,6 +597,7 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
     Q, org, q = kabsch(md.slot_model, ys, wm.astype(np.float64))
     solved = q > st.kabsch_min_ratio
     weak = solved & (q < st.kabsch_refine)
+    own = solved & ~weak  # markers nearly in a line leave the twist to noise
     for pas in range(min(st.kabsch_passes, B) - 1):
         todo = ~solved | weak if pas == 0 else ~solved
         n_i, b_i = np.nonzero(todo)
@@ -580,7 +620,109 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
         org[n_ok, b_ok] = ok_org[ok]
         q[n_ok, b_ok] = qk[ok]
         solved[n_ok, b_ok] = True
-    return Q, org, solved
+    return Q, org, solved, own
+
+
+def _joint_screen(
+    md: _Model, st: IKSettings, x0: F64, Q: F64, org: F64, own: Bool, usable: Bool
+) -> Bool | None:
+    """Markers to set aside (N, M) where a frame's bodies disagree about a joint by more
+    than ``joint_break``; None where no joint does.
+
+    Why: the rigidity screen checks markers within one body, and a body whose markers are
+    all wrong together (another performer's markers under these labels, a limb's labels
+    swapped, ten markers 5 m off) passes it. The pose then compromised between the two
+    places and every marker failed the retest: with the trunk's and head's markers 5 m
+    off, all 53 markers were rejected and the whole skeleton was held 1.7 m away. Used
+    only to retry a failed frame (:func:`_retry_failed`): on a frame that solved, a
+    fitted skeleton's own error (real takes: joints 0.12-0.29 m apart at worst) would
+    set good bodies aside.
+
+    A joint is judged where both its bodies were posed from their own markers (the two
+    places they put it), or where one was (then each seen marker of the other must stay
+    at its rest distance from the joint). Per frame, the bodies joined by joints not seen
+    to break form groups; the group with the most markers is taken as right, and a group
+    that meets it across a broken joint is set aside (its markers can still come back in
+    the retest if they fit the pose). A group met only through a set-aside one is kept:
+    nothing says it is wrong. Only frames with a broken joint are walked, one by one (a
+    tree of 15-40 bodies).
+    """
+    c, p = md.scr_child, md.scr_parent
+    if not c.size:
+        return None
+    oc, op = own[:, c], own[:, p]  # (N, E)
+    from_p = org[:, p] + (Q[:, p] @ md.jp[c][..., None])[..., 0]  # (N, E, 3)
+    from_c = org[:, c] + (Q[:, c] @ md.jc[c][..., None])[..., 0]
+    both = oc & op
+    gap = np.where(both, np.sqrt(_add((from_p - from_c) ** 2, -1)), 0.0)
+    judged = both
+    for joint, mk, rest, one in (
+        (from_p, md.scr_cm, md.scr_cd, op & ~oc),  # the parent posed: the child's markers
+        (from_c, md.scr_pm, md.scr_pd, oc & ~op),  # the child posed: the parent's markers
+    ):
+        seen = usable.take(mk, axis=1) & np.isfinite(rest)  # (N, E, K)
+        dx = x0.take(mk, axis=1) - joint[:, :, None]  # (N, E, K, 3)
+        off = np.abs(np.sqrt(_add(dx * dx, -1)) - np.nan_to_num(rest))
+        worst = _max(np.where(seen, off, 0.0), -1)
+        one &= _any(seen, -1)
+        gap = np.where(one, worst, gap)
+        judged = judged | one
+    broken = judged & (gap > st.joint_break)
+    frames = np.flatnonzero(_any(broken, -1))
+    if not frames.size:
+        return None
+    count = usable @ md.body_inc  # (N, B) usable markers per body
+    drop = np.zeros((len(usable), md.B), bool)
+    for n in frames.tolist():  # only frames with a broken joint
+        group = np.arange(md.B)
+        for e in np.flatnonzero(~broken[n]).tolist():  # joints not seen to break
+            a, b = group[c[e]], group[p[e]]
+            group[group == max(a, b)] = min(a, b)
+        size = np.bincount(group, weights=count[n], minlength=md.B)
+        main = group == int(np.argmax(size))
+        for e in np.flatnonzero(broken[n]).tolist():  # groups meeting the main one
+            for near, far in ((c[e], p[e]), (p[e], c[e])):
+                if main[near] and not main[far]:
+                    drop[n] |= group == group[far]
+    if not drop.any():
+        return None
+    return np.asarray(usable & ~(drop @ md.body_inc.T > 0.5))
+
+
+def _retry_failed(
+    md: _Model,
+    st: IKSettings,
+    x: F64,
+    vis: Bool,
+    Q: F64,
+    org: F64,
+    own: Bool,
+    usable: Bool,
+    out: dict[str, NDArray[Any]],
+) -> None:
+    """Solve again, in place in ``out``, the frames whose solve kept fewer than
+    ``retry_below`` of their seen markers, with the markers :func:`_joint_screen` sets
+    aside; a retry that keeps more markers replaces the frame's result.
+
+    Each retried frame is solved alone from the initial state (priors at rest), so a batch
+    and a live stream retry it alike. Normal frames never get here: the cost of a clean
+    stream is one comparison per frame.
+    """
+    seen = _add(vis, -1)
+    failed = np.flatnonzero(out["n_fit"] < st.retry_below * seen)
+    if not failed.size:
+        return
+    x0 = np.where(vis[failed, :, None], x[failed], 0.0)
+    screened = _joint_screen(md, st, x0, Q[failed], org[failed], own[failed], usable[failed])
+    if screened is None:
+        return
+    for k, n in enumerate(failed.tolist()):  # failed frames only, one by one
+        if (screened[k] == usable[n]).all():
+            continue
+        again, _ = _solve_block(md, st, x[n : n + 1], _State.initial(md), screened[k : k + 1])
+        if again["n_fit"][0] > out["n_fit"][n]:
+            for key, v in again.items():
+                out[key][n] = v[0]
 
 
 def _ffill(md: _Model, Q: F64, solved: Bool, state: _State) -> F64:
@@ -735,10 +877,16 @@ def _gn_step(
 
 
 def _solve_block(
-    md: _Model, st: IKSettings, x: F64, state: _State
+    md: _Model,
+    st: IKSettings,
+    x: F64,
+    state: _State,
+    usable_as: Bool | None = None,
 ) -> tuple[dict[str, NDArray[Any]], _State]:
     """Solve N consecutive frames (x: (N, M, 3), NaN = missing) after ``state``.
 
+    ``usable_as`` replaces the rigidity screen's choice of markers (the retry of a failed
+    frame, which is then not retried again).
     Returns the outputs (arrays with a leading N axis) and the state after the last frame.
     """
     N = x.shape[0]
@@ -760,7 +908,9 @@ def _solve_block(
 
     # 2. closed-form start; prior targets; bodies left over take their target below the
     # nearest determined ancestor (parents first); root origins by linear least squares.
-    Q, org, solved = _closed_form(md, st, x0, usable)
+    if usable_as is not None:
+        usable = usable_as & vis
+    Q, org, solved, own = _closed_form(md, st, x0, usable)
     T: F64 | None = None
     base: F64 | None = None
     if not solved.all():
@@ -919,8 +1069,13 @@ def _solve_block(
         "flags": flags,
         "rejected": rejected,
         "n_used": _add(inl, -1, dtype=np.int64),
+        # seen markers the final pose fits within the rejection tolerance (not the same
+        # as n_used: a frame whose steps never settled was never retested)
+        "n_fit": _add(vis & (e2 < md.tau2), -1, dtype=np.int64),
         "iterations": iters,
     }
+    if usable_as is None:
+        _retry_failed(md, st, x, vis, Qk, org, own, usable, out)
     if any_held:
         # A tree without any marker repeats its last pose (NaN before it ever had one).
         flags |= held_b.view(np.uint8) * (HELD | FROM_PRIOR)

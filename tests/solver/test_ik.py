@@ -203,6 +203,45 @@ def test_far_ghost_on_near_collinear_body_does_not_wreck_the_pose(human, human_t
     assert np.linalg.norm(P.joint_positions - truth.joints[:5], axis=-1).max() < 6e-3
 
 
+def _trunk_moved(human, x, frames, shift):  # type: ignore[no-untyped-def]
+    """Every marker of the abdomen and thorax, and three of the head's four, moved by
+    ``shift`` together in ``frames``: another performer's trunk under these labels."""
+    y = x.copy()
+    labels = ["L3", "LABD", "RABD", "T10", "C7", "CLAV", "STRN", "LFHD", "RFHD", "LBHD"]
+    cols = [human.marker_labels.index(lab) for lab in labels]
+    y[np.ix_(frames, cols)] += shift
+    return y, cols
+
+
+def test_a_trunk_moved_away_together_is_set_aside_not_followed(human, human_take):
+    """Ten markers moved 5 m together pass the rigidity screen (each body's markers keep
+    their distances) and the pose compromised between the two places until every marker
+    failed the retest: all 53 rejected, the skeleton held 1.7 m away. Such a frame is
+    now solved again with the bodies that break their joints set aside (measured: joints
+    within 2-17 mm of the truth in every such frame, against 0.2-4.9 m)."""
+    x, truth = human_take
+    frames = np.arange(40, 60)
+    y, cols = _trunk_moved(human, x, frames, np.array([5.0, 0.0, 0.0]))
+    P = PoseSolver(human).solve_take(y)
+    legs = [
+        human.joints.index(j)
+        for j in human.joints
+        if j.child.startswith(("thigh", "shank", "foot"))
+    ]
+    je = joint_err(P, truth)[frames]
+    assert np.median(je[:, legs]) < 3e-3, np.median(je[:, legs])
+    assert je.max() < 0.03, je.max()  # measured 17 mm (the trunk is posed from its joints)
+    assert P.rejected[np.ix_(frames, cols)].all()
+    others = np.setdiff1d(np.arange(y.shape[1]), cols)
+    assert P.rejected[np.ix_(frames, others)].mean() < 0.05
+    # the frames around are untouched, and a live stream gives what the batch does
+    assert np.median(joint_err(P, truth)[:40]) < 2e-3
+    live = PoseSolver(human)
+    for t in range(35, 65):
+        f = live.solve_frame(y[t])
+        np.testing.assert_allclose(f.joint_positions, P.joint_positions[t], atol=1e-9)
+
+
 def test_two_performers(human):
     skel = two_humans_skeleton()
     x, truth = make_take(skel, T=120, seed=8, noise=0.001)
