@@ -700,9 +700,9 @@ def _retry_failed(
     usable: Bool,
     out: dict[str, NDArray[Any]],
 ) -> None:
-    """Solve again, in place in ``out``, the frames whose solve kept fewer than
+    """Solve again, in place in ``out``, the frames whose pose fits fewer than
     ``retry_below`` of their seen markers, with the markers :func:`_joint_screen` sets
-    aside; a retry that keeps more markers replaces the frame's result.
+    aside; a retry that fits more markers replaces the frame's result.
 
     Each retried frame is solved alone from the initial state (priors at rest), so a batch
     and a live stream retry it alike. Normal frames never get here: the cost of a clean

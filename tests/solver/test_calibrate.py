@@ -274,8 +274,8 @@ def test_realskin_clusters_and_tree_exact(realskin) -> None:  # type: ignore[no-
     """Real-skin wobble (1-8 mm per marker, joint-line markers riding 20-30 % on the
     neighbour): the issue's target, met on seed 0 (measured ARI 1.0, tree exact, joints
     6.4 mm median). Before two groups were merged on the RMS of their own deviations
-    rather than the larger, the abdomen merged with the thorax here (ARI 0.90, 7.1 mm);
-    before the reassignment step 1 alone gave ARI 0.70."""
+    rather than the larger, the abdomen merged with the thorax here (ARI 0.90, 7.1 mm).
+    Step 1 alone gives ARI 0.79 (0.70 before); the reassignment does the rest."""
     _, _, _, m = realskin
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
