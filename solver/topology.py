@@ -408,16 +408,24 @@ def spanning_forest(scores: PairScores, n_markers: IntArray, motion: Array | Non
     e_dist = np.array([scores.mean_distance[a, b] for a, b in edges])
     ok_w = e_w < big
     med_w = float(np.median(e_w[ok_w])) if ok_w.any() else 0.0
-    med_d = float(np.median(e_dist[np.isfinite(e_dist)])) if np.isfinite(e_dist).any() else 0
+    far_cut = cut_distance(e_dist)
     keep: list[tuple[int, int]] = []
     cut: list[tuple[int, int]] = []
     for (a, b), s, d in zip(edges, e_w, e_dist, strict=True):
         # an edge the spanning tree needed only to connect (never scored), a joint far
         # from its markers, or an edge far worse than the tree's typical one
-        too_far = not np.isfinite(d) or d > max(CUT_DISTANCE_FACTOR * med_d, MIN_CUT_DISTANCE)
+        too_far = not np.isfinite(d) or d > far_cut
         too_bad = s >= big or s > CUT_SCORE_FACTOR * med_w
         (cut if (too_far or too_bad) else keep).append((a, b))
     return rooted_tree(B, keep, cut, n_markers)
+
+
+def cut_distance(dists: Array) -> float:
+    """Mean joint-to-marker distance beyond which a tree edge is cut: ``CUT_DISTANCE_FACTOR``
+    times the median over the tree's edges (``dists``, non-finite ignored), never below
+    ``MIN_CUT_DISTANCE``."""
+    d = dists[np.isfinite(dists)]
+    return max(CUT_DISTANCE_FACTOR * (float(np.median(d)) if d.size else 0.0), MIN_CUT_DISTANCE)
 
 
 def rooted_tree(
@@ -480,8 +488,7 @@ def rejoin_short_edges(
     if not short or not trusted:
         return tree
     limit = CUT_SCORE_FACTOR * float(np.median(trusted))
-    dists = [scores.mean_distance[a, b] for a, b in kept]
-    far = max(CUT_DISTANCE_FACTOR * float(np.nanmedian(dists)), MIN_CUT_DISTANCE)
+    far = cut_distance(np.array([scores.mean_distance[a, b] for a, b in kept]))
     # every (cut edge, located joint on either of its bodies) in one batch
     tried, on, borrowed = [], [], []
     for a, b in short:
