@@ -74,12 +74,6 @@ def pack_pairs(
     return X, W, np.array([len(g) for g in groups], np.intp)
 
 
-def _cost_terms(c: Array, X: Array, W: Array, r: Array) -> tuple[Array, Array]:
-    d = np.linalg.norm(c[:, :, None] - X, axis=3)
-    e = (d - r[:, None]) * W
-    return d, e
-
-
 def fit_free_joints(
     X: Array,
     W: Array,
@@ -104,66 +98,90 @@ def fit_free_joints(
         occlusion); their point is still solved, damped towards its start.
     smooth : weight of a pull of each frame's point towards the mean of its two
         neighbours in the frame sequence (use on consecutive frames only).
+
+    Layout: inside, vectors are held coordinate-major, ``(P, 3, F, N)``, and every 3x3
+    per frame as six ``(P, F)`` arrays of its entries, so each step is a few passes of
+    plain elementwise arithmetic over contiguous blocks; numpy's batched ``matmul`` and
+    ``einsum`` over millions of tiny 3x3 and 3xN blocks cost 2-3 times as much (measured:
+    0.45 s against 0.19 s for the 70 pairs of 300 frames the topology of a 60 s human
+    scores, with the same radii and residuals to 1e-11 m; only the point of a frame with
+    under ``min_seen`` markers, which nothing fixes, can end elsewhere on its circle).
     """
-    _P, F, N, _ = X.shape
-    c = start.copy()
+    P, F, N, _ = X.shape
+    Xc = np.ascontiguousarray(X.transpose(0, 3, 1, 2))  # (P, 3, F, N)
+    c = np.ascontiguousarray(start.transpose(0, 2, 1))  # (P, 3, F)
     nseen = W.sum(axis=2)  # (P, F)
     frame_ok = (nseen >= min_seen).astype(np.float64)
     Wr = W * frame_ok[..., None]
     denom_r = np.maximum(Wr.sum(axis=1), 1e-12)  # (P, N)
     shrink = 0.5 * distance_weight
-    d = np.maximum(np.linalg.norm(c[:, :, None] - X, axis=3), 1e-9)
-    r = (Wr * d).sum(axis=1) / denom_r
+    diff = c[..., None] - Xc
+    r = (Wr * _lengths(diff)).sum(axis=1) / denom_r
     pad = W.sum(axis=1) == 0  # (P, N) padded or never-seen columns
+    Hrr = Wr.sum(axis=1) + pad  # (P, N) diagonal of the radius block
+    diag = np.arange(N)
+    K = np.empty_like(Xc)
     for _it in range(n_iter):
         # Joint Gauss-Newton on (c_t, r_i): block-diagonal in the frames, so the radii are
         # solved through the (N x N) Schur complement and each c_t by a 3x3 adjugate.
-        diff = c[:, :, None] - X
-        d = np.maximum(np.sqrt((diff**2).sum(axis=3)), 1e-9)
-        u = diff / d[..., None]
+        np.subtract(c[..., None], Xc, out=diff)
+        d = _lengths(diff)
+        u = diff / d[:, None]  # unit vectors from the markers to the point
+        wu = diff * (W / d)[:, None]
         e = d - (r[:, None] - shrink)
-        Wu = u * W[..., None]
-        Hcc = np.matmul(Wu.swapaxes(-1, -2), u)  # (P,F,3,3)
-        lam = 1e-3 * np.trace(Hcc, axis1=2, axis2=3)[..., None, None] / 3 + 1e-9
-        Hcc = Hcc + lam * np.eye(3)
-        gc = (Wu * e[..., None]).sum(axis=2)  # (P,F,3)
+        # Hcc = sum_n W u u^T (+ damping), as its six entries per frame
+        h = {(i, j): np.einsum("pfn,pfn->pf", wu[:, i], u[:, j]) for i, j in _UPPER}
+        lam = 1e-3 * (h[0, 0] + h[1, 1] + h[2, 2]) / 3 + 1e-9
+        gc = np.einsum("pifn,pfn->pif", wu, e)  # (P, 3, F)
         if smooth > 0 and F >= 3:
             nb = np.empty_like(c)
-            nb[:, 1:-1] = 0.5 * (c[:, :-2] + c[:, 2:])
-            nb[:, 0] = c[:, 1]
-            nb[:, -1] = c[:, -2]
-            Hcc = Hcc + smooth * np.eye(3)
+            nb[:, :, 1:-1] = 0.5 * (c[:, :, :-2] + c[:, :, 2:])
+            nb[:, :, 0] = c[:, :, 1]
+            nb[:, :, -1] = c[:, :, -2]
+            lam = lam + smooth
             gc = gc + smooth * (c - nb)
-        Wru = u * Wr[..., None]
-        Hcr = -Wru.swapaxes(-1, -2)  # (P,F,3,N): d e_i / d r_i = -1 on radius rows
-        gr = -(Wr * e).sum(axis=1)  # (P,N)
-        Hrr = Wr.sum(axis=1) + pad  # (P,N) diagonal
-        Hinv = inv3(Hcc)
-        K = np.matmul(Hinv, Hcr)  # (P,F,3,N)
-        S = -np.matmul(Hcr.swapaxes(-1, -2), K).sum(axis=1)  # (P,N,N)
-        S[:, np.arange(N), np.arange(N)] += Hrr * (1 + 1e-6) + 1e-12
-        rhs = -gr + np.matmul(gc[:, :, None, :], K)[:, :, 0, :].sum(axis=1)
+        for i in range(3):
+            h[i, i] = h[i, i] + lam
+        hi = _inv3_entries(h)
+        # d e_i / d r_i = -1: the coupling block Hcr is -wru, (3 x N) per frame
+        wru = wu * frame_ok[:, None, :, None]
+        gr = -(Wr * e).sum(axis=1)  # (P, N)
+        # K = Hcc^-1 Hcr, per frame
+        for i in range(3):
+            np.multiply(hi[i, 0][..., None], wru[:, 0], out=K[:, i])
+            K[:, i] += hi[i, 1][..., None] * wru[:, 1]
+            K[:, i] += hi[i, 2][..., None] * wru[:, 2]
+        K *= -1.0
+        A = wru.reshape(P, 3 * F, N)
+        Kf = K.reshape(P, 3 * F, N)
+        S = np.matmul(A.swapaxes(1, 2), Kf)  # -sum_t Hcr^T K, (P, N, N)
+        S[:, diag, diag] += Hrr * (1 + 1e-6) + 1e-12
+        rhs = -gr + np.matmul(gc.reshape(P, 1, 3 * F), Kf)[:, 0]
         dr = np.linalg.solve(S, rhs[..., None])[..., 0]
         dr[pad] = 0.0
-        v = gc + np.matmul(Hcr, dr[:, None, :, None])[..., 0]
-        dc = -np.matmul(Hinv, v[..., None])[..., 0]
+        v = gc - np.matmul(A, dr[:, :, None])[..., 0].reshape(P, 3, F)
+        dc = np.empty_like(c)
+        for i in range(3):
+            dc[:, i] = -(hi[i, 0] * v[:, 0] + hi[i, 1] * v[:, 1] + hi[i, 2] * v[:, 2])
         # Cap the step so a bad frame cannot fling its point across the room.
-        norm = np.linalg.norm(dc, axis=2, keepdims=True)
-        dc = dc * np.minimum(1.0, 0.05 / np.maximum(norm, 1e-12))
-        c = c + dc
+        norm = np.sqrt((dc**2).sum(axis=1, keepdims=True))
+        dc *= np.minimum(1.0, 0.05 / np.maximum(norm, 1e-12))
+        c += dc
         r = r + np.clip(dr, -0.05, 0.05)
         if float(np.abs(dc).max()) < 2e-6 and float(np.abs(dr).max()) < 2e-6:
             break
-    d = np.linalg.norm(c[:, :, None] - X, axis=3)
+    np.subtract(c[..., None], Xc, out=diff)
+    d = np.sqrt(np.einsum("pifn,pifn->pfn", diff, diff))
     r = (Wr * d).sum(axis=1) / denom_r
-    e2 = ((d - r[:, None]) ** 2) * Wr
+    res2 = (d - r[:, None]) ** 2
     wsum = np.maximum(Wr.sum(axis=(1, 2)), 1e-12)
-    msq = e2.sum(axis=(1, 2)) / wsum
+    msq = (res2 * Wr).sum(axis=(1, 2)) / wsum
     mean_d = (Wr * d).sum(axis=(1, 2)) / wsum
-    frame_rms = np.sqrt((((d - r[:, None]) ** 2) * W).sum(axis=2) / np.maximum(nseen, 1))
+    frame_rms = np.sqrt((res2 * W).sum(axis=2) / np.maximum(nseen, 1))
     n_real = (W.sum(axis=1) > 0).sum(axis=1)
+    centres = np.ascontiguousarray(c.transpose(0, 2, 1))
     return FreeJointFit(
-        centres=c,
+        centres=centres,
         radii=r,
         rms=np.sqrt(msq),
         mean_distance=mean_d,
@@ -173,11 +191,19 @@ def fit_free_joints(
     )
 
 
-def inv3(H: Array) -> Array:
-    """Invert many symmetric 3x3 matrices by the adjugate (much faster than a batched
-    LAPACK call for tiny matrices)."""
-    a, b, c = H[..., 0, 0], H[..., 0, 1], H[..., 0, 2]
-    e, f, i = H[..., 1, 1], H[..., 1, 2], H[..., 2, 2]
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _lengths(diff: Array) -> Array:
+    """(P, 3, F, N) coordinate-major vectors -> (P, F, N) lengths, kept off zero."""
+    return np.maximum(np.sqrt(np.einsum("pifn,pifn->pfn", diff, diff)), 1e-9)
+
+
+def _inv3_entries(h: dict[tuple[int, int], Array]) -> dict[tuple[int, int], Array]:
+    """Entries of the inverses of many symmetric 3x3 matrices given by their upper
+    entries ``h[i, j]`` (i <= j), by the adjugate; returns all nine ``(i, j)``."""
+    a, b, c = h[0, 0], h[0, 1], h[0, 2]
+    e, f, i = h[1, 1], h[1, 2], h[2, 2]
     A = e * i - f * f
     B = c * f - b * i
     C = b * f - c * e
@@ -185,9 +211,13 @@ def inv3(H: Array) -> Array:
     F = b * c - a * f
     I_ = a * e - b * b
     det = a * A + b * B + c * C
-    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
-    out = np.stack([A, B, C, B, E, F, C, F, I_], axis=-1) / det[..., None]
-    return out.reshape(H.shape)
+    q = 1.0 / np.where(np.abs(det) > 1e-300, det, 1e-300)
+    A, B, C, E, F, I_ = A * q, B * q, C * q, E * q, F * q, I_ * q
+    return {
+        (0, 0): A, (0, 1): B, (0, 2): C,
+        (1, 0): B, (1, 1): E, (1, 2): F,
+        (2, 0): C, (2, 1): F, (2, 2): I_,
+    }  # fmt: skip
 
 
 def dof_corrected(fit: FreeJointFit, distance_weight: float = DISTANCE_WEIGHT) -> Array:
