@@ -22,7 +22,13 @@ from numpy.typing import NDArray
 from solver.clustering import Clustering, PairDistanceStats, cluster_markers, sample_frames
 from solver.errors import BadInputError, NotIdentifiableError, TooFewFramesError
 from solver.ik import to_skeleton_order
-from solver.jointfit import DISTANCE_WEIGHT, fit_free_joints, pack_pairs
+from solver.jointfit import (
+    DISTANCE_WEIGHT,
+    fill_nan_time,
+    fit_free_joints,
+    nan_centroid,
+    pack_pairs,
+)
 from solver.preprocess import (
     SMOOTH_ABOVE_M,
     SMOOTH_S,
@@ -372,7 +378,7 @@ def _fit_bodies(
     step = max(1, int(np.ceil(T / settings.refit_max_frames)))
     ref_idx = np.arange(0, T, step)
     Yr = Y[ref_idx]
-    start = _interpolated_starts(scores, tree, top_idx, ref_idx)
+    start = _interpolated_starts(scores, tree, top_idx, ref_idx, Yr, bodies)
     rounds = locating_rounds(list(tree.edges), [len(b) for b in bodies])
     joint_traj = _refit_joints(Yr, bodies, tree, rounds, step, start)
     _add_time(report, "joints", t)
@@ -406,13 +412,21 @@ def _fit_bodies(
 
 
 def _interpolated_starts(
-    scores: PairScores, tree: Tree, top_idx: IntArray, ref_idx: IntArray
+    scores: PairScores,
+    tree: Tree,
+    top_idx: IntArray,
+    ref_idx: IntArray,
+    Yr: Array,
+    bodies: list[IntArray],
 ) -> Array | None:
     """Each tree joint's topology-stage trajectory, interpolated onto the refit frames.
 
     The topology stage already solved every candidate joint on a frame subsample; carried
     over in time it is a start next to the answer, so the refit needs one run instead of
-    a run per start.
+    a run per start. Frames that fit left undetermined (NaN: one or two markers seen) are
+    bridged from their neighbours; a joint it never determined (a pair of two one-marker
+    bodies) starts at the midpoint of its bodies' centroids in the refit frames ``Yr``,
+    as the topology fit's own first start did.
     """
     out = []
     for p, c in tree.edges:
@@ -420,7 +434,13 @@ def _interpolated_starts(
         traj = scores.centres.get(key)
         if traj is None:
             return None
-        out.append(np.stack([np.interp(ref_idx, top_idx, traj[:, k]) for k in range(3)], 1))
+        seen = np.isfinite(traj).all(axis=1)
+        if not seen.any():
+            halves = [fill_nan_time(nan_centroid(Yr[:, bodies[b]])) for b in (p, c)]
+            out.append(0.5 * (halves[0] + halves[1]))
+            continue
+        t_seen, c_seen = top_idx[seen], traj[seen]
+        out.append(np.stack([np.interp(ref_idx, t_seen, c_seen[:, k]) for k in range(3)], 1))
     return np.stack(out) if out else None
 
 

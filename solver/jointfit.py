@@ -48,7 +48,7 @@ DISTANCE_WEIGHT = 0.125e-3
 class FreeJointFit:
     """Result of a batched free-point joint fit over P problems and F frames."""
 
-    centres: Array  # (P, F, 3) joint point per frame, NaN where undetermined
+    centres: Array  # (P, F, 3) joint point per frame; NaN where 1-2 markers left it free
     radii: Array  # (P, N) constant distance to each (padded) marker
     rms: Array  # (P,) RMS of d_it - r_i over the weighted samples, metres
     mean_distance: Array  # (P,) mean joint-to-marker distance, metres
@@ -105,7 +105,7 @@ def fit_free_joints(
     ``einsum`` over millions of tiny 3x3 and 3xN blocks cost 2-3 times as much (measured:
     0.45 s against 0.19 s for the 70 pairs of 300 frames the topology of a 60 s human
     scores, with the same radii and residuals to 1e-11 m; only the point of a frame with
-    under ``min_seen`` markers, which nothing fixes, can end elsewhere on its circle).
+    one or two markers, which nothing fixes, ended elsewhere: it is NaN now, see below).
     """
     P, F, N, _ = X.shape
     Xc = np.ascontiguousarray(X.transpose(0, 3, 1, 2))  # (P, 3, F, N)
@@ -180,6 +180,13 @@ def fit_free_joints(
     frame_rms = np.sqrt((res2 * W).sum(axis=2) / np.maximum(nseen, 1))
     n_real = (W.sum(axis=1) > 0).sum(axis=1)
     centres = np.ascontiguousarray(c.transpose(0, 2, 1))
+    if smooth <= 0:
+        # One or two seen markers leave the point anywhere on a sphere or a circle, and
+        # the steps wander along it, so the last digit of a sum decides where it ends
+        # (measured: 0.4-0.7 m apart between two orderings of the same arithmetic); said
+        # as NaN rather than passed on as a start or a borrowed point. Three markers leave
+        # two mirror points and the steps stay by the start's: kept.
+        centres[nseen < 3] = np.nan
     return FreeJointFit(
         centres=centres,
         radii=r,

@@ -283,10 +283,10 @@ def test_realskin_clusters_and_tree_exact(realskin) -> None:  # type: ignore[no-
 
 
 @pytest.mark.xfail(
-    reason="measured: joint-line markers ride with the distal body and split their own "
-    "segment in two: seed 1 LELB with the forearm and RKNE with RFIB (ARI 0.88, 3 false "
-    "edges, 5.6 mm median, right knee 75 mm), seed 2 RELB with the forearm (ARI 0.94, one "
-    "false edge, 9.5 mm); seeds 3-6: ARI 0.91-0.95, trees exact, 4.7-6.9 mm",
+    reason="measured 2026-12-23: seed 1's right thigh splits into one-marker bodies "
+    "(RTHI1, RTHI2; RKNE rides with RFIB; ARI 0.86, 2 false edges, 6.5 mm median), seed "
+    "2's joint-line RELB rides with the forearm (ARI 0.95, tree exact, 8.4 mm median); "
+    "seeds 3-6: ARI 0.89-0.94, 0-2 false edges, 4.7-6.9 mm",
     strict=False,
 )
 @pytest.mark.parametrize("seed", [1, 2])

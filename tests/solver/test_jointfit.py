@@ -78,3 +78,23 @@ def test_smoothing_keeps_the_point_on_a_smooth_joint() -> None:
     e_smooth = np.median(np.linalg.norm(smooth.centres[0] - joint, axis=1))
     assert e_smooth < 0.8 * e_plain, (e_smooth, e_plain)
     assert e_smooth < 0.006
+
+
+def test_frames_that_fix_nothing_are_nan_unless_smoothed() -> None:
+    """One or two seen markers leave the point anywhere on a sphere or a circle: without
+    the smoothing pull the fit says NaN there (it used to pass on wherever its steps had
+    wandered, which differed by 0.4-0.7 m between two orderings of the same sums); three
+    markers are kept; with the pull, the gap is bridged close to the true path."""
+    rng = np.random.default_rng(7)
+    X, joint, _ = _two_bodies(rng, 3, 3, 300, noise=0.0005)
+    X[100:110, 2:] = np.nan  # two markers seen
+    X[150:155, 3:] = np.nan  # three seen
+    Xp, Wp, _ = pack_pairs(X, [np.arange(6)])
+    start = joint[None] + 0.02
+    plain = fit_free_joints(Xp, Wp, start, n_iter=30).centres[0]
+    assert np.isnan(plain[100:110]).all()
+    assert np.isfinite(np.delete(plain, np.s_[100:110], axis=0)).all()
+    assert np.linalg.norm(plain[150:155] - joint[150:155], axis=1).max() < 0.01
+    smooth = fit_free_joints(Xp, Wp, start, n_iter=30, smooth=0.3).centres[0]
+    assert np.isfinite(smooth).all()
+    assert np.linalg.norm(smooth[100:110] - joint[100:110], axis=1).max() < 0.02
