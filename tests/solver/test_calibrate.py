@@ -157,14 +157,16 @@ def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
     assert any(j.identifiable for j in skel.joints if n[j.parent] + n[j.child] >= 4)
 
 
-def test_sparse_bundle_adjustment_runs_with_a_joint_held(sparse) -> None:
-    """The bundle adjustment holds a joint that runs far from its markers (here the thorax
-    to one-marker shoulder joint) and runs again; a held joint then cannot be "astray" a
-    second time. It was, as the parent's markers moved by a millimetre: three runs each
-    held the same joint and the whole tree fell back to the alternation's offsets, on every
-    take where a joint was held (the real-skin seed 2: joints 12.3 mm median, 7.0 with the
-    bundle)."""
-    *_, report = sparse
+def test_sparse_bundle_adjustment_runs_with_a_joint_held() -> None:
+    """The bundle adjustment holds a joint that runs far from its markers (on the sparse
+    subject's seed 1, two joints of the trunk) and runs again; a held joint then cannot be
+    "astray" a second time. It was, as the parent's markers moved by a millimetre: three
+    runs each held the same joint and the whole tree fell back to the alternation's
+    offsets, on every take where a joint was held (the real-skin seed 2: joints 12.3 mm
+    median, 7.0 with the bundle). (Seed 0 held the thorax to shoulder joint until the
+    topology fit stopped passing on points its frames left undetermined.)"""
+    synth = make_case("sparse", seed=1)
+    _, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     held = report.refinement["bundle_held"]
     assert held, "this take holds a joint: the test needs one"
     assert len(held) == len(set(held)), held
