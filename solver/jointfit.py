@@ -95,7 +95,8 @@ def fit_free_joints(
     n_iter : maximum joint Gauss-Newton iterations.
     min_seen : frames with fewer seen markers do not enter the radius update or the
         residual (they are weakly constrained and were the main error source under
-        occlusion); their point is still solved, damped towards its start.
+        occlusion); their point is still solved, damped towards its start (and reported
+        as NaN, without ``smooth``, where only one or two markers are seen).
     smooth : weight of a pull of each frame's point towards the mean of its two
         neighbours in the frame sequence (use on consecutive frames only).
 
