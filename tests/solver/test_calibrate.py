@@ -81,6 +81,23 @@ def test_hinges_set_by_convention_are_marked_and_said(human) -> None:
         assert "midway between its neighbouring joints" in line, line
 
 
+def test_summary_lists_each_bone_between_its_joints(human) -> None:
+    """Each bone on a line of its own: its body (with the humanoid role where one was
+    found), the two joints it runs between and its length. The summary used to print
+    ``b0 0.373, b0 0.186, ...``, which does not say which bone of the trunk is which."""
+    from service.commands.fit import humanoid_roles, summary
+
+    _, skel, report, _ = human
+    text = summary(skel, report).splitlines()
+    roles = humanoid_roles(skel)
+    assert len(roles) >= 15
+    for b in skel.bones:
+        line = next(t for t in text if f" {b.start} -> {b.end} " in t)
+        assert line.split()[0] == b.body and line.endswith(f"{b.length:.3f}"), line
+        if b.body in roles:
+            assert roles[b.body] in line, line
+
+
 def test_report_has_stages_and_joints(human) -> None:
     _, skel, report, _ = human
     doc = report.to_dict()
