@@ -17,7 +17,11 @@ still? A marker moves to its **parent** when it stays nearly as still there as i
 body (within :data:`UP_RATIO`) and at skin level in absolute terms (:data:`SKIN_M`): ties
 go proximal because the anatomical landmarks on a joint line belong to the distal end of
 the proximal bone (epicondyles to the femur and humerus, malleoli to the shank), which is
-how every marker set labels them. A marker moves to a **child** only when it is clearly
+how every marker set labels them. It also moves to its parent when it is outright
+stiller there than in its own body and within the one-marker skin level
+(:data:`SINGLE_SKIN_M`): an elbow marker that the forearm's frame (set by wobbling forearm
+markers) carried 14.3 mm RMS, and the upper arm's 10.2 mm, had stayed on the forearm by
+0.2 mm of the plain skin level. A marker moves to a **child** only when it is clearly
 stiller there (:data:`DOWN_RATIO`).
 
 A **one-marker body** has no figure of its own to compare with (its frame is turned to
@@ -140,7 +144,10 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
         if not np.isfinite(own) or single[b]:
             continue  # one-marker bodies were judged above
         p = int(par[b])
-        if p >= 0 and p not in gone and r[k, p] <= min(UP_RATIO * own, SKIN_M):
+        # a tie at skin level goes proximal; outright stiller in the parent, at the
+        # looser level of two wobbling frames, goes too (module docstring)
+        up = r[k, p] <= min(UP_RATIO * own, SKIN_M) or own > r[k, p] <= SINGLE_SKIN_M
+        if p >= 0 and p not in gone and up:
             moves.append(Move(lab, names[b], names[p], float(own), float(r[k, p])))
             count[b] -= 1
             continue

@@ -301,16 +301,29 @@ def test_realskin_clusters_and_tree_exact(realskin) -> None:  # type: ignore[no-
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
+def test_realskin_seed_2_elbow_marker_rides_the_upper_arm() -> None:
+    """Real-skin seed 2: the right elbow's joint-line marker RELB moved 14.3 mm RMS in the
+    forearm's frame and 10.2 mm in the upper arm's, and stayed on the forearm because the
+    plain skin level is 10 mm (ARI 0.95, tree exact, joints 8.4 mm median). Outright
+    stiller in the parent, it now goes there: clusters and tree exact, joints 6.0 mm."""
+    synth = make_case("human_realskin", seed=2)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    mm = skel.marker_map
+    assert mm["RELB"].body == mm["RUPA1"].body
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
 @pytest.mark.xfail(
     reason="measured 2026-12-23: seed 1's right thigh splits into one-marker bodies "
-    "(RTHI1, RTHI2; RKNE rides with RFIB; ARI 0.86, 2 false edges, 6.5 mm median), seed "
-    "2's joint-line RELB rides with the forearm (ARI 0.95, tree exact, 8.4 mm median); "
+    "(RTHI1, RTHI2; RKNE rides with RFIB; ARI 0.86, 2 false edges, 6.5 mm median); "
     "seeds 3-6: ARI 0.89-0.94, 0-2 false edges, 4.7-6.9 mm",
     strict=False,
 )
-@pytest.mark.parametrize("seed", [1, 2])
-def test_realskin_other_seeds_exact(seed: int) -> None:
-    synth = make_case("human_realskin", seed=seed)
+def test_realskin_seed_1_exact() -> None:
+    synth = make_case("human_realskin", seed=1)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
     assert m.ari == pytest.approx(1.0)
