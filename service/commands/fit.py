@@ -37,9 +37,9 @@ def summary(skel: Skeleton, report: FitReport) -> str:
         lines.append(f"  {name:<19} <- {parent:<7} markers: {' '.join(b.markers)}")
     if skel.bones:
         lines.append("bones (m), from joint to joint:")
-        for b in skel.bones:
-            name = f"{b.body} {role[b.body]}" if b.body in role else b.body
-            lines.append(f"  {name:<19} {b.start} -> {b.end}  {b.length:.3f}")
+        for bone in skel.bones:
+            name = f"{bone.body} {role[bone.body]}" if bone.body in role else bone.body
+            lines.append(f"  {name:<19} {bone.start} -> {bone.end}  {bone.length:.3f}")
     weak = [j for j in skel.joints if not j.identifiable or j.coverage < 0.5 or j.hinge_axis]
     for j in weak:
         why = []
