@@ -22,7 +22,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay_tools.synth import make_case
-from solver.jointfit import fit_free_joints, nan_centroid, pack_pairs
+from solver.jointfit import (
+    DISTANCE_WEIGHT,
+    fill_nan_time,
+    fit_free_joints,
+    nan_centroid,
+    pack_pairs,
+)
 from solver.topology import candidate_pairs
 
 Array = NDArray[np.float64]
@@ -33,7 +39,7 @@ def _reference_fit(
 ) -> tuple[Array, Array]:
     """The earlier form (batched 3x3 and 3xN products); returns ``(radii, rms)``."""
     N = X.shape[2]
-    shrink = 0.5 * 0.125e-3
+    shrink = 0.5 * DISTANCE_WEIGHT
     c = start.copy()
     nseen = W.sum(axis=2)
     ok = (nseen >= 4).astype(np.float64)
@@ -106,8 +112,7 @@ def _batches() -> list[tuple[str, Array, Array, Array, dict[str, float]]]:
         prs = pairs if pairs is not None else candidate_pairs(X, bodies)
         groups = [np.concatenate([bodies[a], bodies[b]]) for a, b in prs]
         Xp, Wp, _ = pack_pairs(X, groups)
-        mid = np.stack([nan_centroid(X[:, g]) for g in groups])
-        mid = np.where(np.isfinite(mid), mid, np.nanmean(mid, axis=1, keepdims=True))
+        mid = np.stack([fill_nan_time(nan_centroid(X[:, g])) for g in groups])
         out.append((f"{title} ({len(prs)} x {frames} frames)", Xp, Wp, mid, kw))
     return out
 

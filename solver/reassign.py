@@ -144,10 +144,7 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
         if not np.isfinite(own) or single[b]:
             continue  # one-marker bodies were judged above
         p = int(par[b])
-        # a tie at skin level goes proximal; outright stiller in the parent, at the
-        # looser level of two wobbling frames, goes too (module docstring)
-        up = r[k, p] <= min(UP_RATIO * own, SKIN_M) or own > r[k, p] <= SINGLE_SKIN_M
-        if p >= 0 and p not in gone and up:
+        if p >= 0 and p not in gone and _rides_parent(float(r[k, p]), float(own)):
             moves.append(Move(lab, names[b], names[p], float(own), float(r[k, p])))
             count[b] -= 1
             continue
@@ -160,6 +157,13 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
                 moves.append(Move(lab, names[b], names[c], float(own), float(r[k, c])))
                 count[b] -= 1
     return moves
+
+
+def _rides_parent(in_parent: float, own: float) -> bool:
+    """A marker moving ``in_parent`` (RMS, m) in its parent's frame and ``own`` in its own
+    body's rides the parent: a tie at skin level goes proximal, and outright stiller there,
+    at the looser level of two wobbling frames, it goes too (module docstring)."""
+    return in_parent <= min(UP_RATIO * own, SKIN_M) or own > in_parent <= SINGLE_SKIN_M
 
 
 def _singleton_moves(
