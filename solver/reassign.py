@@ -35,9 +35,14 @@ end of a chain) there is nothing to contrast with, and it must stay within the p
 skin level :data:`SKIN_M`: a hand's one marker moved 10.5 mm in its forearm's frame when
 the wrist barely turned, a wobbling thigh marker 6-12 mm in its thigh's. A true
 one-marker segment is articulated, so its marker moves centimetres in every neighbour's
-frame. A body whose
-marker leaves disappears: its joint was the marker's wobble. The caller refits from
-step 2 with the new bodies.
+frame. A body whose marker leaves disappears: its joint was the marker's wobble.
+
+**Short bodies** (one or two markers) are looked at first, on the raw trajectories
+rather than in IK frames: a chain of them with the marker of the body below that sits on
+their joint line (a thigh split in two one-marker bodies, its knee marker with the
+shank) becomes one body when the group, with the joints that tie it to the rest of the
+skeleton, moves as one rigid bone (:func:`_group_moves`). Those bodies then take part in
+no other move of the round. The caller refits from step 2 with the new bodies.
 """
 
 from __future__ import annotations
@@ -50,6 +55,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.ik import PoseSolver
+from solver.pose import Poses
+from solver.rigid_frames import rigid_spread
 from solver.rotations import matrix_from_quat
 from solver.skeleton import MarkerModel, Skeleton
 
@@ -76,6 +83,23 @@ measured at 18 mm and more (a finger marker 8 cm past the wrist) on the sparse t
 SINGLE_CONTRAST = 3.0
 """A one-marker body joins a neighbour only if every other neighbour is this much further."""
 
+SHORT_BODY = 2
+"""Bodies of at most this many markers are *short*: a rigid fit of their markers alone
+tests nothing, so step 1 cannot have checked that a wobbling pair or a lone marker is
+not one bone with its neighbour (see :func:`_group_moves`)."""
+
+JOINT_LINE_RATIO = 2.5
+"""A child's marker goes up into a short body's group only if its spread there is within
+this factor of its spread in its own body (both fitted with their joints). Measured on the real-skin
+subject (spreads with the joints, seeds 0, 3, 5, 6): elbow markers 3.7-6.3 mm in the
+upper arm against 2.7-3.4 in the forearm (x1.4-1.9), knee markers 2.2-3.0 against
+2.5-4.1; on the real 44-marker take with 2 mm of added noise a hand's marker at the wrist
+spread 11.0 mm in a two-marker forearm's group against 1.2 mm in its hand (x9)."""
+
+MAX_CHAIN = 3
+"""Tree-connected short bodies taken together at most (a segment split in three by its
+skin markers)."""
+
 FRAMES = 600
 MIN_SEEN = 20
 
@@ -91,22 +115,33 @@ class Move:
     new_m: float  # RMS motion in the new body's frame
 
 
-def marker_motion_in_bodies(skel: Skeleton, markers: Array, n_frames: int = FRAMES) -> Array:
+def marker_motion_in_bodies(
+    skel: Skeleton, markers: Array, n_frames: int = FRAMES, poses: Poses | None = None
+) -> Array:
     """(M, B) RMS motion (metres) of each marker in each body's IK frame, NaN if unseen.
 
     ``markers`` (T, M, 3) in ``skel``'s marker order. The spread is taken about the
     per-marker median position so a short burst of bad frames does not set it.
+    ``poses``, when given, are the IK's on the same :func:`_subsample` of the frames.
     """
-    T = markers.shape[0]
-    idx = np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
-    return _motion_in_frames(skel, markers[idx], markers[idx])[0]
+    X = markers[_subsample(markers.shape[0], n_frames)]
+    return _motion_in_frames(skel, X, X, poses)[0]
 
 
-def _motion_in_frames(skel: Skeleton, X: Array, E: Array) -> tuple[Array, Array]:
+def _subsample(T: int, n_frames: int = FRAMES) -> NDArray[np.intp]:
+    """Up to ``n_frames`` frame indices spread evenly over ``T`` frames."""
+    return np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
+
+
+def _motion_in_frames(
+    skel: Skeleton, X: Array, E: Array, poses: Poses | None = None
+) -> tuple[Array, Array]:
     """RMS motion (K, B) and median position (K, B, 3) of the points ``E`` (t, K, 3) in
-    each body's IK frame, the poses solved from the skeleton's markers ``X`` (t, M, 3);
-    NaN where a point and a body were posed together fewer than :data:`MIN_SEEN` times."""
-    poses = PoseSolver(skel).solve_take(X)
+    each body's IK frame, the poses solved from the skeleton's markers ``X`` (t, M, 3)
+    unless given; NaN where a point and a body were posed together fewer than
+    :data:`MIN_SEEN` times."""
+    if poses is None:
+        poses = PoseSolver(skel).solve_take(X)
     R = matrix_from_quat(poses.body_rotations)  # (t, B, 3, 3)
     org = np.asarray(poses.body_positions)  # (t, B, 3)
     ok_body = np.asarray(np.isfinite(org).all(axis=2) & np.isfinite(R).all(axis=(2, 3)))
@@ -127,7 +162,9 @@ def _motion_in_frames(skel: Skeleton, X: Array, E: Array) -> tuple[Array, Array]
 
 def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     """Markers that ride better on a neighbouring body (module docstring)."""
-    r = marker_motion_in_bodies(skel, markers)
+    X = markers[_subsample(markers.shape[0])]
+    poses = PoseSolver(skel).solve_take(X)  # one IK for both looks
+    r = marker_motion_in_bodies(skel, markers, poses=poses)
     par = skel.parent_index
     mb = skel.marker_body_index
     children: dict[int, list[int]] = {}
@@ -137,7 +174,12 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     names = skel.body_names
     count = np.bincount(mb, minlength=len(par))
     single = count == 1
+    grouped, held = _group_moves(skel, X, np.asarray(poses.body_positions), children)
+    r = r.copy()
+    r[:, sorted(held)] = np.nan  # bodies a group move reshapes take part in nothing else
+    r[np.isin(mb, sorted(held))] = np.nan
     moves, gone = _singleton_moves(skel, r, children, single)
+    moves = grouped + moves
     for k, lab in enumerate(skel.marker_labels):
         b = int(mb[k])
         own = r[k, b]
@@ -164,6 +206,124 @@ def _rides_parent(in_parent: float, own: float) -> bool:
     body's rides the parent: a tie at skin level goes proximal, and outright stiller there,
     at the looser level of two wobbling frames, it goes too (module docstring)."""
     return in_parent <= min(UP_RATIO * own, SKIN_M) or own > in_parent <= SINGLE_SKIN_M
+
+
+def _group_moves(
+    skel: Skeleton, X: Array, joints_at: Array, children: dict[int, list[int]]
+) -> tuple[list[Move], set[int]]:
+    """Short bodies that make one rigid bone with a marker of the body below them become
+    one body with that marker; returns the moves and every body they touch.
+
+    On real skin a thigh or upper arm often comes out of step 1 as a chain of one- or
+    two-marker bodies (two soft markers drift 10-16 mm apart), with the epicondyle marker
+    on the distal body: it sits on the hinge axis, so its distances to the shank or
+    forearm markers hardly change. In the IK frames of such a chain little can be told,
+    its bodies being turned by markers that wobble as much as the joints between them
+    move. A rigid fit of the trajectories can tell. For every tree-connected set of
+    short bodies (:func:`_short_sets`) and every marker of a child body of three markers
+    or more, the candidate is the set's markers with that marker. It is one bone when a
+    rigid fit of its markers *and of the joints that tie it to the rest of the skeleton*
+    (the top body's proximal joint and every outside child's, placed by the IK) leaves
+    each point within :data:`SINGLE_SKIN_M`, the level of two wobbles
+    (:func:`solver.rigid_frames.rigid_spread`), and the marker that moves up stays
+    within :data:`SKIN_M` there and is not clearly stiller at home
+    (:data:`JOINT_LINE_RATIO`). The joints give the test its power: without them, two
+    wrist markers on the joint line and the two hand markers of the ``two_per_limb``
+    subject fit one rigid body within 5 mm whatever the wrist does; the elbow 25 cm away
+    does not (17-58 mm). A marker that rides both bones goes up by the proximal
+    convention of the module docstring. The stillest candidate goes first.
+
+    ``X`` (t, M, 3) are the markers on the frames of the IK poses whose body origins,
+    each body's proximal joint in the solver's convention, are ``joints_at`` (t, B, 3).
+
+    Measured on the real-skin subject (markers alone, seeds 0-6): true thighs and upper
+    arms with their epicondyle spread 3.1-5.5 mm RMS (worst marker 6.7 mm); a thigh pair
+    with the fibula head below the knee 9-13 mm (worst marker 12-20 mm). Merging short
+    bodies with no marker from below was tried and dropped: on the Plug-in Gait walk it
+    put the finger marker with the two wrist markers (the wrist barely turned in 5 s),
+    and the refit then hung the one-marker thigh from the head; on the real-skin seeds
+    the one-marker rule merged the same bodies anyway.
+    """
+    par = skel.parent_index
+    mb = skel.marker_body_index
+    count = np.bincount(mb, minlength=len(par))
+    short = count <= SHORT_BODY
+    if not short.any():
+        return [], set()
+    pj = skel.proximal_joint_index
+    of_body = [np.flatnonzero(mb == b) for b in range(len(par))]
+
+    def spread(members: list[int], ms: NDArray[np.intp]) -> Array | None:
+        """Per-marker spread of the group fitted with its outside joints; None where a
+        point is too rarely seen or past the skin level of two wobbles."""
+        ties = [members[0]] if par[members[0]] >= 0 else []
+        ties += [c for b in members for c in children.get(b, []) if c not in members]
+        pts = np.concatenate([X[:, ms], joints_at[:, ties]], axis=1)
+        sp = rigid_spread(pts, MIN_SEEN)
+        if not np.isfinite(sp).all() or sp.max() > SINGLE_SKIN_M:
+            return None
+        return sp[: ms.size]
+
+    cands: list[tuple[float, list[int], int, int, Array, float]] = []
+    for members in _short_sets(short, children):
+        ms = np.concatenate([of_body[b] for b in members])
+        for c in (c for b in members for c in children.get(b, [])):
+            if count[c] <= SHORT_BODY or pj[c] < 0 or c in members:
+                continue
+            at_home = spread([c], of_body[c])
+            if at_home is None or ms.size < 2:  # a bone needs three markers to be tested
+                continue
+            for k, m in enumerate(map(int, of_body[c])):
+                sp = spread(members, np.append(ms, m))
+                if sp is not None and _joint_line(sp[-1], at_home[k]):
+                    cands.append((float(sp.max()), members, c, m, sp, float(at_home[k])))
+    names = skel.body_names
+    labels = skel.marker_labels
+    moves: list[Move] = []
+    held: set[int] = set()
+    for _, members, child, up, sp, home in sorted(cands, key=lambda x: x[0]):
+        touched = {*members, child}
+        if touched & held:
+            continue
+        held |= touched
+        top = members[0]  # the group keeps its most proximal body's name
+        group = [int(k) for b in members for k in of_body[b]] + [up]
+        for k, mk_spread in zip(group, sp, strict=True):
+            if mb[k] == top:
+                continue
+            # a one- or two-marker body is rigid by construction: its own figure is 0
+            own = home if k == up else 0.0
+            moves.append(Move(labels[k], names[mb[k]], names[top], own, float(mk_spread)))
+    return moves, held
+
+
+def _joint_line(in_group: float, at_home: float) -> bool:
+    """A child's marker spreading ``in_group`` (RMS, m) in a short body's group and
+    ``at_home`` in its own body rides both, as a joint-line marker does: at skin level in
+    the group, and not clearly stiller at home (:data:`JOINT_LINE_RATIO`)."""
+    return in_group <= min(SKIN_M, JOINT_LINE_RATIO * at_home)
+
+
+def _short_sets(short: NDArray[np.bool_], children: dict[int, list[int]]) -> list[list[int]]:
+    """Every tree-connected set of at most :data:`MAX_CHAIN` short bodies, its most
+    proximal body first (a split segment's pieces hang from one another, but not always
+    in a line: a soft marker can hang from its neighbour beside the next segment)."""
+    out: list[list[int]] = []
+    seen: set[tuple[int, ...]] = set()
+    for top in map(int, np.flatnonzero(short)):
+        grow = [[top]]
+        while grow:
+            members = grow.pop()
+            key = (members[0], *sorted(members[1:]))
+            if key in seen:
+                continue
+            seen.add(key)
+            out.append(members)
+            if len(members) < MAX_CHAIN:
+                for b in members:
+                    kids = [c for c in children.get(b, []) if short[c] and c not in members]
+                    grow += [[*members, c] for c in kids]
+    return out
 
 
 def _singleton_moves(

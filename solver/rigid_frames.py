@@ -101,3 +101,29 @@ def body_frames(points: Array) -> tuple[Array, Array, NDArray[np.bool_], Array |
         return np.tile(np.eye(3), (T, 1, 1)), np.full((T, 3), np.nan), np.zeros(T, bool), None
     R, t, ok = kabsch(shape, points)
     return R, t, ok, shape
+
+
+def rigid_spread(points: Array, min_frames: int = 20) -> Array:
+    """(n,) RMS distance (metres) of each point from where the best rigid fit of the whole
+    set puts it, over the frames a frame could be fitted on; NaN for a point seen on
+    fewer than ``min_frames`` of them, or for all when the set has fewer than three
+    points or no frame sees them all.
+
+    Why: a pairwise distance statistic judges two markers at a time, and two wobbling
+    skin markers drift 11-16 mm apart on one bone; a rigid fit of the whole group shares
+    out the wobble and asks the one question that matters, whether the group moves as
+    one body.
+    """
+    n = points.shape[1]
+    out = np.full(n, np.nan)
+    if n < 3:
+        return out
+    R, t, ok, shape = body_frames(points)
+    if shape is None or not ok.any():
+        return out
+    pred = np.einsum("tij,nj->tni", R[ok], shape) + t[ok][:, None]
+    d2 = ((pred - points[ok]) ** 2).sum(axis=2)  # (t, n), NaN where not seen
+    seen = np.isfinite(d2)
+    cnt = seen.sum(axis=0)
+    ms = np.where(seen, d2, 0.0).sum(axis=0) / np.maximum(cnt, 1)
+    return np.where(cnt >= min_frames, np.sqrt(ms), np.nan)

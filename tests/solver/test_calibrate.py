@@ -316,14 +316,14 @@ def test_realskin_seed_2_elbow_marker_rides_the_upper_arm() -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
-@pytest.mark.xfail(
-    reason="measured 2026-12-23: seed 1's right thigh splits into one-marker bodies "
-    "(RTHI1, RTHI2; RKNE rides with RFIB; ARI 0.86, 2 false edges, 6.5 mm median); "
-    "seeds 3-6: ARI 0.89-0.94, 0-2 false edges, 4.7-6.9 mm",
-    strict=False,
-)
-def test_realskin_seed_1_exact() -> None:
-    synth = make_case("human_realskin", seed=1)
+@pytest.mark.parametrize("seed", [1, 3, 4, 5, 6])
+def test_realskin_other_seeds_exact(seed: int) -> None:
+    """Real-skin seeds besides 0 and 2: exact clusters and tree, joints within 8 mm median.
+    Before short bodies were tested with the marker below them (solver.reassign
+    ``_group_moves``; measured 2026-12-23) a soft thigh or upper arm came out as one- or
+    two-marker bodies with its knee or elbow marker on the distal body: ARI 0.86 / 0.94 /
+    0.91 / 0.89 / 0.90, 0-2 false edges. Now exact, 5.9 / 4.7 / 4.9 / 6.2 / 6.6 mm."""
+    synth = make_case("human_realskin", seed=seed)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
     assert m.ari == pytest.approx(1.0)

@@ -118,13 +118,17 @@ def test_real_plug_in_gait_walk_is_mapped_by_its_labels(real_data_dir) -> None: 
     from replay_tools.c3d import read_c3d
 
     take = read_c3d(real_data_dir / "uqam_pig_gait.c3d")
+    """Plug-in Gait's malleolus marker RANK belongs to the tibia; step 1 put it with the
+    foot (HEE, TOE), and since a two-marker shank (RKNE, RTIB) is tested with the marker
+    below it (solver.reassign ``_group_moves``) it rides the shank. The knee markers stay
+    on the shanks: each thigh has one marker, too few to be tested with a third."""
     skel = fit_skeleton(take.markers, take.rate, take.labels)
     hm = map_humanoid(skel)
     assert hm.sides_from == "labels"
     role_of = {m: r for r, b in hm.roles.items() for m in skel.bodies[skel.body_index[b]].markers}
     assert role_of["LASI"] == "Hips" and role_of["LFHD"] == "Head"
     assert role_of["LTHI"] == "LeftUpperLeg" and role_of["RTHI"] == "RightUpperLeg"
-    assert role_of["LKNE"] == "LeftLowerLeg" and role_of["RANK"] == "RightFoot"
+    assert role_of["LKNE"] == "LeftLowerLeg" and role_of["RANK"] == "RightLowerLeg"
     assert role_of["LELB"].startswith("Left") and role_of["RELB"].startswith("Right")
 
 

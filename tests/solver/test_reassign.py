@@ -63,6 +63,8 @@ def test_joint_line_marker_goes_back_up(realskin, label, wrong, right) -> None:
 
 @pytest.mark.parametrize("case", ["human", "human_realskin"])
 def test_true_skeleton_keeps_its_markers(case) -> None:
+    """Their two-marker clavicles and hands are short bodies: every upper-arm marker is
+    tried with each clavicle pair, and none goes up."""
     synth = make_case(case, seed=1, duration=30.0)
     truth = synth.truth.to_skeleton()
     X = to_skeleton_order(truth, synth.take.markers, synth.take.labels)
@@ -102,6 +104,24 @@ def _split_off(skel: Skeleton, synth, label: str) -> Skeleton:  # type: ignore[n
         for lab, mk in skel.markers
     )
     return dataclasses.replace(skel, bodies=bodies, joints=(*skel.joints, joint), markers=markers)
+
+
+def test_split_thigh_takes_its_knee_marker_back(realskin) -> None:
+    """What step 1 makes of a soft thigh on real skin: RTHI1 and RTHI2 one-marker bodies,
+    one hanging from the other, and the knee's joint-line marker RKNE on the shank. The
+    two pieces and RKNE are one rigid bone with the hip and knee (their spread, with the
+    joints, within two skin wobbles), so they become one body, and nothing else moves."""
+    truth = realskin.truth.to_skeleton()
+    spoiled = _split_off(_with_marker_on(truth, realskin, "RKNE", "shank_r"), realskin, "RTHI2")
+    X = to_skeleton_order(spoiled, realskin.take.markers, realskin.take.labels)
+    moves = {m.label: m.to_body for m in joint_line_moves(spoiled, X)}
+    assert moves.get("RTHI2") == "thigh_r", moves
+    assert moves.get("RKNE") == "thigh_r", moves
+    tr = realskin.truth
+    blend = dict(zip(tr.marker_labels, tr.marker_blend_segment, strict=True))
+    seg = tr.marker_segment
+    # any other move is a joint-line marker onto the segment it is blended with
+    assert all(to in (seg[lab], blend[lab]) for lab, to in moves.items()), moves
 
 
 @pytest.mark.parametrize("label", ["RTHI1", "LUPA2"])
@@ -147,7 +167,7 @@ def _moves_for(monkeypatch, skel: Skeleton, motion_mm: dict[tuple[str, str], flo
     r = np.full((len(skel.marker_labels), len(skel.bodies)), 0.1)
     for (lab, body), mm in motion_mm.items():
         r[skel.marker_labels.index(lab), skel.body_names.index(body)] = mm / 1e3
-    monkeypatch.setattr(ra, "marker_motion_in_bodies", lambda s, x: r)
+    monkeypatch.setattr(ra, "marker_motion_in_bodies", lambda s, x, **_: r)
     return {m.label: m.to_body for m in ra.joint_line_moves(skel, np.zeros((1, r.shape[0], 3)))}
 
 
