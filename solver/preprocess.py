@@ -305,7 +305,7 @@ few MADs of their pair (the same take's acromion, 55 mm from the sternum for 3.3
 8.5 MADs)."""
 
 
-def _nanmedian0(a: Array) -> Array:
+def nanmedian0(a: Array) -> Array:
     """Median over axis 0 ignoring NaN (NaN where a column has none), by one sort:
     ``np.nanmedian`` goes column by column in Python when NaNs are present."""
     srt = np.sort(a, axis=0)  # NaN sort last
@@ -462,15 +462,15 @@ def _pair_steadiness(X: Array, rows: NDArray[np.intp]) -> tuple[Array, Array]:
     """(n, M) median and median absolute deviation of the distance from each marker in
     ``rows`` to every marker, over :data:`PARTNER_FRAMES` frames (inf MAD for itself and
     for pairs never seen together). Distances in the Gram form, medians by one sort
-    (:func:`_nanmedian0`): no (F, n, M, 3) array, no column-by-column ``nanmedian``."""
+    (:func:`nanmedian0`): no (F, n, M, 3) array, no column-by-column ``nanmedian``."""
     T = X.shape[0]
     idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
     P = X[idx]  # (F, M, 3)
     sq = (P * P).sum(axis=2)
     gram = P[:, rows] @ P.transpose(0, 2, 1)  # (F, n, M)
     sub = np.sqrt(np.maximum(sq[:, rows, None] + sq[:, None, :] - 2.0 * gram, 0.0))
-    med = _nanmedian0(sub)
-    mad = _nanmedian0(np.abs(sub - med))
+    med = nanmedian0(sub)
+    mad = nanmedian0(np.abs(sub - med))
     mad[~np.isfinite(mad)] = np.inf
     mad[np.arange(rows.size), rows] = np.inf
     return med, mad

@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 
 from solver.ik import PoseSolver
 from solver.pose import Poses
+from solver.preprocess import nanmedian0
 from solver.rigid_frames import rigid_spread
 from solver.rotations import matrix_from_quat
 from solver.skeleton import MarkerModel, Skeleton
@@ -153,7 +154,7 @@ def _motion_in_frames(
     loc = np.where(ok[..., None], local, np.nan)
     few = ok.sum(axis=0) < MIN_SEEN
     loc[:, few] = 0.0  # no all-NaN slices: these are NaN'd below
-    med = np.nanmedian(loc, axis=0)
+    med = nanmedian0(loc)  # np.nanmedian went slice by slice: 0.2 s of a fit
     r = np.sqrt(np.nanmean(((loc - med) ** 2).sum(axis=3), axis=0))
     r[few] = np.nan
     med[few] = np.nan

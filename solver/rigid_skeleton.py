@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from solver.preprocess import nanmedian0
 from solver.rigid_frames import kabsch, reference_shape
 from solver.skeleton import Joint, Skeleton
 
@@ -114,7 +115,7 @@ def choose_rest_frame(markers: Array) -> int:
     if cand.size > 2000:
         cand = cand[np.linspace(0, cand.size - 1, 2000).astype(int)]
     centred = markers[cand] - np.nanmean(markers[cand], axis=1, keepdims=True)
-    med = np.nanmedian(centred, axis=0)
+    med = nanmedian0(centred)
     dev = np.nansum((centred - med) ** 2, axis=(1, 2))
     return int(cand[int(np.argmin(dev))])
 
