@@ -115,13 +115,13 @@ def test_sides_from_labels_with_a_subject_prefix() -> None:
 
 
 def test_real_plug_in_gait_walk_is_mapped_by_its_labels(real_data_dir) -> None:  # type: ignore[no-untyped-def]
-    from replay_tools.c3d import read_c3d
-
-    take = read_c3d(real_data_dir / "uqam_pig_gait.c3d")
     """Plug-in Gait's malleolus marker RANK belongs to the tibia; step 1 put it with the
     foot (HEE, TOE), and since a two-marker shank (RKNE, RTIB) is tested with the marker
     below it (solver.reassign ``_group_moves``) it rides the shank. The knee markers stay
     on the shanks: each thigh has one marker, too few to be tested with a third."""
+    from replay_tools.c3d import read_c3d
+
+    take = read_c3d(real_data_dir / "uqam_pig_gait.c3d")
     skel = fit_skeleton(take.markers, take.rate, take.labels)
     hm = map_humanoid(skel)
     assert hm.sides_from == "labels"
