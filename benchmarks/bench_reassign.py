@@ -27,6 +27,7 @@ from solver.calibrate import fit_with_report
 from solver.ik import PoseSolver, to_skeleton_order
 from solver.preprocess import nanmedian0
 from solver.rotations import matrix_from_quat
+from solver.subsample import evenly_spaced
 
 
 def _median_s(fn: Callable[[], object], repeats: int) -> float:
@@ -50,7 +51,7 @@ def main() -> None:
         with mock.patch.object(ra, "_group_moves", lambda *a: ([], set())):
             plain = _median_s(lambda: ra.joint_line_moves(skel, X), args.repeats)  # noqa: B023
         # the look's (t, M, B, 3) marker positions in every body's IK frame
-        sub = X[ra._subsample(len(X))]
+        sub = X[evenly_spaced(len(X), ra.FRAMES)]
         poses = PoseSolver(skel).solve_take(sub)
         R = matrix_from_quat(poses.body_rotations)
         org = np.asarray(poses.body_positions)

@@ -56,6 +56,7 @@ from solver.rigid_skeleton import (
     too_few_markers,
 )
 from solver.skeleton import Body, Bone, Joint, MarkerModel, Skeleton
+from solver.subsample import evenly_spaced
 from solver.topology import (
     PairScores,
     Tree,
@@ -367,7 +368,7 @@ def _fit_bodies(
     t = time.perf_counter()
     T = Y.shape[0]
     ntop = min(T, settings.topology_frames)
-    top_idx = np.unique(np.linspace(0, T - 1, ntop).astype(np.intp))
+    top_idx = evenly_spaced(T, ntop)
     scores = score_pairs(Y[top_idx], bodies)
     motion = relative_motion(clus.sd, bodies)
     tree = spanning_forest(scores, np.array([len(b) for b in bodies]), motion)

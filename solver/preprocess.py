@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter1d, minimum_filter1d
 
 from solver.errors import BadInputError, TooFewFramesError
+from solver.subsample import evenly_spaced
 
 Array = NDArray[np.float64]
 
@@ -464,7 +465,7 @@ def _pair_steadiness(X: Array, rows: NDArray[np.intp]) -> tuple[Array, Array]:
     for pairs never seen together). Distances in the Gram form, medians by one sort
     (:func:`nanmedian0`): no (F, n, M, 3) array, no column-by-column ``nanmedian``."""
     T = X.shape[0]
-    idx = np.unique(np.linspace(0, T - 1, min(T, PARTNER_FRAMES)).astype(np.intp))
+    idx = evenly_spaced(T, PARTNER_FRAMES)
     P = X[idx]  # (F, M, 3)
     sq = (P * P).sum(axis=2)
     gram = P[:, rows] @ P.transpose(0, 2, 1)  # (F, n, M)

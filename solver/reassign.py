@@ -60,6 +60,7 @@ from solver.preprocess import nanmedian0
 from solver.rigid_frames import rigid_spread
 from solver.rotations import matrix_from_quat
 from solver.skeleton import MarkerModel, Skeleton
+from solver.subsample import evenly_spaced
 
 Array = NDArray[np.float64]
 
@@ -123,15 +124,11 @@ def marker_motion_in_bodies(
 
     ``markers`` (T, M, 3) in ``skel``'s marker order. The spread is taken about the
     per-marker median position so a short burst of bad frames does not set it.
-    ``poses``, when given, are the IK's on the same :func:`_subsample` of the frames.
+    ``poses``, when given, are the IK's on the same frames
+    (:func:`solver.subsample.evenly_spaced`).
     """
-    X = markers[_subsample(markers.shape[0], n_frames)]
+    X = markers[evenly_spaced(markers.shape[0], n_frames)]
     return _motion_in_frames(skel, X, X, poses)[0]
-
-
-def _subsample(T: int, n_frames: int = FRAMES) -> NDArray[np.intp]:
-    """Up to ``n_frames`` frame indices spread evenly over ``T`` frames."""
-    return np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
 
 
 def _motion_in_frames(
@@ -163,7 +160,7 @@ def _motion_in_frames(
 
 def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     """Markers that ride better on a neighbouring body (module docstring)."""
-    X = markers[_subsample(markers.shape[0])]
+    X = markers[evenly_spaced(markers.shape[0], FRAMES)]
     poses = PoseSolver(skel).solve_take(X)  # one IK for both looks
     r = marker_motion_in_bodies(skel, markers, poses=poses)
     par = skel.parent_index
@@ -265,13 +262,20 @@ def _group_moves(
             return None
         return sp[: ms.size]
 
+    # each child's own spread, the yardstick for its markers, is the same whichever set
+    # of short bodies above it asks
+    home_of = {
+        c: spread([c], of_body[c])
+        for c in range(len(par))
+        if count[c] > SHORT_BODY and pj[c] >= 0 and short[par[c]]
+    }
     cands: list[tuple[float, list[int], int, int, Array, float]] = []
     for members in _short_sets(short, children):
         ms = np.concatenate([of_body[b] for b in members])
         for c in (c for b in members for c in children.get(b, [])):
-            if count[c] <= SHORT_BODY or pj[c] < 0 or c in members:
+            if c not in home_of or c in members:
                 continue
-            at_home = spread([c], of_body[c])
+            at_home = home_of[c]
             if at_home is None or ms.size < 2:  # a bone needs three markers to be tested
                 continue
             for k, m in enumerate(map(int, of_body[c])):
@@ -404,7 +408,7 @@ def place_markers(
     frames = np.flatnonzero(seen.any(axis=1))
     if frames.size == 0 or not labels:
         return skel, []
-    idx = frames[np.unique(np.linspace(0, frames.size - 1, min(frames.size, FRAMES)).astype(int))]
+    idx = frames[evenly_spaced(frames.size, FRAMES)]
     r, med = _motion_in_frames(skel, markers[idx], extra[idx])
     names = skel.body_names
     adds: dict[str, list[tuple[str, MarkerModel]]] = {}

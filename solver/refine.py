@@ -56,6 +56,7 @@ from solver.pose import HELD, Poses
 from solver.rigid_skeleton import joint_too_few_markers
 from solver.rotations import matrix_from_quat
 from solver.skeleton import Bone, Joint, Skeleton
+from solver.subsample import evenly_spaced
 
 Array = NDArray[np.float64]
 
@@ -151,7 +152,7 @@ def refine_skeleton(
         rep.reason = "skeleton not in the solver's convention"
         return skel, rep
     T = markers.shape[0]
-    idx = np.unique(np.linspace(0, T - 1, min(T, n_frames)).astype(np.intp))
+    idx = evenly_spaced(T, n_frames)
     X = markers[idx]
     current = skel
     poses = first = PoseSolver(current).solve_take(X)
@@ -228,7 +229,7 @@ def _bundle(
     with its child's markers, and the tree's run repeated (twice at most; then the tree
     keeps the alternation's offsets).
     """
-    sub = np.unique(np.linspace(0, len(X) - 1, min(len(X), BUNDLE_FRAMES)).astype(np.intp))
+    sub = evenly_spaced(len(X), BUNDLE_FRAMES)
     w_all = _usable(skel, X, poses)[sub].astype(np.float64)
     R_all = matrix_from_quat(np.asarray(poses.body_rotations)[sub])
     posed = np.asarray(np.isfinite(R_all).all(axis=(2, 3)), dtype=bool)
