@@ -421,11 +421,15 @@ class Session:
             missing = {
                 j.name: float(j.coverage)
                 for j in st.joints
-                if (not j.identified or j.coverage < 1.0) and not j.marker_limited
+                if (not j.identified or j.coverage < 1.0)
+                and not (j.marker_limited or j.loosely_located)
             }
             limited = [j.name for j in st.joints if j.marker_limited]
             if limited:  # no motion locates these: they are not "still missing"
                 extra["unlocatable_joints"] = limited
+            loose = [j.name for j in st.joints if j.loosely_located]
+            if loose:  # moved, but the markers pin them only loosely: not missing either
+                extra["loosely_located_joints"] = loose
             extra["bodies_found"] = int(st.bodies_found)
             extra["joints_found"] = len(st.joints)
         if self.skeleton is not None:

@@ -147,9 +147,10 @@ def convert_skeleton_doc(doc: Mapping[str, Any], preset: str | AxisPreset) -> di
     """A skeleton document (``Skeleton.to_dict``) with every geometric field in the preset:
     what a live consumer receives beside poses in that preset, so that a body's rest
     position plus a rotated offset lands where the pose says. Lengths (offsets, rest
-    positions, bone lengths, residuals, marker ``sd``) are scaled, directions turned (a
-    hinge axis, the axis of a rotation, picks up ``det C`` like a quaternion's vector),
-    and ``axes``/``units`` name the preset. The native document is not modified.
+    positions, bone lengths, residuals, joint uncertainties, marker ``sd``) are scaled,
+    directions turned (a hinge axis, the axis of a rotation, picks up ``det C`` like a
+    quaternion's vector), and ``axes``/``units`` name the preset. The native document is
+    not modified.
     """
     ps = get_preset(preset)
     if ps.name == "native":
@@ -178,6 +179,7 @@ def convert_skeleton_doc(doc: Mapping[str, Any], preset: str | AxisPreset) -> di
             "offset_in_parent": vec(j["offset_in_parent"]),
             "offset_in_child": vec(j["offset_in_child"]),
             "residual": length(j.get("residual")),
+            "uncertainty": length(j.get("uncertainty")),
             "hinge_axis": None
             if j.get("hinge_axis") is None
             else [float(x) for x in ps.det * ps.C @ np.asarray(j["hinge_axis"], np.float64)],

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -73,6 +73,17 @@ IntArray = NDArray[np.intp]
 Progress = Callable[[str, float], None]
 NOISY_FLOOR_M = 0.010  # noise floor above which one body means noise, not stillness
 SPARE_COLUMNS = 16  # marker columns the calibration buffer holds beyond the labels known
+LOCATED_SD_M = 0.008
+"""A joint whose centre the fit leaves more uncertain than this (1 s.d., metres, in its
+worst direction; across the axis for a hinge: see :func:`solver.bundle.joint_covariances`)
+is reported not identifiable, however well it moved. The figure is a lower bound (frames
+taken as independent, the model as right): the error measured is 2-6 times it. Measured
+(2026-12-23): at most 1.5 mm on the synthetic human, occluded, ``two_per_limb``, chain
+and two-subject cases (hinges 2-6 mm along their axes, which a slide convention fixes),
+5.7 mm on the real-skin subject's seeds 0-12 (a wrist 9.6 mm off), 5.4 mm on the real
+Plug-in Gait walk and 5.6 mm on the real 44-marker take; on the sparse case (one or two
+markers a bone) 8.9-18 mm at hips and sternoclavicular joints 44-122 mm off, which had
+been reported identifiable."""
 MAX_WINDOW_S = 600.0  # the buffer is allocated up front: 10 min of 100 markers at 1 kHz is 1.4 GB
 
 
@@ -408,8 +419,48 @@ def _fit_bodies(
         "bundle_held": refined.bundle_held,
         "note": refined.reason,
     }
+    skel = _with_uncertainty(skel, refined.joint_sd_m, report)
     _add_time(report, "refinement", t)
     return skel
+
+
+def _with_uncertainty(
+    skel: Skeleton, sd: dict[str, tuple[float, float, float]], report: FitReport
+) -> Skeleton:
+    """Each joint's uncertainty from the bundle adjustment (``sd``: joint -> standard
+    deviations along the principal directions, largest first), and joints the fit leaves
+    looser than :data:`LOCATED_SD_M` marked not identifiable, in ``skel`` and in
+    ``report.joints``. A hinge is judged across its axis: its slide along it is a
+    convention of this solver (set midway between its neighbours), not a finding.
+
+    Why here and not from marker counts alone: the same two plus two markers locate
+    ``two_per_limb``'s knees within 3-4 mm below a four-marker pelvis, and leave the
+    sparse case's hips 10 cm off above a chain of one-marker bodies; only the whole fit
+    knows which.
+    """
+    entry = {j["name"]: j for j in report.joints}
+    joints = []
+    for j in skel.joints:  # a loop over joints
+        e = entry.get(j.name)
+        if j.name not in sd:
+            if e is not None:
+                e["uncertainty_m"], e["loosely_located"] = None, False
+            joints.append(j)
+            continue
+        s = sd[j.name]
+        unc = float(min(s[1] if j.hinge_axis is not None else s[0], 1e3))
+        loose = unc > LOCATED_SD_M
+        if e is not None:
+            e["uncertainty_m"] = unc
+            e["loosely_located"] = bool(loose and e["identifiable"])
+            if loose and e["identifiable"]:
+                e["identifiable"] = False
+                e["why_not_identifiable"] = (
+                    f"located only to {unc * 1e3:.0f} mm (1 s.d.): the markers of its "
+                    "bodies and of those around them leave it free to move"
+                )
+        joints.append(replace(j, uncertainty=unc, identifiable=j.identifiable and not loose))
+    return replace(skel, joints=tuple(joints))
 
 
 def _interpolated_starts(
@@ -678,13 +729,15 @@ def _jname(e: tuple[int, int], name_of: dict[int, str]) -> str:
 @dataclass(frozen=True)
 class JointStatus:
     """One joint as the calibrator sees it. ``marker_limited``: its two bodies carry too
-    few markers for any motion to locate it (more movement will not help)."""
+    few markers for any motion to locate it; ``loosely_located``: it moved, but the fit
+    locates it only loosely (:data:`LOCATED_SD_M`). More movement helps neither."""
 
     name: str
     identified: bool
     coverage: float
     residual: float
     marker_limited: bool = False
+    loosely_located: bool = False
 
 
 @dataclass(frozen=True)
@@ -821,10 +874,13 @@ class IncrementalCalibrator:
             )
         X = self.window_frames()
         skel, report = fit_with_report(X, self.rate, self.labels, self.settings)
-        prev = self.skeleton_
+        prev, prev_report = self.skeleton_, self.report_
         self.skeleton_ = skel
         self.report_ = report
-        self.converged_ = prev is not None and _same_fit(prev, skel, self.tolerance_m)
+        loose_prev = _loosely_located(prev_report) if prev_report is not None else frozenset()
+        self.converged_ = prev is not None and _same_fit(
+            prev, skel, self.tolerance_m, loose_prev, _loosely_located(report)
+        )
         return skel
 
     def status(self) -> CalibrationStatus:
@@ -842,8 +898,16 @@ class IncrementalCalibrator:
         joints: tuple[JointStatus, ...] = ()
         if self.skeleton_ is not None:
             sk = self.skeleton_
+            loose_now = _loosely_located(self.report_) if self.report_ is not None else frozenset()
             joints = tuple(
-                JointStatus(j.name, j.identifiable, j.coverage, j.residual, _marker_limited(sk, j))
+                JointStatus(
+                    j.name,
+                    j.identifiable,
+                    j.coverage,
+                    j.residual,
+                    _marker_limited(sk, j),
+                    j.name in loose_now,
+                )
                 for j in sk.joints
             )
         cover = np.mean([j.coverage for j in joints]) if joints else 0.0
@@ -857,9 +921,11 @@ class IncrementalCalibrator:
         missing = [
             j.name
             for j in joints
-            if (not j.identified or j.coverage < 1.0) and not j.marker_limited
+            if (not j.identified or j.coverage < 1.0)
+            and not (j.marker_limited or j.loosely_located)
         ]
         limited = [j.name for j in joints if j.marker_limited]
+        loose = [j.name for j in joints if j.loosely_located]
         if self.converged_:
             msg = "fit converged"
         elif not joints:
@@ -873,6 +939,12 @@ class IncrementalCalibrator:
                 "; too few markers to locate "
                 + ", ".join(limited[:6])
                 + (" ..." if len(limited) > 6 else "")
+            )
+        if loose:
+            msg += (
+                "; the markers pin down only loosely "
+                + ", ".join(loose[:6])
+                + (" ..." if len(loose) > 6 else "")
             )
         return CalibrationStatus(
             frames_seen=self.frames_seen_,
@@ -898,10 +970,24 @@ class IncrementalCalibrator:
         return self
 
 
-def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
+def _loosely_located(report: FitReport) -> frozenset[str]:
+    """Joints that moved enough but that the fit located only loosely (see
+    :func:`_with_uncertainty`): more of the same motion will not pin them."""
+    return frozenset(j["name"] for j in report.joints if j.get("loosely_located"))
+
+
+def _same_fit(
+    a: Skeleton,
+    b: Skeleton,
+    tol: float,
+    loose_a: frozenset[str] = frozenset(),
+    loose_b: frozenset[str] = frozenset(),
+) -> bool:
     """Has the fit stopped changing between two refits?
 
-    Same bodies (marker sets) and tree, every joint identified in both, and the joint
+    Same bodies (marker sets) and tree, every joint identified in both (bar those too
+    short of markers, or located loosely by the fit, ``loose_a`` / ``loose_b``: no
+    motion is missing for them, so they must not hold the fit back), and the joint
     geometry steady: the median change over joints within ``tol`` and the 90th
     percentile within ``3 * tol``. A single weakly fixed joint (a hinge centre that can
     slide along its axis) may still wander; it is reported per joint instead of holding
@@ -923,8 +1009,8 @@ def _same_fit(a: Skeleton, b: Skeleton, tol: float) -> bool:
         other = jb.get(frozenset((name_map[j.parent], name_map[j.child])))
         if other is None:
             return False
-        if _marker_limited(a, j):
-            continue  # no motion can locate it (too few markers): it must not hold the fit
+        if _marker_limited(a, j) or j.name in loose_a or other.name in loose_b:
+            continue  # no motion missing (too few markers, or the fit's own looseness)
         if not (j.identifiable and other.identifiable):
             return False
         da = _joint_marker_distances(a, j)

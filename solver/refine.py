@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from solver.bundle import bundle_adjust
+from solver.bundle import BundleResult, bundle_adjust, joint_covariances
 from solver.ik import PoseSolver
 from solver.pose import HELD, Poses
 from solver.rigid_skeleton import joint_too_few_markers
@@ -59,6 +59,7 @@ from solver.skeleton import Bone, Joint, Skeleton
 from solver.subsample import evenly_spaced
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
 HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations below which
 # it turned as a hinge: knees and elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68,
@@ -122,6 +123,8 @@ class RefineReport:
     slid: dict[str, float] = dataclasses.field(default_factory=dict)  # joint -> metres
     bundle_rms_m: list[float] = dataclasses.field(default_factory=list)
     bundle_held: list[str] = dataclasses.field(default_factory=list)
+    # joint -> s.d. of its centre along its principal directions, largest first (metres)
+    joint_sd_m: dict[str, tuple[float, float, float]] = dataclasses.field(default_factory=dict)
 
 
 def refine_skeleton(
@@ -228,6 +231,9 @@ def _bundle(
     the nearest marker of its two bodies, and further than it was, is held where it was,
     with its child's markers, and the tree's run repeated (twice at most; then the tree
     keeps the alternation's offsets).
+
+    When the result is kept, each joint's covariance at the run's last linearisation
+    (:func:`solver.bundle.joint_covariances`) goes into ``rep.joint_sd_m``.
     """
     sub = evenly_spaced(len(X), BUNDLE_FRAMES)
     w_all = _usable(skel, X, poses)[sub].astype(np.float64)
@@ -241,6 +247,8 @@ def _bundle(
     mb_all = skel.marker_body_index
     tree = skel.tree_index
     near0 = _nearest_marker(skel, o_all, j_all)
+    # each tree's accepted run, for its joints' covariances once the result is kept
+    runs: list[tuple[IntArray, IntArray, BundleResult, NDArray[np.bool_], IntArray, IntArray]] = []
     for k in range(int(tree.max()) + 1):  # a loop over performers
         bodies = np.flatnonzero(tree == k)
         marks = np.flatnonzero(tree[mb_all] == k)
@@ -280,6 +288,7 @@ def _bundle(
             if not astray.any():
                 o_all, j_all = o_try, j_try
                 rep.bundle_rms_m.extend(res.rms)
+                runs.append((bodies, marks, res, free, par, mb))
                 break
             pj = skel.proximal_joint_index[bodies[astray]]
             rep.bundle_held.extend(skel.joints[q].name for q in pj)
@@ -291,6 +300,20 @@ def _bundle(
     trial_poses = PoseSolver(trial).solve_take(X)
     trial_rms = _rms(trial, X, trial_poses)
     if trial_rms < rms:
+        for bodies, marks, res, free, par, mb in runs:
+            lin = res.linearised
+            if lin is None:
+                continue
+            cov = joint_covariances(
+                lin.R, lin.p, lin.u, lin.j, X[sub][:, marks], w_all[:, marks], par,
+                skel.path_matrix[np.ix_(bodies, bodies)], mb,
+                np.zeros(bodies.size, np.intp), free, lin.normal,
+            )  # fmt: skip
+            sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
+            for i, b in enumerate(bodies):
+                q = skel.proximal_joint_index[b]
+                if q >= 0:
+                    rep.joint_sd_m[skel.joints[q].name] = tuple(map(float, sd[i]))  # type: ignore[assignment]
         return trial, trial_poses, trial_rms
     return skel, poses, rms
 

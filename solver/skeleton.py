@@ -63,7 +63,9 @@ class Joint:
     (for example a hinge that never left its axis); ``coverage`` (0..1) says how much of
     the joint's rotation range the calibration motion explored; ``hinge_axis`` (unit, in
     the parent frame) is set when the joint moved like a hinge, whose centre is only
-    determined up to a slide along that axis.
+    determined up to a slide along that axis. ``uncertainty`` (metres, None where the
+    fit did not estimate it) is the standard deviation of the centre's position the fit's
+    residuals leave, in its worst direction (for a hinge, the worst across its axis).
     """
 
     name: str
@@ -75,6 +77,7 @@ class Joint:
     identifiable: bool = True
     coverage: float = 1.0
     hinge_axis: Vec3 | None = None
+    uncertainty: float | None = None
 
 
 @dataclass(frozen=True)
@@ -246,6 +249,7 @@ class Skeleton:
                     "identifiable": j.identifiable,
                     "coverage": j.coverage,
                     "hinge_axis": None if j.hinge_axis is None else list(j.hinge_axis),
+                    "uncertainty": j.uncertainty,
                 }
                 for j in self.joints
             ],
@@ -305,6 +309,9 @@ class Skeleton:
                     hinge_axis=None
                     if j.get("hinge_axis") is None
                     else _vec(j["hinge_axis"], 3, "hinge_axis"),
+                    uncertainty=None
+                    if j.get("uncertainty") is None
+                    else _num(j["uncertainty"], "uncertainty"),
                 )
                 for j in doc["joints"]
             )

@@ -41,11 +41,17 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             name = f"{bone.body} {role[bone.body]}" if bone.body in role else bone.body
             lines.append(f"  {name:<19} {bone.start} -> {bone.end}  {bone.length:.3f}")
     weak = [j for j in skel.joints if not j.identifiable or j.coverage < 0.5 or j.hinge_axis]
+    reasons = {e["name"]: e.get("why_not_identifiable", "") for e in report.joints}
     for j in weak:
         why = []
         if not j.identifiable:
             why.append(
-                "not identifiable: " + (joint_too_few_markers(skel, j) or "the joint barely moved")
+                "not identifiable: "
+                + (
+                    reasons.get(j.name)
+                    or joint_too_few_markers(skel, j)
+                    or "the joint barely moved"
+                )
             )
         elif j.coverage < 0.5:
             why.append(f"motion coverage only {j.coverage:.0%}")

@@ -514,6 +514,12 @@ def test_poses_and_skeleton_go_out_in_the_consumers_axes(
         np.testing.assert_allclose(expect, p.joints[k], atol=tol)
     for b, nb in zip(doc["bones"], docs[0]["bones"], strict=True):
         assert b["length"] == pytest.approx(nb["length"] * ps.scale)
+    native_joints = docs[0]["joints"]
+    assert any(j["uncertainty"] is not None for j in native_joints)
+    for j, nj in zip(doc["joints"], native_joints, strict=True):  # lengths, in its units
+        assert j["residual"] == pytest.approx(nj["residual"] * ps.scale)
+        if nj["uncertainty"] is not None:
+            assert j["uncertainty"] == pytest.approx(nj["uncertainty"] * ps.scale)
 
 
 def test_a_faster_old_source_does_not_keep_a_restarted_one_out(take) -> None:  # type: ignore[no-untyped-def]

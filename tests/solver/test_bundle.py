@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
-from solver.bundle import bundle_adjust
+from solver.bundle import bundle_adjust, joint_covariances
 from solver.ik import PoseSolver, to_skeleton_order
 from solver.refine import _free_offsets, _joint_offsets, _usable, _with_offsets
 from solver.rotations import matrix_from_quat
@@ -65,3 +65,56 @@ def test_exact_markers_give_back_the_true_joints() -> None:
     )
     assert np.median(before) > 5e-3
     assert np.median(after) < 1e-3, np.round(np.median(after, axis=0) * 1e3, 2)
+
+
+def _total_sd(cov: np.ndarray, child: np.ndarray) -> np.ndarray:
+    """Each joint's total s.d. from a (B, 3, 3) covariance."""
+    return np.sqrt(np.trace(cov[child], axis1=1, axis2=2))
+
+
+def test_joint_covariances_match_the_scatter_of_repeated_fits() -> None:
+    """The covariance the fit reports for each joint is the scatter the joint really has:
+    the same markers (rigid on the generator's bones) with fresh 2 mm noise, bundle-
+    adjusted from the truth six times, scatter each joint's frame-averaged error (in its
+    parent's frame) as much as :func:`joint_covariances` predicts, within sampling error.
+    A wrong residual variance, a gauge left in or a pose's share of the doubt left out
+    would be off by factors (the knees and elbows, hinges here, 7-9 mm along their axes;
+    the hips 1.3 mm)."""
+    synth = make_case("human", seed=0, duration=8.0, noise=0.0, wobble=0.0, occlusion=0.0)
+    truth = synth.truth.to_skeleton()
+    X0 = to_skeleton_order(truth, synth.take.markers, synth.take.labels)[::24]
+    poses = PoseSolver(truth).solve_take(X0)
+    R0 = matrix_from_quat(poses.body_rotations)
+    roots = np.flatnonzero(truth.parent_index < 0)
+    p0 = np.asarray(poses.body_positions)[:, roots]
+    u0, j0 = truth.marker_offsets, _joint_offsets(truth)
+    w = _usable(truth, X0, poses).astype(float)
+    free = _free_offsets(truth)
+    tree_args = (truth.parent_index, truth.path_matrix, truth.marker_body_index, truth.tree_index)
+    par = truth.parent_index
+    Rp0 = np.where((par < 0)[None, :, None, None], 0.0, R0[:, np.maximum(par, 0)])
+    J0 = _joint_world(R0, p0, j0, truth)
+    rng = np.random.default_rng(0)
+    errs, covs = [], []
+    for _ in range(6):  # repeated fits: the test's samples
+        X = X0 + rng.normal(scale=0.002, size=X0.shape)
+        res = bundle_adjust(R0, p0, u0, j0, X, w, *tree_args, free, n_iter=4)
+        J = _joint_world(res.rotations, res.root_positions, res.joint_offsets, truth)
+        errs.append(np.einsum("tcia,tci->tca", Rp0, J - J0).mean(axis=0))
+        state = (res.rotations, res.root_positions, res.marker_offsets, res.joint_offsets)
+        covs.append(joint_covariances(*state, X, w, *tree_args, free))
+    child = par >= 0
+    e = np.asarray(errs)[:, child]
+    empirical = np.sqrt((e**2).sum(axis=2).mean(axis=0))
+    predicted = np.sqrt(np.trace(np.mean(covs, axis=0)[child], axis1=1, axis2=2))
+    ratio = empirical / predicted
+    assert predicted.max() > 3 * predicted.min()  # hinges and balls differ: it can fail
+    assert 0.8 < np.median(ratio) < 1.25, np.round(ratio, 2)
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), np.round(ratio, 2)
+    # the fit reuses the last iteration's normal equations: nearly the same figures (the
+    # hinges' slide, which the last step still moves, differs most: 8 % in s.d.)
+    lin = res.linearised
+    assert lin is not None
+    reused = joint_covariances(lin.R, lin.p, lin.u, lin.j, X, w, *tree_args, free, lin.normal)
+    sd = np.sqrt(np.trace(reused[child], axis1=1, axis2=2))
+    assert np.all(np.abs(sd / _total_sd(covs[-1], child) - 1.0) < 0.1)

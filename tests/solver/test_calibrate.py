@@ -47,6 +47,20 @@ def test_human_joint_target_5mm_median_10mm_worst(human) -> None:
     assert len(slid) == 4, slid  # both knees and both elbows
 
 
+def test_human_every_joint_located_and_its_uncertainty_reported(human) -> None:
+    """The fit's uncertainty must not cry wolf on a well-marked subject: every joint of the
+    human is identifiable, each carries an uncertainty, and those below the 8 mm limit
+    (measured at most 1.5 mm for ball joints; hinges are judged across their axis)."""
+    _, skel, report, _ = human
+    assert all(j.identifiable for j in skel.joints), [
+        (e["name"], e["why_not_identifiable"]) for e in report.joints if not e["identifiable"]
+    ]
+    unc = [j.uncertainty for j in skel.joints]
+    assert all(u is not None and 0.0 < u < 0.004 for u in unc), unc
+    reported = {e["name"]: e["uncertainty_m"] for e in report.joints}
+    assert reported == {j.name: j.uncertainty for j in skel.joints}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_human_other_seeds_joint_targets(seed: int) -> None:
@@ -128,6 +142,14 @@ def test_skeleton_json_round_trip(human, tmp_path) -> None:
     assert Skeleton.from_dict(legacy).skeleton_version == 3
     with pytest.raises(SkeletonFileError, match="format version 2"):
         Skeleton.from_dict(d3 | {"format_version": 2})
+    # joints' uncertainty: optional (files from before it load with None), checked
+    assert all(j["uncertainty"] is not None for j in doc["joints"])
+    stripped = [{k: v for k, v in j.items() if k != "uncertainty"} for j in doc["joints"]]
+    older = doc | {"joints": stripped}
+    assert all(j.uncertainty is None for j in Skeleton.from_dict(older).joints)
+    bad = doc | {"joints": [doc["joints"][0] | {"uncertainty": "small"}, *doc["joints"][1:]]}
+    with pytest.raises(SkeletonFileError, match="uncertainty"):
+        Skeleton.from_dict(bad)
 
 
 def test_chain_middle_rod_within_1mm() -> None:
@@ -172,6 +194,31 @@ def test_sparse_joints_short_of_markers_are_not_identifiable(sparse) -> None:
     assert short, "the sparse case has one-marker bodies next to each other"
     assert not any(j.identifiable for j in short)
     assert any(j.identifiable for j in skel.joints if n[j.parent] + n[j.child] >= 4)
+
+
+def test_sparse_joints_reported_identifiable_are_where_the_truth_is(sparse) -> None:
+    """What the skeleton calls identifiable must be near the true centre: on the sparse
+    case the hips and sternoclavicular joints (two or three markers each side, above and
+    below chains of one-marker bodies) came out 44-122 mm off and were reported
+    identifiable. The fit's own uncertainty (8.8-18 mm, 1 s.d.) now marks them loose;
+    the neck, 15 mm off, stays. The test is against the generator's centres."""
+    synth, skel, m, report = sparse
+    located = [j.name for j in skel.joints if j.identifiable]
+    assert located, "some joint of the sparse case is located"
+    errors = {  # the false edge (the thorax with the lumbar marker, to the pelvis) has no truth
+        n: m.joint_errors_mm[synth.truth.joints[m.joint_index[n]]]
+        for n in located
+        if n in m.joint_index
+    }
+    assert errors, "a located joint with a true counterpart"
+    assert max(errors.values()) < 25.0, errors
+    loose = [j for j in report.joints if j.get("loosely_located")]
+    assert loose and all("located only to" in j["why_not_identifiable"] for j in loose)
+    from service.commands.fit import summary
+
+    text = summary(skel, report)
+    for j in loose:
+        assert f"joint {j['name']}: not identifiable: located only to" in text, text
 
 
 def test_sparse_bundle_adjustment_runs_with_a_joint_held() -> None:
@@ -295,10 +342,11 @@ def test_realskin_clusters_and_tree_exact(realskin) -> None:  # type: ignore[no-
     6.4 mm median). Before two groups were merged on the RMS of their own deviations
     rather than the larger, the abdomen merged with the thorax here (ARI 0.90, 7.1 mm).
     Step 1 alone gives ARI 0.79 (0.70 before); the reassignment does the rest."""
-    _, _, _, m = realskin
+    _, skel, _, m = realskin
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+    assert all(j.identifiable for j in skel.joints)  # soft skin is not a loose fit
 
 
 def test_realskin_seed_2_elbow_marker_rides_the_upper_arm() -> None:
@@ -493,3 +541,37 @@ def test_calibrator_status_counts_the_fits_bodies() -> None:
     skel = cal.refit()
     assert cal.status().bodies_found == len(skel.bodies) == 3
     assert tk.labels[5] in cal.report_.unused_markers  # type: ignore[union-attr]
+
+
+def test_loosely_located_joints_do_not_hold_the_live_fit_back(human) -> None:
+    """A joint the fit locates only loosely has moved: more motion will not pin it, so the
+    live calibrator must not wait for it to become identifiable (a joint that barely moved
+    still holds the fit back)."""
+    from dataclasses import replace
+
+    from solver.calibrate import _same_fit
+
+    _, skel, _, _ = human
+    name = skel.joints[3].name
+    joints = tuple(replace(j, identifiable=j.name != name) for j in skel.joints)
+    unsure = replace(skel, joints=joints)
+    assert _same_fit(skel, skel, 0.002)
+    assert not _same_fit(skel, unsure, 0.002)  # barely moved: wait for motion
+    assert _same_fit(skel, unsure, 0.002, loose_b=frozenset({name}))
+
+
+def test_calibrator_status_sets_loose_joints_apart() -> None:
+    """On the sparse case the live status lists the joints the fit locates only loosely
+    apart from those still missing motion (the hips moved; asking for more of it would
+    keep a stage waiting for nothing)."""
+    tk = make_case("sparse", seed=0).take  # 60 s (30 s of it splits the trunk further)
+    cal = IncrementalCalibrator(tk.labels, tk.rate, window_s=60.0)
+    cal.partial_fit(tk.markers)
+    cal.refit()
+    st = cal.status()
+    loose = {j.name for j in st.joints if j.loosely_located}
+    assert loose, [(j.name, j.identified) for j in st.joints]
+    assert not any(j.identified for j in st.joints if j.loosely_located)
+    assert "pin down only loosely" in st.message, st.message
+    head = st.message.split(";")[0]
+    assert not any(n in head for n in loose), st.message

@@ -1,0 +1,63 @@
+"""Speed of the joints' covariances (``solver.bundle.joint_covariances``).
+
+    .venv/bin/python benchmarks/bench_covariance.py [--repeats 5]
+
+For the 60 s synthetic human and real-skin subject (seed 0), the bundle adjustment's
+last run of the fit (200 frames) is captured and its joint covariances are timed the way
+the fit computes them: from the last iteration's normal equations. The same call is timed
+building its normal equations again (the baseline), and one bundle-adjustment iteration
+is timed as the scale they are set against. All run in this process on the same inputs.
+Printed: median wall times and ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from unittest import mock
+
+import solver.refine as rf
+from replay_tools.synth import make_case
+from solver.bundle import bundle_adjust, joint_covariances
+from solver.calibrate import fit_with_report
+
+
+def _median_s(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    for case in ("human", "human_realskin"):
+        synth = make_case(case, seed=0)
+        # the fit's own last call, as it made it
+        with mock.patch.object(rf, "joint_covariances", wraps=joint_covariances) as spy:
+            fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+        a, k = spy.call_args
+        state = a[:-1]  # without the normal equations
+        reused = _median_s(lambda: joint_covariances(*a, **k), args.repeats)  # noqa: B023
+        rebuilt = _median_s(lambda: joint_covariances(*state, **k), args.repeats)  # noqa: B023
+        R, p, u, j, X, w, par, path, mb, tree, free = state
+        one_iter = _median_s(
+            lambda: bundle_adjust(R, p, u, j, X, w, par, path, mb, tree, free, n_iter=1),  # noqa: B023
+            args.repeats,
+        )
+        print(
+            f"{case}: {X.shape[0]} frames, {X.shape[1]} markers, {len(par)} bodies; "
+            f"covariances {reused * 1e3:.0f} ms from the last iteration's normal equations, "
+            f"{rebuilt * 1e3:.0f} ms building them again (x{reused / rebuilt:.2f}); "
+            f"one bundle iteration {one_iter * 1e3:.0f} ms"
+        )
+
+
+if __name__ == "__main__":
+    main()
