@@ -232,8 +232,12 @@ def _bundle(
     with its child's markers, and the tree's run repeated (twice at most; then the tree
     keeps the alternation's offsets).
 
-    When the result is kept, each joint's covariance at the run's last linearisation
-    (:func:`solver.bundle.joint_covariances`) goes into ``rep.joint_sd_m``.
+    Each joint's covariance (:func:`solver.bundle.joint_covariances`) goes into
+    ``rep.joint_sd_m``: at the run's last linearisation when the result is kept, at the
+    alternation's state when it is not (a tree whose runs all went astray included), with
+    the joints held here freed: they were held for being loose, which is what the
+    covariances are to tell (the real-skin seed 11's right knee, 16 cm off and held:
+    0.6 mm held, 24 mm freed).
     """
     sub = evenly_spaced(len(X), BUNDLE_FRAMES)
     w_all = _usable(skel, X, poses)[sub].astype(np.float64)
@@ -242,13 +246,16 @@ def _bundle(
     R_all = np.where(posed[:, :, None, None], R_all, np.eye(3))
     pos = np.asarray(poses.body_positions)[sub]
     o_all, j_all = skel.marker_offsets.copy(), _joint_offsets(skel)
+    j0_all = j_all.copy()
     free_all = _free_offsets(skel)
     M = len(skel.markers)
     mb_all = skel.marker_body_index
     tree = skel.tree_index
     near0 = _nearest_marker(skel, o_all, j_all)
-    # each tree's accepted run, for its joints' covariances once the result is kept
-    runs: list[tuple[IntArray, IntArray, BundleResult, NDArray[np.bool_], IntArray, IntArray]] = []
+    # each tree, with its accepted run (None if every run went astray), for the joints'
+    # covariances; these free the joints held below: held for being loose, which is
+    # what the covariances are to tell
+    trees: list[_TreeRun] = []
     for k in range(int(tree.max()) + 1):  # a loop over performers
         bodies = np.flatnonzero(tree == k)
         marks = np.flatnonzero(tree[mb_all] == k)
@@ -288,7 +295,6 @@ def _bundle(
             if not astray.any():
                 o_all, j_all = o_try, j_try
                 rep.bundle_rms_m.extend(res.rms)
-                runs.append((bodies, marks, res, free, par, mb))
                 break
             pj = skel.proximal_joint_index[bodies[astray]]
             rep.bundle_held.extend(skel.joints[q].name for q in pj)
@@ -296,26 +302,58 @@ def _bundle(
             # child would otherwise carry the joint round its marker line instead)
             free_j[astray] = False
             free_o[astray[mb]] = False
+        else:
+            res = None
+        unheld = np.concatenate(
+            [
+                free_all[: 3 * M].reshape(M, 3)[marks].reshape(-1),
+                free_all[3 * M :].reshape(-1, 3)[bodies].reshape(-1),
+            ]
+        )
+        trees.append(_TreeRun(bodies, marks, par, mb, p, unheld, res))
     trial = _with_offsets(skel, o_all, j_all)
     trial_poses = PoseSolver(trial).solve_take(X)
     trial_rms = _rms(trial, X, trial_poses)
-    if trial_rms < rms:
-        for bodies, marks, res, free, par, mb in runs:
-            lin = res.linearised
-            if lin is None:
-                continue
-            cov = joint_covariances(
-                lin.R, lin.p, lin.u, lin.j, X[sub][:, marks], w_all[:, marks], par,
-                skel.path_matrix[np.ix_(bodies, bodies)], mb,
-                np.zeros(bodies.size, np.intp), free, lin.normal,
-            )  # fmt: skip
-            sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
-            for i, b in enumerate(bodies):
-                q = skel.proximal_joint_index[b]
-                if q >= 0:
-                    rep.joint_sd_m[skel.joints[q].name] = tuple(map(float, sd[i]))  # type: ignore[assignment]
+    kept = trial_rms < rms
+    Xs = X[sub]
+    for t in trees:  # a loop over performers
+        if kept and t.run is not None and t.run.linearised is not None:
+            lin = t.run.linearised
+            state = (lin.R, lin.p, lin.u, lin.j)
+            normal = lin.normal
+        else:  # the alternation's state, which the skeleton returned keeps
+            state = (R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies])
+            normal = None
+        cov = joint_covariances(
+            *state, Xs[:, t.marks], w_all[:, t.marks], t.par,
+            skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
+            np.zeros(t.bodies.size, np.intp), t.free, normal,
+        )  # fmt: skip
+        sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
+        for i, b in enumerate(t.bodies):
+            q = skel.proximal_joint_index[b]
+            if q >= 0:
+                s0, s1, s2 = (float(v) for v in sd[i])
+                rep.joint_sd_m[skel.joints[q].name] = (s0, s1, s2)
+    if kept:
         return trial, trial_poses, trial_rms
     return skel, poses, rms
+
+
+@dataclass
+class _TreeRun:
+    """One performer's part of the bundle adjustment: its bodies and markers (indices into
+    the skeleton's), their local parent and body indices, its roots' origins at the
+    start, the offsets the covariances may free, and the run kept (None: every run went
+    astray)."""
+
+    bodies: IntArray
+    marks: IntArray
+    par: IntArray
+    mb: IntArray
+    p0: Array
+    free: NDArray[np.bool_]
+    run: BundleResult | None
 
 
 def _nearest_marker(skel: Skeleton, o: Array, j: Array) -> Array:

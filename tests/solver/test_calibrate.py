@@ -377,6 +377,26 @@ def test_realskin_other_seeds_exact(seed: int) -> None:
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+    assert all(j.identifiable for j in skel.joints)  # at most 5.7 mm uncertain
+
+
+@pytest.mark.slow
+def test_realskin_seed_11_knee_held_far_off_is_not_called_identifiable() -> None:
+    """Real-skin seed 11 (held out, never tuned on): the right knee ends 16 cm from the
+    generator's centre; the bundle adjustment held it where the alternation left it, for
+    running astray. Computed with it held, its uncertainty was 0.6 mm and it passed as
+    identifiable; the covariances free held joints, put it at 24 mm and mark it."""
+    synth = make_case("human_realskin", seed=11)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    held = set(report.refinement["bundle_held"])
+    assert held, "the test needs a held joint"
+    truth = {n: synth.truth.joints[k] for n, k in m.joint_index.items()}
+    far = {n for n in held if n in truth and m.joint_errors_mm[truth[n]] > 50.0}
+    assert far, {n: m.joint_errors_mm.get(truth.get(n, ""), None) for n in held}
+    flags = {j.name: j for j in skel.joints}
+    for n in far:
+        assert not flags[n].identifiable and (flags[n].uncertainty or 0.0) > 0.008, flags[n]
 
 
 def test_low_noise_system_clusters_and_tree_exact() -> None:
