@@ -19,6 +19,10 @@ The weights ``w`` (markers seen, not rejected by the IK, on a body the IK posed)
 fixed for the run. Directions the data cannot see (a body frame's orientation against its
 offsets, a hinge centre's slide along its axis) are held by the damping and set
 afterwards by the caller's conventions (rest alignment, hinge slide).
+
+The same normal equations, at the run's last iteration, give each joint's covariance
+(:func:`joint_covariances`): how well the whole fit locates it, which is what the
+skeleton's ``uncertainty`` and its not-identifiable flag for loose joints come from.
 """
 
 from __future__ import annotations

@@ -59,8 +59,9 @@ class Joint:
     """A ball joint between ``parent`` and ``child``.
 
     ``residual`` is the fit cost (RMS deviation of joint-to-marker distances, metres);
-    ``identifiable`` is False when the calibration motion did not pin the point down
-    (for example a hinge that never left its axis); ``coverage`` (0..1) says how much of
+    ``identifiable`` is False when the data do not pin the point down: the joint barely
+    moved (a hinge that never left its axis), its two bodies carry fewer than 4 markers,
+    or ``uncertainty`` is over the fit's limit; ``coverage`` (0..1) says how much of
     the joint's rotation range the calibration motion explored; ``hinge_axis`` (unit, in
     the parent frame) is set when the joint moved like a hinge, whose centre is only
     determined up to a slide along that axis. ``uncertainty`` (metres, None where the
