@@ -324,15 +324,18 @@ def _bundle(
         else:  # the alternation's state, which the skeleton returned keeps
             state = (R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies])
             normal = None
-        cov = joint_covariances(
-            *state, Xs[:, t.marks], w_all[:, t.marks], t.par,
-            skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
-            np.zeros(t.bodies.size, np.intp), t.free, normal,
-        )  # fmt: skip
-        sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
+        try:
+            cov = joint_covariances(
+                *state, Xs[:, t.marks], w_all[:, t.marks], t.par,
+                skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
+                np.zeros(t.bodies.size, np.intp), t.free, normal,
+            )  # fmt: skip
+            sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
+        except np.linalg.LinAlgError:  # a degenerate system: the joints stay unestimated
+            continue
         for i, b in enumerate(t.bodies):
             q = skel.proximal_joint_index[b]
-            if q >= 0:
+            if q >= 0 and np.isfinite(sd[i]).all():
                 s0, s1, s2 = (float(v) for v in sd[i])
                 rep.joint_sd_m[skel.joints[q].name] = (s0, s1, s2)
     if kept:
