@@ -414,6 +414,21 @@ def test_tick_sends_status_every_interval() -> None:
     assert 5 <= sent <= 6
 
 
+def test_status_sets_loosely_located_joints_apart_from_missing() -> None:
+    """On the sparse subject (one or two markers a bone) the fit locates the hips and
+    sternoclavicular joints only loosely: the status names them in
+    ``loosely_located_joints`` and not in ``missing``, which asks the performer for
+    motion that would not pin them."""
+    sparse = make_case("sparse", seed=0).take
+    s = Session(SessionSettings(window_s=60, min_seconds=59.0, refit_every_s=100))
+    req = feed_until_refit(s, sparse, int(59.5 * sparse.rate))
+    s.refit_done(req.run(), req)
+    extra = s.status_message().extra
+    loose = extra.get("loosely_located_joints")
+    assert loose, extra
+    assert not set(loose) & set(s.status_message().missing), s.status_message().missing
+
+
 @pytest.mark.timeout(400)
 def test_calibration_fed_frame_by_frame_reaches_tracking(take) -> None:  # type: ignore[no-untyped-def]
     """The whole live path without sockets: frames one at a time, refits run as a worker
