@@ -61,11 +61,18 @@ def kabsch(
     return R, t, ok
 
 
-def reference_shape(points: Array, n_iter: int = 3, max_frames: int = 2000) -> Array | None:
+def reference_shape(points: Array, n_iter: int = 3, max_frames: int = 600) -> Array | None:
     """Mean rigid shape of a point set by generalised Procrustes (centred, arbitrary axes).
 
-    Uses frames where every point is seen; returns None when there are none (the caller
-    then falls back to frames with partial visibility).
+    Uses frames where every point is seen, at most ``max_frames`` of them evenly spread;
+    returns None when there are none (the caller then falls back to frames with partial
+    visibility). Why 600 (was 2000; the callers pass up to 1200): a median over 600
+    frames is the same shape to well under the skin's wobble, and the batched 3x3 SVDs
+    of the Procrustes passes are most of the rigid-skeleton stage. Measured 2026-12-23:
+    0.65 -> 0.45 s of the 60 s human's fit (1.04 -> 0.51 s on ``two_per_limb`` seed 3,
+    1.8 -> 1.5 s on the real-skin subject), joint medians within 0.15 mm on human 0-3,
+    occluded 0-1, ``two_per_limb`` 0-3, real-skin 1-7, two subjects and the chain, the
+    same clusters and trees there and on the real takes (bones within 2 mm).
 
     Parameters
     ----------
