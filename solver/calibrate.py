@@ -83,8 +83,9 @@ and two-subject cases (hinges 2-6 mm along their axes, which a slide convention 
 5.7 mm on the real-skin subject's seeds 0-12 (a wrist 9.6 mm off), 5.4 mm on the real
 Plug-in Gait walk and 5.6 mm on the real 44-marker take; on the sparse case (one or two
 markers a bone) 8.9-18 mm at hips and sternoclavicular joints 44-122 mm off, which had
-been reported identifiable, and 24 mm at the real-skin seed 11's right knee, 162 mm off.
-Sparse seed 3's sternoclavicular joint, 79 mm off at 7.7 mm, slips under it."""
+been reported identifiable, and 24 mm at the real-skin seed 11's right knee, 162 mm off
+(held by the bundle adjustment, which it no longer is since the reference shapes use 600
+frames). Sparse seed 3's sternoclavicular joint, 79 mm off at 7.7 mm, slips under it."""
 MAX_WINDOW_S = 600.0  # the buffer is allocated up front: 10 min of 100 markers at 1 kHz is 1.4 GB
 
 

@@ -236,8 +236,9 @@ def _bundle(
     ``rep.joint_sd_m``: at the run's last linearisation when the result is kept, at the
     alternation's state when it is not (a tree whose runs all went astray included), with
     the joints held here freed: they were held for being loose, which is what the
-    covariances are to tell (the real-skin seed 11's right knee, 16 cm off and held:
-    0.6 mm held, 24 mm freed).
+    covariances are to tell (the real-skin seed 11's right knee, 16 cm off and held
+    before the reference shapes used 600 frames: 0.6 mm held, 24 mm freed; the sparse
+    seed 1's held trunk joints: 6.7 mm held, over 8 mm freed).
     """
     sub = evenly_spaced(len(X), BUNDLE_FRAMES)
     w_all = _usable(skel, X, poses)[sub].astype(np.float64)

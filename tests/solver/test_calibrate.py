@@ -380,23 +380,26 @@ def test_realskin_other_seeds_exact(seed: int) -> None:
     assert all(j.identifiable for j in skel.joints)  # at most 5.7 mm uncertain
 
 
-@pytest.mark.slow
-def test_realskin_seed_11_knee_held_far_off_is_not_called_identifiable() -> None:
-    """Real-skin seed 11 (held out, never tuned on): the right knee ends 16 cm from the
-    generator's centre; the bundle adjustment held it where the alternation left it, for
-    running astray. Computed with it held, its uncertainty was 0.6 mm and it passed as
-    identifiable; the covariances free held joints, put it at 24 mm and mark it."""
-    synth = make_case("human_realskin", seed=11)
+def test_joints_the_bundle_held_are_judged_freed() -> None:
+    """The bundle adjustment holds a joint that runs astray (on the sparse subject's seed
+    1, two trunk joints); the covariances free it again, since running astray is the
+    looseness they are to measure. Held, its offset counted as known and its uncertainty
+    came out small: the real-skin seed 11's right knee, 162 mm off and held until the
+    reference shapes came from fewer frames, measured 0.6 mm held and 24 mm freed. Here the
+    held sternoclavicular joint (67 mm from the generator's centre) must not pass as
+    identifiable."""
+    synth = make_case("sparse", seed=1)
     skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
     held = set(report.refinement["bundle_held"])
     assert held, "the test needs a held joint"
     truth = {n: synth.truth.joints[k] for n, k in m.joint_index.items()}
-    far = {n for n in held if n in truth and m.joint_errors_mm[truth[n]] > 50.0}
+    far = {n for n in held if n in truth and m.joint_errors_mm[truth[n]] > 30.0}
     assert far, {n: m.joint_errors_mm.get(truth.get(n, ""), None) for n in held}
     flags = {j.name: j for j in skel.joints}
-    for n in far:
-        assert not flags[n].identifiable and (flags[n].uncertainty or 0.0) > 0.008, flags[n]
+    for n in held:
+        assert (flags[n].uncertainty or 0.0) > 0.008, flags[n]
+        assert not flags[n].identifiable, flags[n]
 
 
 def test_low_noise_system_clusters_and_tree_exact() -> None:
