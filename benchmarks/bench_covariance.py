@@ -12,10 +12,8 @@ Printed: median wall times and ratios.
 
 from __future__ import annotations
 
-import argparse
-import statistics
-import time
-from collections.abc import Callable
+import os
+import sys
 from unittest import mock
 
 import solver.refine as rf
@@ -23,20 +21,12 @@ from replay_tools.synth import make_case
 from solver.bundle import bundle_adjust, joint_covariances
 from solver.calibrate import fit_with_report
 
-
-def _median_s(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks.timing import median_s, repeats_args
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args()
+    args = repeats_args(__doc__)
     for case in ("human", "human_realskin"):
         synth = make_case(case, seed=0)
         # the fit's own last call, as it made it
@@ -44,10 +34,10 @@ def main() -> None:
             fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
         a, k = spy.call_args
         state = a[:-1]  # without the normal equations
-        reused = _median_s(lambda: joint_covariances(*a, **k), args.repeats)  # noqa: B023
-        rebuilt = _median_s(lambda: joint_covariances(*state, **k), args.repeats)  # noqa: B023
+        reused = median_s(lambda: joint_covariances(*a, **k), args.repeats)  # noqa: B023
+        rebuilt = median_s(lambda: joint_covariances(*state, **k), args.repeats)  # noqa: B023
         R, p, u, j, X, w, par, path, mb, tree, free = state
-        one_iter = _median_s(
+        one_iter = median_s(
             lambda: bundle_adjust(R, p, u, j, X, w, par, path, mb, tree, free, n_iter=1),  # noqa: B023
             args.repeats,
         )

@@ -13,10 +13,8 @@ this process on the same inputs. Printed: median wall times and ratios.
 
 from __future__ import annotations
 
-import argparse
-import statistics
-import time
-from collections.abc import Callable
+import os
+import sys
 from unittest import mock
 
 import numpy as np
@@ -29,35 +27,27 @@ from solver.preprocess import nanmedian0
 from solver.rotations import matrix_from_quat
 from solver.subsample import evenly_spaced
 
-
-def _median_s(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks.timing import median_s, repeats_args
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args()
+    args = repeats_args(__doc__)
     for case in ("human", "human_realskin"):
         synth = make_case(case, seed=0)
         skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
         X = to_skeleton_order(skel, synth.take.markers, synth.take.labels)
-        full = _median_s(lambda: ra.joint_line_moves(skel, X), args.repeats)  # noqa: B023
+        full = median_s(lambda: ra.joint_line_moves(skel, X), args.repeats)  # noqa: B023
         with mock.patch.object(ra, "_group_moves", lambda *a: ([], set())):
-            plain = _median_s(lambda: ra.joint_line_moves(skel, X), args.repeats)  # noqa: B023
+            plain = median_s(lambda: ra.joint_line_moves(skel, X), args.repeats)  # noqa: B023
         # the look's (t, M, B, 3) marker positions in every body's IK frame
         sub = X[evenly_spaced(len(X), ra.FRAMES)]
         poses = PoseSolver(skel).solve_take(sub)
         R = matrix_from_quat(poses.body_rotations)
         org = np.asarray(poses.body_positions)
         loc = np.einsum("tbji,tmbj->tmbi", R, sub[:, :, None, :] - org[:, None, :, :])
-        one_sort = _median_s(lambda: nanmedian0(loc), args.repeats)  # noqa: B023
-        numpy_nm = _median_s(lambda: np.nanmedian(loc, axis=0), args.repeats)  # noqa: B023
+        one_sort = median_s(lambda: nanmedian0(loc), args.repeats)  # noqa: B023
+        numpy_nm = median_s(lambda: np.nanmedian(loc, axis=0), args.repeats)  # noqa: B023
         nan_share = float(np.isnan(loc).mean())
         print(
             f"{case}: second look {full * 1e3:.0f} ms, without the short-body test "
