@@ -1,9 +1,10 @@
 """Benchmark the calibration solver: per-stage times for the human case at 10/30/60 s.
 
-Run: ``python benchmarks/bench_fit.py [--repeats N]``. Prints the median over repeats of
-each stage and the total, the growth ratio against the 10 s take, and the cost of one
-``partial_fit`` of one second of frames. Figures depend on the machine's load: quote
-medians and ratios from one run.
+Run: ``python benchmarks/bench_fit.py [--repeats N] [--case NAME --seed S]``. Prints the
+median over repeats of each stage and the total, the growth ratio against the 10 s take,
+and the cost of one ``partial_fit`` of one second of frames. ``--case human_realskin``
+times a take whose markers change body, so that the fit runs two or three passes.
+Figures depend on the machine's load: quote medians and ratios from one run.
 """
 
 from __future__ import annotations
@@ -20,11 +21,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--durations", default="10,30,60")
+    ap.add_argument("--case", default="human", help="synthetic case (replay_tools.synth)")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     durations = [float(d) for d in args.durations.split(",")]
     rows = []
     for dur in durations:
-        synth = make_case("human", seed=0, duration=dur)
+        synth = make_case(args.case, seed=args.seed, duration=dur)
         tk = synth.take
         stages: dict[str, list[float]] = {}
         totals = []

@@ -45,7 +45,7 @@ from solver.preprocess import (
 )
 from solver.reassign import SKIN_M as SKIN_M_PLACE
 from solver.reassign import Move, joint_line_moves, place_markers
-from solver.refine import BUNDLE_ITERATIONS, refine_skeleton
+from solver.refine import BUNDLE_ITERATIONS, RefineReport, refine_skeleton
 from solver.rigid_skeleton import (
     Rounds,
     choose_rest_frame,
@@ -67,6 +67,8 @@ from solver.topology import (
     score_pairs,
     spanning_forest,
 )
+from solver.warm_start import REFINE_ITERATIONS as WARM_ITERATIONS
+from solver.warm_start import warm_start
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -344,7 +346,7 @@ def _fit_from_stats(
         if len(bodies) == 1:
             break
         progress("topology", 0.5)
-        skel = _fit_bodies(Y, labels, bodies, clus, settings, report, progress)
+        skel = _fit_bodies(Y, labels, bodies, clus, settings, report, progress, prev=skel)
     progress("done", 1.0)
     return skel
 
@@ -376,8 +378,14 @@ def _fit_bodies(
     settings: FitSettings,
     report: FitReport,
     progress: Progress,
+    prev: Skeleton | None = None,
 ) -> Skeleton:
-    """Steps 2-4 and the refinement for given bodies (index arrays into ``Y``'s columns)."""
+    """Steps 2-4 and the refinement for given bodies (index arrays into ``Y``'s columns).
+
+    ``prev``, the skeleton of the pass before (when markers have just changed body), gives
+    the refinement a second start (:mod:`solver.warm_start`); of the two refined, the one
+    with the lower marker residual is kept.
+    """
     t = time.perf_counter()
     T = Y.shape[0]
     ntop = min(T, settings.topology_frames)
@@ -404,12 +412,21 @@ def _fit_bodies(
     _add_time(report, "rigid_skeleton", t)
     progress("refinement", 0.9)
     t = time.perf_counter()
-    skel, refined = refine_skeleton(
-        skel,
-        to_skeleton_order(skel, Y, labels),
-        rate=report.rate or None,
-        n_bundle=settings.bundle_iterations,
-    )
+    X = to_skeleton_order(skel, Y, labels)
+    rate = report.rate or None
+    fresh = skel
+    skel, refined = refine_skeleton(fresh, X, rate=rate, n_bundle=settings.bundle_iterations)
+    began, other_rms = "steps 2-4", float("nan")
+    warm = None if prev is None else warm_start(fresh, prev)
+    if warm is not None:  # see solver.warm_start: the previous pass's joints, refined too
+        warm_skel, warm_rep = refine_skeleton(
+            warm, X, rate=rate, n_bundle=settings.bundle_iterations, n_iter=WARM_ITERATIONS
+        )
+        if _kept_rms(warm_rep) < _kept_rms(refined):
+            other_rms = _kept_rms(refined)
+            skel, refined, began = warm_skel, warm_rep, "previous pass"
+        else:
+            other_rms = _kept_rms(warm_rep)
     report.refinement = {
         "kept": refined.kept,
         "iterations": refined.iterations,
@@ -420,10 +437,17 @@ def _fit_bodies(
         "bundle_rms_m": refined.bundle_rms_m,
         "bundle_held": refined.bundle_held,
         "note": refined.reason,
+        "start": began,
+        "other_start_rms_m": other_rms,
     }
     skel = _with_uncertainty(skel, refined.joint_sd_m, report)
     _add_time(report, "refinement", t)
     return skel
+
+
+def _kept_rms(rep: RefineReport) -> float:
+    """The marker RMS of what a refinement returned: its own, or step 4's it fell back to."""
+    return rep.rms_after_m if rep.kept else rep.rms_before_m
 
 
 def _with_uncertainty(

@@ -175,7 +175,7 @@ def refine_skeleton(
         for omega in (relax, 1.0):
             o = o0 + omega * (o_ls - o0)
             j = j0 + omega * (j_ls - j0)
-            trial = _with_offsets(current, o, j)
+            trial = with_offsets(current, o, j)
             trial_poses = PoseSolver(trial).solve_take(X)
             trial_rms = _rms(trial, X, trial_poses)
             if trial_rms <= rms * (1 + 1e-3) or omega == 1.0:
@@ -206,7 +206,7 @@ def refine_skeleton(
         # median joint error 4.5 -> 4.25 mm, seed 3's worst 15.9 -> 11.3 mm.
         for _ in range(POST_SLIDE_ITERATIONS):
             o2, j2 = _solve_offsets(current, X, PoseSolver(current).solve_take(X), ridge)
-            current = _with_offsets(current, o2, j2)
+            current = with_offsets(current, o2, j2)
     if rep.kept or rep.slid:
         half = REST_SMOOTH_FRAMES if rate is None else round(REST_SMOOTH_S * rate)
         current = _rest_aligned(current, markers, skel.rest_frame, half)
@@ -312,7 +312,7 @@ def _bundle(
             ]
         )
         trees.append(_TreeRun(bodies, marks, par, mb, p, unheld, res))
-    trial = _with_offsets(skel, o_all, j_all)
+    trial = with_offsets(skel, o_all, j_all)
     trial_poses = PoseSolver(trial).solve_take(X)
     trial_rms = _rms(trial, X, trial_poses)
     kept = trial_rms < rms
@@ -524,7 +524,7 @@ def _predict(skel: Skeleton, poses: Poses) -> Array:
     return origin + np.einsum("tmab,mb->tma", R[:, mb], skel.marker_offsets)
 
 
-def _with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
+def with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
     """``skel`` with new marker and joint offsets (rest positions follow from the root's)."""
     markers = tuple(
         (lab, dataclasses.replace(m, offset=tuple(map(float, o[k]))))  # type: ignore[arg-type]
@@ -663,7 +663,7 @@ def _slide_hinges(
         axes[int(pj[c])] = a
     if not moved:
         return skel, moved
-    out = _with_offsets(skel, o, j)
+    out = with_offsets(skel, o, j)
     # The skeleton says which joints are hinges (their centre is a convention along the
     # axis): step 4 can tell only from rigid frames of three markers, this test from the IK.
     joints = tuple(
@@ -713,7 +713,7 @@ def _rest_aligned(
             rest_position=tuple(map(float, root_pos[b])),  # type: ignore[arg-type]
         )
     out = dataclasses.replace(skel, bodies=tuple(bodies))
-    out = _with_offsets(out, o, j)
+    out = with_offsets(out, o, j)
     joints = tuple(
         jt
         if jt.hinge_axis is None

@@ -9,7 +9,7 @@ import pytest
 from replay_tools.synth import make_case
 from solver.bundle import bundle_adjust, joint_covariances
 from solver.ik import PoseSolver, to_skeleton_order
-from solver.refine import _free_offsets, _joint_offsets, _usable, _with_offsets
+from solver.refine import _free_offsets, _joint_offsets, _usable, with_offsets
 from solver.rotations import matrix_from_quat
 
 pytestmark = [
@@ -41,7 +41,7 @@ def test_exact_markers_give_back_the_true_joints() -> None:
         scale=0.005 / np.sqrt(3), size=truth.marker_offsets.shape
     )
     pj = truth.proximal_joint_index
-    spoiled = _with_offsets(truth, u0, j0)
+    spoiled = with_offsets(truth, u0, j0)
     poses = PoseSolver(spoiled).solve_take(X)
     R0 = matrix_from_quat(poses.body_rotations)
     roots = np.flatnonzero(truth.parent_index < 0)

@@ -380,6 +380,25 @@ def test_realskin_other_seeds_exact(seed: int) -> None:
     assert all(j.identifiable for j in skel.joints)  # at most 5.7 mm uncertain
 
 
+def test_realskin_refit_after_moved_markers_starts_from_the_pass_before() -> None:
+    """Real-skin seed 15 is fitted three times (markers change body twice). Steps 2-4
+    started each refinement afresh and, on the last pass, put the left knee 136 mm from
+    the generator's centre along its hinge axis (the axis itself 45 deg off) and the
+    right elbow 76 mm; the pass before had them at 14 and 77 mm. Started also from the
+    previous pass's joints (solver.warm_start), that start fits the markers better and
+    is kept: worst joint 13-15 mm, median 5.2-5.3 mm (7.7 before)."""
+    synth = make_case("human_realskin", seed=15)
+    skel, report = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert report.reassigned, "the test needs markers that change body"
+    assert report.refinement["start"] == "previous pass", report.refinement
+    assert report.refinement["other_start_rms_m"] > report.refinement["marker_rms_after_m"]
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+    assert max(m.joint_errors_mm.values()) < 40.0, m.joint_errors_mm
+
+
 def test_joints_the_bundle_held_are_judged_freed() -> None:
     """The bundle adjustment holds a joint that runs astray (on the sparse subject's seed
     1, two trunk joints); the covariances free it again, since running astray is the
