@@ -61,9 +61,22 @@ from solver.subsample import evenly_spaced
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-HINGE_RATIO = 0.22  # secondary/primary spread of a joint's local rotations below which
-# it turned as a hinge: knees and elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68,
-# ball joints 0.43-0.90 (synthetic human, rotations from the refined skeleton's IK)
+HINGE_RATIO = 0.30
+"""Secondary/primary spread of a joint's local rotations below which it turned as a hinge.
+Measured on the synthetic human (rotations from the refined skeleton's IK): knees and
+elbows 0.10-0.16, two-axis wrists and ankles 0.29-0.68 (never tested here: a hand or foot
+has no body below it), ball joints 0.43-0.90. Real skin adds secondary rotation to a
+hinge: on the real-skin subject (seeds 7, 8 and 10) elbows and knees measure 0.10-0.31,
+ball joints (shoulders, hips, lumbar) 0.41-0.84. At 0.22 (until 2026-12-23) elbows of
+0.24-0.28 were not slid and stayed where noise left them along the axis: seed 7's left
+elbow 64 mm off, seed 10's 39 mm. At 0.30 real-skin seeds 0-17 have worst joints
+23 / 19 / 22 / 19 / 16 mm on seeds 7 / 10 / 2 / 8 / 14 (against 64 / 39 / 37 / 47 /
+19), the others within 0.3 mm; medians within 0.1 mm but seed 8's 7.1 -> 6.3 and seed
+17's 6.4 -> 7.5 mm, and seed 7's bone lengths 7.5 -> 9.1 mm median; human 0-3, occluded
+0-1, ``two_per_limb`` 0-3, the chain, two subjects and sparse are unchanged, as are the
+arm take, numediart and the Plug-in Gait walk. On the real 44-marker take a knee (0.26)
+and a hip (0.29, as hinge-like as its rotations allow: its least spread is 0.27) are now
+slid, by 43 and 22 mm. 0.33 gave the same on all the real-skin seeds and real takes."""
 MAX_SLIDE_M = 0.15  # a hinge needing a longer slide is left where it is
 POST_SLIDE_ITERATIONS = 2  # plain refinement steps after the hinge slide
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is

@@ -399,6 +399,20 @@ def test_realskin_refit_after_moved_markers_starts_from_the_pass_before() -> Non
     assert max(m.joint_errors_mm.values()) < 40.0, m.joint_errors_mm
 
 
+def test_realskin_elbow_with_skin_noise_is_slid_as_a_hinge() -> None:
+    """Real-skin seed 7: the left elbow's rotations show a secondary/primary spread of
+    0.25-0.26 (skin wobble turns the forearm about its other axes), which the hinge test
+    took for a joint of more than one axis until its limit rose from 0.22 to 0.30. Not
+    slid, the centre stayed 64 mm along the axis from the generator's; slid, 23 mm."""
+    synth, skel, _, m = fit_case("human_realskin", seed=7)
+    name = next(n for n, k in m.joint_index.items() if synth.truth.joints[k] == "elbow_l")
+    elbow = skel.joints[skel.joint_names.index(name)]
+    assert elbow.hinge_axis is not None, "the left elbow must be judged a hinge"
+    assert m.joint_errors_mm["elbow_l"] < 35.0, m.joint_errors_mm
+    assert m.ari == pytest.approx(1.0)
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
 def test_joints_the_bundle_held_are_judged_freed() -> None:
     """The bundle adjustment holds a joint that runs astray (on the sparse subject's seed
     1, two trunk joints); the covariances free it again, since running astray is the
