@@ -40,8 +40,8 @@ it starts from a refined skeleton. Measured 2026-12-23 on real-skin seeds 1, 5, 
 and 15 against one step: worst joints 17.5 / 42.8 / 24.8 / 11.7 / 38.8 / 15.4 mm against
 17.6 / 13.1 / 25.8 / 47.7 / 37.4 / 13.5 (seed 5 kept the fresh start here, its carried one
 there), medians within 0.3 mm; against four steps on seeds 0, 1, 8, 9, 13 and 15, one
-step gave medians within 0.1 mm and worst joints within 3 mm. Each step is two IK solves
-over 600 frames."""
+step gave worst joints within 3 mm and medians within 0.1 mm, but seed 8's 6.9 against
+5.9 mm. Each step is two IK solves over 600 frames."""
 
 
 def body_matches(new: Skeleton, prev: Skeleton) -> dict[str, str]:

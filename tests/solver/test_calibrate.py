@@ -370,7 +370,8 @@ def test_realskin_other_seeds_exact(seed: int) -> None:
     Before short bodies were tested with the marker below them (solver.reassign
     ``_group_moves``; measured 2026-12-23) a soft thigh or upper arm came out as one- or
     two-marker bodies with its knee or elbow marker on the distal body: ARI 0.86 / 0.94 /
-    0.91 / 0.89 / 0.90, 0-2 false edges. Now exact, 5.9 / 4.7 / 4.9 / 6.2 / 6.6 mm."""
+    0.91 / 0.89 / 0.90, 0-2 false edges. Now exact, 5.9 / 4.7 / 4.9 / 6.2 / 6.6 mm; with
+    the refit's second start and the hinge limit of 0.30, 5.3 / 4.7 / 5.0 / 6.0 / 6.1 mm."""
     synth = make_case("human_realskin", seed=seed)
     skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
     m = match(skel, synth)
