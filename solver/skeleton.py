@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.errors import SkeletonFileError
+from solver.rotations import matrix_from_quat
 
 FORMAT = "bonestream.skeleton"
 VERSION = 1
@@ -202,6 +203,15 @@ class Skeleton:
     @cached_property
     def rest_rotations(self) -> NDArray[np.float64]:
         return _ro(np.array([b.rest_rotation for b in self.bodies], np.float64).reshape(-1, 4))
+
+    @cached_property
+    def rest_marker_positions(self) -> NDArray[np.float64]:
+        """(M, 3) where the model puts each marker in the rest pose (world, metres): a
+        marker is a point there whatever body it rides on, which is how a fit's markers are
+        carried onto other bodies (:mod:`solver.warm_start`)."""
+        mb = self.marker_body_index
+        R = matrix_from_quat(self.rest_rotations)[mb]
+        return _ro(self.rest_positions[mb] + np.einsum("mab,mb->ma", R, self.marker_offsets))
 
     @cached_property
     def roots(self) -> tuple[str, ...]:

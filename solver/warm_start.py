@@ -83,9 +83,9 @@ def warm_start(new: Skeleton, prev: Skeleton) -> Skeleton | None:
             carried += 1
     if carried == 0:
         return None
-    prev_world = prev_rest[prev.marker_body_index] + prev.marker_offsets
+    prev_world = prev.rest_marker_positions
     prev_col = {label: k for k, label in enumerate(prev.marker_labels)}
-    world = new.rest_positions[new.marker_body_index] + new.marker_offsets
+    world = new.rest_marker_positions.copy()
     for k, label in enumerate(new.marker_labels):
         if label in prev_col:
             world[k] = prev_world[prev_col[label]]

@@ -25,8 +25,7 @@ def _joint_world(s: Skeleton) -> dict[str, np.ndarray]:
 
 
 def _marker_world(s: Skeleton) -> dict[str, np.ndarray]:
-    w = s.rest_positions[s.marker_body_index] + s.marker_offsets
-    return dict(zip(s.marker_labels, w, strict=True))
+    return dict(zip(s.marker_labels, s.rest_marker_positions, strict=True))
 
 
 def _moved(s: Skeleton, label: str, to_body: str) -> Skeleton:
