@@ -26,9 +26,12 @@ body and its parent both had one). Each frame:
 2. **Closed-form start.** Absolute orientation (Kabsch, one batched SVD over all bodies)
    from each body's markers; then passes over the bodies still unsolved (fewer than three
    non-collinear points), adding as points the joints to neighbours already solved, until a
-   pass solves nothing new. That is how a bone with one or two markers gets a start. Bodies
-   left over take their prior targets as local rotations below their nearest solved
-   ancestor. Root origins follow in closed form (the model is linear in ``p_root``).
+   pass solves nothing new. That is how a bone with one or two markers gets a start. A
+   root with fewer than three markers still undetermined is posed with the markers near it
+   as one rigid group at their rest places (:func:`_group_start`), and the passes go on
+   from it. Bodies left over take their prior targets as local rotations below their
+   nearest solved ancestor. Root origins follow in closed form (the model is linear in
+   ``p_root``).
 3. **Gauss-Newton / IRLS.** Parameters ``3R + 3B`` (root origins, left-multiplied world
    rotation steps ``Q_b ← cayley(δ_b) Q_b``). The derivative of ``x_m`` by ``δ_a`` is
    ``-[v_ma]×`` with ``v_ma`` the chain vector of ancestor ``a`` in ``x_m``; the normal
@@ -104,6 +107,7 @@ __all__ = [
     "to_skeleton_order",
 ]
 
+GROUP_DEPTH = 2  # bodies below a sparse root whose markers pose it in the group start
 _MAX_ABS = 1.0e4  # metres; coordinates beyond are treated as missing (garbage, not a marker)
 _NEG_SKEW = -SKEW9  # v @ _NEG_SKEW = -skew(v), row-major
 _EPS9 = EPS.reshape(3, 9)  # cross(a, b)_i = _EPS9 @ vec(a_j b_k)
@@ -475,6 +479,30 @@ class _Model:
         self.slot_static = np.concatenate([self.slot_model, self.slot_nb_off], axis=-1)
         self.roots_tree = np.arange(R)
 
+        # Group start (_group_start) for roots their own markers can never pose (fewer
+        # than three): the tree's markers near the root (GROUP_DEPTH bodies down, all of
+        # them if those are fewer than three), at their rest places from the root origin.
+        eye = np.broadcast_to(EYE, (1, B, 3, 3))
+        rest_pts = _fk(self, eye, np.zeros((1, 3, R)))[1][0, :, :M].T  # (M, 3), Q = I, p = 0
+        rows: list[tuple[int, NDArray[np.intp]]] = []
+        for r in range(R):
+            if int((mbody == roots[r]).sum()) >= 3:
+                continue
+            ms = np.flatnonzero((self.mtree == r) & (depth[mbody] - depth[roots[r]] <= GROUP_DEPTH))
+            if ms.size < 3:
+                ms = np.flatnonzero(self.mtree == r)
+            if ms.size >= 3:
+                rows.append((r, ms))
+        G = max([1] + [len(ms) for _, ms in rows])
+        self.grp_tree = np.array([r for r, _ in rows], np.intp)
+        self.grp_root = roots[self.grp_tree] if rows else np.zeros(0, np.intp)
+        self.grp_marker = np.zeros((len(rows), G), np.intp)
+        self.grp_valid = np.zeros((len(rows), G), bool)
+        for k, (_, ms) in enumerate(rows):
+            self.grp_marker[k, : ms.size] = ms
+            self.grp_valid[k, : ms.size] = True
+        self.grp_model = rest_pts[self.grp_marker]  # (K, G, 3)
+
         # Joint screen (_joint_screen): per joint (child c, parent p), the markers of each
         # side padded to a common width, with their rest distance to the joint.
         ec = np.flatnonzero(par >= 0)
@@ -591,13 +619,70 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
     re-solves bodies whose markers are nearly in a line (quality below ``kabsch_refine``:
     their twist is noisy), which makes their start much closer at no extra pass.
     """
-    B = md.B
     ys = x0.take(md.slot_marker, axis=1)  # (N, B, S, 3) marker slots
     wm = usable.take(md.slot_marker, axis=1) & md.slot_is_marker
     Q, org, q = kabsch(md.slot_model, ys, wm.astype(np.float64))
     solved = q > st.kabsch_min_ratio
     weak = solved & (q < st.kabsch_refine)
     own = solved & ~weak  # markers nearly in a line leave the twist to noise
+    _joint_passes(md, st, Q, org, q, solved, weak, ys, wm)
+    if md.grp_root.size and _group_start(md, st, Q, org, q, solved, x0, usable):
+        _joint_passes(md, st, Q, org, q, solved, np.zeros_like(solved), ys, wm)
+    return Q, org, solved, own
+
+
+def _group_start(
+    md: _Model, st: IKSettings, Q: F64, org: F64, q: F64, solved: Bool, x0: F64, usable: Bool
+) -> bool:
+    """Pose, in place, the roots the passes left undetermined that their own markers can
+    never determine (fewer than three in the model) as one rigid group with the markers
+    near them at their rest places; True where any was.
+
+    Why: on a sparse subject (one or two markers per bone) no body has three points, so
+    nothing was solved in closed form and every frame started from the rest pose: frames
+    where the performer had turned away from it did not converge in the Gauss-Newton's few
+    steps, and how well a frame was posed depended on where the performer faced. The
+    group's Kabsch is wrong by what the limbs moved since rest, but it has the heading, and
+    the passes then pose the bodies hanging from the root (a two-marker thigh with its hip)
+    from it. Markers only, as for every closed-form start. Measured with the true skeleton
+    of the synthetic sparse subject (seeds 0-3, 8 s): joints 9.8-15.9 -> 2.6-2.9 mm median,
+    66-99 -> 9-20 mm at the 90th percentile, the same whichever way the scene is turned.
+    Subjects whose root has three markers never come here (the synthetic humans, and every
+    real take but the 9-marker arm, which fits to the same marker residual).
+    """
+    need = ~solved[:, md.grp_root]  # (N, K)
+    if not need.any():
+        return False
+    n_i, k_i = np.nonzero(need)
+    mk = md.grp_marker[k_i]  # (L, G)
+    w = usable[n_i[:, None], mk] & md.grp_valid[k_i]
+    Rg, og, qg = kabsch(md.grp_model[k_i], x0[n_i[:, None], mk], w.astype(np.float64))
+    ok = qg > st.kabsch_min_ratio
+    if not ok.any():
+        return False
+    n_ok, b_ok = n_i[ok], md.grp_root[k_i[ok]]
+    Q[n_ok, b_ok] = Rg[ok]
+    org[n_ok, b_ok] = og[ok]
+    q[n_ok, b_ok] = qg[ok]
+    solved[n_ok, b_ok] = True
+    return True
+
+
+def _joint_passes(
+    md: _Model,
+    st: IKSettings,
+    Q: F64,
+    org: F64,
+    q: F64,
+    solved: Bool,
+    weak: Bool,
+    ys: F64,
+    wm: Bool,
+) -> None:
+    """The closed form's later passes, in place: bodies still undetermined (and, in the
+    first, the ``weak`` ones) solved again with the joints to neighbours determined so far
+    added as points, until a pass solves nothing new."""
+    B = md.B
     for pas in range(min(st.kabsch_passes, B) - 1):
         todo = ~solved | weak if pas == 0 else ~solved
         n_i, b_i = np.nonzero(todo)
@@ -620,7 +705,6 @@ def _closed_form(md: _Model, st: IKSettings, x0: F64, usable: Bool) -> tuple[F64
         org[n_ok, b_ok] = ok_org[ok]
         q[n_ok, b_ok] = qk[ok]
         solved[n_ok, b_ok] = True
-    return Q, org, solved, own
 
 
 def _joint_screen(

@@ -104,18 +104,45 @@ def test_true_skeleton_two_subjects():
 def test_true_skeleton_sparse_markers():
     """One or two markers per segment: bodies are solved from neighbours and flagged.
 
-    With a single marker on each link of a chain (the arms here) a link's twist is not
-    seen, and the data-only prior holds it at the last twist the markers determined (the
-    rest twist if never): about 15 mm median, the elbows worst (30-60 mm).
+    No body of this subject has three markers, so none is posed by its own markers alone;
+    the root (two pelvis markers) is started with the markers near it as one rigid group
+    (``solver.ik._group_start``), and the bodies below from its joints. Seeds 0-3, 8 s:
+    joints 2.6-2.9 mm median, 90th percentile 9-20 mm (seed 0: 2.6 and 9.3 mm); with
+    every frame started from the rest pose (before the group start) 9.8-15.9 mm and 66-99
+    mm (seed 0: 14.8 and 92 mm). With a single marker
+    on each link of a chain (the arms) a link's twist is not seen, and the data-only prior
+    holds it at the last twist the markers determined (the rest twist if never).
     """
     synth = make_case("sparse", seed=0, duration=8.0)
     skel = synth.truth.to_skeleton()
     P = solve(skel, synth.take)
     je, _ = truth_errors(skel, synth, P)
     assert np.isfinite(je).all()
-    assert np.median(je) < 20e-3
+    assert np.median(je) < 5e-3
+    assert np.percentile(je, 90) < 20e-3
     one = np.bincount(np.asarray(skel.marker_body_index), minlength=len(skel.bodies)) <= 1
     assert np.mean(P.flags[:, one] & FROM_PRIOR > 0) > 0.9
+
+
+def test_true_skeleton_sparse_subject_posed_alike_whichever_way_it_faces():
+    """The whole scene turned by 90 and 180 degrees: a sparse subject's start came from its
+    rest pose before the group start, and the Gauss-Newton's few steps do not turn a whole
+    body round, so how well a frame was posed depended on where the performer faced (seed
+    1: 90th percentile 83 / 79 / 77 mm at 0 / 90 / 180 degrees). Now the pose turns with
+    the scene (18.6 mm at each)."""
+    synth = make_case("sparse", seed=1, duration=4.0)
+    skel = synth.truth.to_skeleton()
+    tr = synth.truth
+    ji = [tr.joints.index(j) for j in skel.joint_names]
+    base = solve(skel, synth.take).joint_positions
+    for deg in (90.0, 180.0):
+        a = np.radians(deg)
+        turn = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0, 0, 1.0]])
+        P = solve(skel, synth.take, synth.take.markers @ turn.T)
+        je = np.linalg.norm(P.joint_positions - tr.joint_centres[:, ji] @ turn.T, axis=-1)
+        assert np.percentile(je, 90) < 30e-3
+        drift = np.linalg.norm(P.joint_positions - base @ turn.T, axis=-1)
+        assert np.percentile(drift, 99) < 1e-3
 
 
 def test_true_skeleton_rod_chain():
