@@ -32,15 +32,11 @@ def main() -> None:
         # the fit's own last call, as it made it
         with mock.patch.object(rf, "joint_covariances", wraps=joint_covariances) as spy:
             fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
-        a, k = spy.call_args
-        state = a[:-1]  # without the normal equations
-        reused = median_s(lambda: joint_covariances(*a, **k), args.repeats)  # noqa: B023
-        rebuilt = median_s(lambda: joint_covariances(*state, **k), args.repeats)  # noqa: B023
-        R, p, u, j, X, w, par, path, mb, tree, free = state
-        one_iter = median_s(
-            lambda: bundle_adjust(R, p, u, j, X, w, par, path, mb, tree, free, n_iter=1),  # noqa: B023
-            args.repeats,
-        )
+        state, problem, normal = spy.call_args.args
+        reused = median_s(lambda: joint_covariances(state, problem, normal), args.repeats)  # noqa: B023
+        rebuilt = median_s(lambda: joint_covariances(state, problem), args.repeats)  # noqa: B023
+        one_iter = median_s(lambda: bundle_adjust(state, problem, n_iter=1), args.repeats)  # noqa: B023
+        X, par = problem.X, problem.par
         print(
             f"{case}: {X.shape[0]} frames, {X.shape[1]} markers, {len(par)} bodies; "
             f"covariances {reused * 1e3:.0f} ms from the last iteration's normal equations, "

@@ -44,6 +44,32 @@ LAMBDA_DOWN = 3.0
 PROPAGATION_FRAMES = 50  # frames a joint's covariance is averaged over (joint_covariances)
 
 
+@dataclass(frozen=True)
+class BundleProblem:
+    """What a bundle adjustment fits and what it may change; the same for a run and for
+    the covariances of its result (:func:`joint_covariances`)."""
+
+    X: Array  # (T, M, 3) markers
+    w: Array  # (T, M) 0/1 weights (see module doc)
+    par: NDArray[np.intp]  # (B,) parent body, -1 for roots
+    path: Array  # (B, B) path matrix
+    mb: NDArray[np.intp]  # (M,) each marker's body
+    tree_of_body: NDArray[np.intp]  # (B,) each body's tree
+    free: NDArray[np.bool_]  # (3M + 3B,) which offset coordinates may change
+
+
+@dataclass(frozen=True)
+class BundleState:
+    """Poses and offsets: ``R`` (T, B, 3, 3) body rotations (world from body), ``p``
+    (T, K, 3) root origins (one per tree), ``u`` (M, 3) marker and ``j`` (B, 3) joint
+    offsets (zero for roots)."""
+
+    R: Array
+    p: Array
+    u: Array
+    j: Array
+
+
 @dataclass
 class BundleResult:
     """Offsets after the run, the poses they go with, and the cost history (metres RMS)."""
@@ -54,6 +80,13 @@ class BundleResult:
     root_positions: Array  # (T, K, 3)
     rms: list[float]
     linearised: Linearisation | None = None  # the last iteration's, for the covariances
+
+    @property
+    def state(self) -> BundleState:
+        """Where the run ended."""
+        return BundleState(
+            self.rotations, self.root_positions, self.marker_offsets, self.joint_offsets
+        )
 
 
 def _levers(R: Array, u: Array, j: Array, mb: NDArray[np.intp], via: NDArray[np.intp]) -> Array:
@@ -137,13 +170,10 @@ class _NormalEquations:
 
 @dataclass
 class Linearisation:
-    """A state (poses ``R``, ``p``; offsets ``u``, ``j``) and its normal equations: the
-    last iteration's, which :func:`joint_covariances` reuses rather than build again."""
+    """A state and its normal equations: the last iteration's, which
+    :func:`joint_covariances` reuses rather than build again."""
 
-    R: Array
-    p: Array
-    u: Array
-    j: Array
+    state: BundleState
     normal: _NormalEquations
 
 
@@ -199,41 +229,19 @@ def _normal_equations(
     return _NormalEquations(A_all, Bm_all, gp_all, Hoo, go)
 
 
-def bundle_adjust(
-    R0: Array,
-    p0: Array,
-    u0: Array,
-    j0: Array,
-    X: Array,
-    w: Array,
-    par: NDArray[np.intp],
-    path: Array,
-    mb: NDArray[np.intp],
-    tree_of_body: NDArray[np.intp],
-    free: NDArray[np.bool_],
-    n_iter: int = 6,
-) -> BundleResult:
-    """Minimise the markers' squared residual over poses and offsets together.
-
-    Parameters
-    ----------
-    R0 : (T, B, 3, 3) body rotations (world from body) to start from.
-    p0 : (T, K, 3) root origins (one per tree).
-    u0, j0 : (M, 3) marker and (B, 3) joint offsets (``j0`` zero for roots).
-    X : (T, M, 3) markers; w : (T, M) 0/1 weights (see module doc).
-    par, path, mb, tree_of_body : the skeleton's parent index, (B, B) path matrix, marker
-        body index and each body's tree.
-    free : (3M + 3B,) which offset coordinates may change.
-    """
-    T, B = R0.shape[:2]
-    M = u0.shape[0]
-    K = p0.shape[1]
+def bundle_adjust(start: BundleState, problem: BundleProblem, n_iter: int = 6) -> BundleResult:
+    """Minimise the markers' squared residual over poses and offsets together, from
+    ``start`` (poses and offsets), for ``problem`` (markers, weights, tree, free offsets)."""
+    R, p, u, j = start.R.copy(), start.p.copy(), start.u.copy(), start.j.copy()
+    w, par, mb, free = problem.w, problem.par, problem.mb, problem.free
+    T, B = R.shape[:2]
+    M = u.shape[0]
+    K = p.shape[1]
     P = 3 * K + 3 * B
     U = 3 * M + 3 * B
-    geo = _geometry(par, path, mb, tree_of_body, K)
+    geo = _geometry(par, problem.path, mb, problem.tree_of_body, K)
     C, tree = geo.C, geo.tree
-    x = np.where(w[..., None] > 0, X, 0.0)
-    R, p, u, j = R0.copy(), p0.copy(), u0.copy(), j0.copy()
+    x = np.where(w[..., None] > 0, problem.X, 0.0)
 
     def cost(R: Array, p: Array, u: Array, j: Array) -> float:
         r = x - _predict(R, p, u, j, C, par, mb, tree)
@@ -247,7 +255,7 @@ def bundle_adjust(
     last = None
     for _ in range(n_iter):
         ne = _normal_equations(R, p, u, j, x, w, geo)
-        last = Linearisation(R, p, u, j, ne)
+        last = Linearisation(BundleState(R, p, u, j), ne)
         A_all, Bm_all, gp_all, Hoo, go = ne.A, ne.B, ne.gp, ne.Hoo, ne.go
         dA = np.einsum("tii->ti", A_all)
         scale_p = max(float(dA.mean()), 1e-12)
@@ -313,18 +321,7 @@ def _gauge_directions(u: Array, j: Array, geo: _Geometry) -> Array:
 
 
 def joint_covariances(
-    R: Array,
-    p: Array,
-    u: Array,
-    j: Array,
-    X: Array,
-    w: Array,
-    par: NDArray[np.intp],
-    path: Array,
-    mb: NDArray[np.intp],
-    tree_of_body: NDArray[np.intp],
-    free: NDArray[np.bool_],
-    normal: _NormalEquations | None = None,
+    state: BundleState, problem: BundleProblem, normal: _NormalEquations | None = None
 ) -> Array:
     """(B, 3, 3) covariance (m^2) of each body's proximal joint, in its parent's frame.
 
@@ -332,8 +329,8 @@ def joint_covariances(
     and how well they pin it is a property of the whole fit, not of one joint's swing or
     marker count (the same two plus two markers locate a knee within 3 mm below a
     four-marker pelvis and not at all in a chain of one-marker bodies). At the state given
-    (a bundle adjustment's result or its last linearisation; the other arguments as for
-    :func:`bundle_adjust`) the offsets'
+    (a bundle adjustment's result or its last linearisation, for the problem it was run
+    on) the offsets'
     covariance is ``s^2 S^-1``: ``S`` is the offsets' normal matrix with every frame's
     pose eliminated (so a pose that can absorb an offset change takes its share of the
     doubt), ``s^2`` the residual variance per coordinate. The joint's world position each
@@ -348,12 +345,15 @@ def joint_covariances(
     (:attr:`BundleResult.linearised`), which saves building them again (the larger part
     of the cost).
     """
+    R, p, u, j = state.R, state.p, state.u, state.j
+    w, par, path, mb, free = problem.w, problem.par, problem.path, problem.mb, problem.free
+    tree_of_body = problem.tree_of_body
     T, B = R.shape[:2]
     K = p.shape[1]
     M = u.shape[0]
     P, U = 3 * K + 3 * B, 3 * M + 3 * B
     geo = _geometry(par, path, mb, tree_of_body, K)
-    x = np.where(w[..., None] > 0, X, 0.0)
+    x = np.where(w[..., None] > 0, problem.X, 0.0)
     ne = _normal_equations(R, p, u, j, x, w, geo) if normal is None else normal
     dA = np.einsum("tii->ti", ne.A)
     scale_p = max(float(dA.mean()), 1e-12)

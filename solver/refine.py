@@ -50,7 +50,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from solver.bundle import BundleResult, bundle_adjust, joint_covariances
+from solver.bundle import (
+    BundleProblem,
+    BundleResult,
+    BundleState,
+    bundle_adjust,
+    joint_covariances,
+)
 from solver.ik import PoseSolver
 from solver.pose import HELD, Poses
 from solver.rigid_skeleton import joint_too_few_markers
@@ -285,11 +291,7 @@ def _bundle(
         p = np.where(np.isfinite(pos[:, root]), pos[:, root], 0.0)
         for _ in range(3):
             free = np.concatenate([free_o.reshape(-1), free_j.reshape(-1)])
-            res = bundle_adjust(
-                R_all[:, bodies],
-                p,
-                o_all[marks],
-                j_all[bodies],
+            problem = BundleProblem(
                 X[sub][:, marks],
                 w_all[:, marks],
                 par,
@@ -297,8 +299,9 @@ def _bundle(
                 mb,
                 np.zeros(bodies.size, np.intp),
                 free,
-                n_iter=n_iter,
             )
+            start = BundleState(R_all[:, bodies], p, o_all[marks], j_all[bodies])
+            res = bundle_adjust(start, problem, n_iter=n_iter)
             o_try, j_try = o_all.copy(), j_all.copy()
             o_try[marks], j_try[bodies] = res.marker_offsets, res.joint_offsets
             near = _nearest_marker(skel, o_try, j_try)[bodies]
@@ -332,18 +335,19 @@ def _bundle(
     Xs = X[sub]
     for t in trees:  # a loop over performers
         if kept and t.run is not None and t.run.linearised is not None:
-            lin = t.run.linearised
-            state = (lin.R, lin.p, lin.u, lin.j)
-            normal = lin.normal
+            state, normal = t.run.linearised.state, t.run.linearised.normal
         else:  # the alternation's state, which the skeleton returned keeps
-            state = (R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies])
+            state = BundleState(
+                R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies]
+            )
             normal = None
+        problem = BundleProblem(
+            Xs[:, t.marks], w_all[:, t.marks], t.par,
+            skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
+            np.zeros(t.bodies.size, np.intp), t.free,
+        )  # fmt: skip
         try:
-            cov = joint_covariances(
-                *state, Xs[:, t.marks], w_all[:, t.marks], t.par,
-                skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
-                np.zeros(t.bodies.size, np.intp), t.free, normal,
-            )  # fmt: skip
+            cov = joint_covariances(state, problem, normal)
             sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
         except np.linalg.LinAlgError:  # a degenerate system: the joints stay unestimated
             continue

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
-from solver.bundle import bundle_adjust, joint_covariances
+from solver.bundle import BundleProblem, BundleState, bundle_adjust, joint_covariances
 from solver.ik import PoseSolver, to_skeleton_order
 from solver.refine import _free_offsets, _joint_offsets, _usable, with_offsets
 from solver.rotations import matrix_from_quat
@@ -47,10 +47,11 @@ def test_exact_markers_give_back_the_true_joints() -> None:
     roots = np.flatnonzero(truth.parent_index < 0)
     p0 = np.asarray(poses.body_positions)[:, roots]
     w = _usable(spoiled, X, poses).astype(float)
-    res = bundle_adjust(
-        R0, p0, u0, j0, X, w, truth.parent_index, truth.path_matrix,
-        truth.marker_body_index, truth.tree_index, _free_offsets(truth), n_iter=12,
+    problem = BundleProblem(
+        X, w, truth.parent_index, truth.path_matrix,
+        truth.marker_body_index, truth.tree_index, _free_offsets(truth),
     )  # fmt: skip
+    res = bundle_adjust(BundleState(R0, p0, u0, j0), problem, n_iter=12)
     assert res.rms[0] > 2e-3  # the spoiled offsets do not fit: the test can fail
     assert res.rms[-1] < 1e-4, res.rms
     tr = synth.truth
@@ -98,11 +99,11 @@ def test_joint_covariances_match_the_scatter_of_repeated_fits() -> None:
     errs, covs = [], []
     for _ in range(6):  # repeated fits: the test's samples
         X = X0 + rng.normal(scale=0.002, size=X0.shape)
-        res = bundle_adjust(R0, p0, u0, j0, X, w, *tree_args, free, n_iter=4)
+        problem = BundleProblem(X, w, *tree_args, free)
+        res = bundle_adjust(BundleState(R0, p0, u0, j0), problem, n_iter=4)
         J = _joint_world(res.rotations, res.root_positions, res.joint_offsets, truth)
         errs.append(np.einsum("tcia,tci->tca", Rp0, J - J0).mean(axis=0))
-        state = (res.rotations, res.root_positions, res.marker_offsets, res.joint_offsets)
-        covs.append(joint_covariances(*state, X, w, *tree_args, free))
+        covs.append(joint_covariances(res.state, problem))
     child = par >= 0
     e = np.asarray(errs)[:, child]
     empirical = np.sqrt((e**2).sum(axis=2).mean(axis=0))
@@ -115,6 +116,6 @@ def test_joint_covariances_match_the_scatter_of_repeated_fits() -> None:
     # hinges' slide, which the last step still moves, differs most: 8 % in s.d.)
     lin = res.linearised
     assert lin is not None
-    reused = joint_covariances(lin.R, lin.p, lin.u, lin.j, X, w, *tree_args, free, lin.normal)
+    reused = joint_covariances(lin.state, problem, lin.normal)
     sd = np.sqrt(np.trace(reused[child], axis1=1, axis2=2))
     assert np.all(np.abs(sd / _total_sd(covs[-1], child) - 1.0) < 0.1)
