@@ -465,7 +465,7 @@ def rooted_tree(
 def rejoin_short_edges(
     markers: Array, bodies: list[IntArray], tree: Tree, scores: PairScores
 ) -> Tree:
-    """Put back cut edges that only lacked a fourth point to be judged by.
+    """Put back cut edges that only lacked a point to be judged by.
 
     A pair with three markers between its bodies (a one-marker thigh and a two-marker
     shank, ``THI`` | ``TIB``, ``ANK``) has no joint score, so only its relative motion
@@ -476,9 +476,17 @@ def rejoin_short_edges(
     four spheres, an edge between unrelated bodies does not. The edge goes back when that
     fit scores within :data:`CUT_SCORE_FACTOR` of the tree's trusted edges and its joint
     is near the markers; ``markers`` are the frames ``scores`` were fitted on.
+
+    An edge with a body of one or two markers is tried too, whatever the pair's total: such
+    a body has no rigid frame of its own, and when its markers wobble the pair's own fit
+    goes astray. On real-skin seed 11 the left thigh's two markers (7.5 mm of wobble)
+    against the shank's four put the knee 0.47 m from its markers and the edge at over
+    five times the median; with the hip it fits, and the leg is no longer a second
+    performer. Between two performers' bodies the borrowed joint meets nothing (the
+    synthetic two-subject seeds 0-3 stay two trees).
     """
     n = np.array([len(b) for b in bodies])
-    short = [(a, b) for a, b in tree.cut if n[a] + n[b] < MIN_JOINT_MARKERS]
+    short = [(a, b) for a, b in tree.cut if n[a] + n[b] < MIN_JOINT_MARKERS or min(n[a], n[b]) < 3]
     kept = list(tree.edges)
     trusted = [
         scores.score[a, b]

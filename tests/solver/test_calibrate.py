@@ -414,6 +414,20 @@ def test_realskin_elbow_with_skin_noise_is_slid_as_a_hinge() -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
+def test_realskin_soft_thigh_keeps_its_leg_attached() -> None:
+    """Real-skin seed 11: the left thigh's two markers wobble 7.5 mm and the knee marker
+    rides with the shank, so the knee edge (a two-marker thigh against a four-marker
+    shank) weighed over five times the tree's median and was cut: shank and foot came out
+    as a second performer (ARI 0.90, joints 7.2 mm median). A body of two markers has no
+    rigid frame of its own; with the located hip as a third point rigid on the thigh the
+    knee fits within the cut's limits and the edge goes back (ARI 0.94, 5.8 mm)."""
+    _, skel, _, m = fit_case("human_realskin", seed=11)
+    assert sum(b.parent is None for b in skel.bodies) == 1, "one performer, one tree"
+    assert frozenset({"thigh_l", "shank_l"}) not in m.missing_edges
+    assert not m.missing_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
 def test_joints_the_bundle_held_are_judged_freed() -> None:
     """The bundle adjustment holds a joint that runs astray (on the sparse subject's seed
     1, two trunk joints); the covariances free it again, since running astray is the
