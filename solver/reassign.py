@@ -339,6 +339,14 @@ def _singleton_moves(
     Taken stillest first; a body that has just lost its marker cannot take one, and a body
     that has just taken one is not dissolved in turn, so two one-marker neighbours merge
     instead of swapping.
+
+    A one-marker body whose neighbours all have one marker too (a link of a sparse arm)
+    stays: a one-marker body's frame is turned to fit its marker about the joint, so a
+    marker near that joint stays nearly still in it whether it rides the body or not. On
+    the sparse subject's true skeleton, posed without failed frames, the forearm's wrist
+    marker (31 mm from the wrist, which turns 31 deg median) moved 12 mm RMS in the
+    one-marker hand's frame and 127 mm in the upper arm's, which passed for a soft marker
+    of the hand. A split thigh still has its pelvis or shank beside it.
     """
     par = skel.parent_index
     mb = skel.marker_body_index
@@ -348,8 +356,8 @@ def _singleton_moves(
         b = int(mb[k])
         hood = ([int(par[b])] if par[b] >= 0 else []) + children.get(b, [])
         hood = [n for n in hood if np.isfinite(r[k, n])]
-        if not hood:
-            continue
+        if not hood or single[hood].all():
+            continue  # every figure is in a frame one marker sets: nothing to tell by
         hood.sort(key=lambda n: r[k, n])
         best = hood[0]
         if len(hood) > 1:
