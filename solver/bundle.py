@@ -341,13 +341,16 @@ def joint_covariances(
     what stays near-singular (a hinge centre's slide along its axis, a chain no marker
     pins) shows as a large variance. Frames are taken as independent, so on slow skin
     motion the figure is a lower bound. Roots get zeros; coordinates not ``free`` are
-    taken as known. ``normal``: the normal equations at this state if they are at hand
-    (:attr:`BundleResult.linearised`), which saves building them again (the larger part
-    of the cost).
+    taken as known (with none free, every joint gets zeros: a lone still marker, a floor
+    reference, is a one-body tree with nothing free). ``normal``: the normal equations at
+    this state if they are at hand (:attr:`BundleResult.linearised`), which saves
+    building them again (the larger part of the cost).
     """
     R, p, u, j = state.R, state.p, state.u, state.j
     w, par, path, mb, free = problem.w, problem.par, problem.path, problem.mb, problem.free
     tree_of_body = problem.tree_of_body
+    if not free.any():  # nothing to be uncertain about (a lone marker's one-body tree)
+        return np.zeros((par.size, 3, 3))
     T, B = R.shape[:2]
     K = p.shape[1]
     M = u.shape[0]

@@ -428,6 +428,27 @@ def test_realskin_soft_thigh_keeps_its_leg_attached() -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
+def test_lone_still_marker_beside_the_performer_is_a_body_of_its_own() -> None:
+    """A reference marker on the floor (or on a cane, a ball): one trajectory that is on
+    no segment. It is a one-body tree of one marker, which leaves the bundle adjustment
+    nothing free; the joints' covariances then failed on an empty system and the fit
+    ended in a traceback (found by fuzzing the readers with a lone extra marker)."""
+    synth = make_case("human", seed=0, duration=20.0)
+    T = synth.take.markers.shape[0]
+    rng = np.random.default_rng(0)
+    floor = np.array([1.0, 0.5, 0.0]) + rng.normal(0.0, 0.0002, (T, 3))
+    X = np.concatenate([synth.take.markers, floor[:, None, :]], axis=1)
+    skel, _ = fit_with_report(X, synth.take.rate, [*synth.take.labels, "FLOOR1"])
+    body = skel.marker_map["FLOOR1"].body
+    assert [lab for lab, mm in skel.markers if mm.body == body] == ["FLOOR1"]
+    assert skel.bodies[skel.body_index[body]].parent is None
+    assert not any(body in (j.parent, j.child) for j in skel.joints)
+    seg = dict(zip(synth.truth.marker_labels, synth.truth.marker_segments, strict=True))
+    fitted = {frozenset(lab for lab, mm in skel.markers if mm.body == b.name) for b in skel.bodies}
+    true = {frozenset(lab for lab in synth.take.labels if seg[lab] == s) for s in set(seg.values())}
+    assert fitted == true | {frozenset({"FLOOR1"})}  # the performer's clusters exact
+
+
 def test_joints_the_bundle_held_are_judged_freed() -> None:
     """The bundle adjustment holds a joint that runs astray (on the sparse subject's seed
     1, two trunk joints); the covariances free it again, since running astray is the
