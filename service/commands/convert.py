@@ -3,8 +3,10 @@
 C3D and TRC number frames consecutively, a recording does not have to (a live stream can
 lose frames). Writing a recording with gaps to C3D/TRC therefore fills the missing frame
 numbers with unseen (NaN) frames, so every sample keeps its frame number and time; the
-command says how many it filled. Recordings carry no model outputs (``extra_points``):
-converting C3D -> .mcap drops them, with a warning.
+command says how many it filled. Between C3D and TRC a capture frame keeps its number
+(C3D header frame 261 is TRC ``Frame#`` 261, see :func:`_numbering_shift`). Recordings
+carry no model outputs (``extra_points``): converting C3D -> .mcap drops them, with a
+warning.
 """
 
 from __future__ import annotations
@@ -40,6 +42,21 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--units", default="mm", choices=("mm", "cm", "m"), help="TRC output units")
     p.set_defaults(func=run)
+
+
+def _numbering_shift(src_ext: str, out_ext: str) -> int:
+    """What to add to a take's frame numbers to write them in the other file's numbering.
+
+    A take read from C3D counts frames from 0 as ezc3d does (the header's first frame, 1
+    in C3D's own count, is frame 0), one read from TRC as its ``Frame#`` column does
+    (usually from 1), so the same capture frame differs by one between them: TRC frame 1
+    is C3D header frame 1. A recording's frame numbers are what the stream sent and are
+    written as they are (replay sends a take's numbers unchanged)."""
+    if src_ext == ".c3d" and out_ext == ".trc":
+        return 1
+    if src_ext == ".trc" and out_ext == ".c3d":
+        return -1
+    return 0
 
 
 def contiguous(take: Any) -> tuple[Any, int]:
@@ -124,7 +141,10 @@ def run(args: argparse.Namespace) -> int:
             take, added = contiguous(take)
         except ValueError as exc:
             raise CliError(str(exc)) from None
-        first = int(take.frames[0])
+        first = int(take.frames[0]) + _numbering_shift(src.suffix.lower(), out_ext)
+        if first < 0:  # a TRC counted from 0: C3D counts from 1
+            print("convert: the TRC counts frames from 0, the C3D from 1", file=sys.stderr)
+            first = 0
         try:
             if out_ext == ".c3d":
                 from replay_tools.c3d import write_c3d

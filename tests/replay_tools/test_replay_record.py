@@ -392,6 +392,27 @@ def test_convert_between_recording_c3d_and_trc(tmp_path, capsys) -> None:
 
 
 @pytest.mark.timeout(60)
+def test_convert_between_c3d_and_trc_keeps_the_capture_frame_numbers(tmp_path) -> None:
+    """C3D header frame 261 is TRC ``Frame#`` 261: a take read from C3D counts from 0
+    (ezc3d's count, frame 260) and one read from TRC from the ``Frame#`` column, so the
+    conversion shifts by one each way (it wrote TRC frame 260 and C3D header frame 2 for
+    TRC frame 1)."""
+    from replay_tools.c3d import read_c3d, write_c3d
+    from replay_tools.trc import read_trc
+
+    take = random_walk_take(0.5, 100.0)
+    c3d = tmp_path / "a.c3d"
+    write_c3d(c3d, take.markers, take.labels, take.rate, first_frame=260)
+    assert read_c3d(c3d).frames[0] == 260  # header frame 261
+    trc = tmp_path / "a.trc"
+    assert cli.main(["convert", str(c3d), str(trc)]) == 0
+    assert read_trc(trc).frames[0] == 261
+    back = tmp_path / "b.c3d"
+    assert cli.main(["convert", str(trc), str(back)]) == 0
+    assert read_c3d(back).frames[0] == 260
+
+
+@pytest.mark.timeout(60)
 def test_cli_refuses_bad_flags(tmp_path, capsys) -> None:
     src = tmp_path / "take.mcap"
     R.write_take(src, random_walk_take(0.1))
