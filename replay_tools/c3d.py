@@ -864,7 +864,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     missing = nan | inf | zero | negative
     xyz[missing] = np.nan
 
-    kinds = _classify(labels, params)
+    kinds = classify_points(labels, params)
     kinetic = kinds == "kinetic"
     if kinetic.any():
         names = [labels[i] for i in np.flatnonzero(kinetic)]
@@ -978,11 +978,12 @@ def _first_frame(header: _RawHeader) -> tuple[int, list[str]]:
     return first, notes
 
 
-def _classify(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.str_]:
+def classify_points(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray[np.str_]:
     """Label each point "marker", "positional" (model point) or "kinetic" (angle, force ...).
 
     The parameter lists are authoritative when present; the name rules catch files whose
-    writer dropped them.
+    writer dropped them, and TRC files, which have no lists (:func:`replay_tools.trc.read_trc`
+    calls this with ``params`` empty).
     """
     listed_kinetic = {
         str(s).strip() for g in _KINETIC_GROUPS for s in (_param(params, "POINT", g) or [])

@@ -11,13 +11,20 @@ The format, as written by Cortex, OpenSim, Vicon and others::
     1       0.000  12.3   45.6  78.9   ...
 
 with tabs between cells. Writers differ in the details, and the reader accepts what they do:
-empty cells (missing samples), trailing tabs, rows that stop early when their last markers are
-missing, blank lines, CRLF (and CR CR LF) line ends, mm/cm/m, UTF-16 (as Windows tools write
-it) and byte-order marks. A missing or unknown ``Units`` is inferred from the size of the
-subject (see :func:`replay_tools.c3d.resolve_length_scale`). A last row cut mid-way, as a
-writer that was stopped leaves it, is dropped. Joint centres by name (``LHJC``) go to
-``extra_points``. Each of these is in ``Take.notes``. Anything else (a row with too many
-values, a cell that is not a number, a missing or cut header line) is a
+empty cells (missing samples, as are ``inf`` cells), trailing tabs, rows that stop early when
+their last markers are missing, blank lines, doubled tabs between header values (MATLAB's
+``writeTRCFile``), no X1 Y1 Z1 line, CRLF (and CR CR LF) line ends, mm/cm/m, UTF-16 (as
+Windows tools write it), byte-order marks and no line break after the last row. A missing or
+unknown ``Units`` is inferred from the size of the subject (see
+:func:`replay_tools.c3d.resolve_length_scale`). The header's rate stands unless the Time
+column clearly disagrees with it (not merely printed with few decimals). Rows repeating an
+earlier Frame# are dropped; rows missing between frame numbers come back as frames with
+nothing seen, except in an export of every k-th frame numbered as captured, whose rows are
+consecutive samples. A last row cut mid-way, as a writer that was stopped leaves it, is
+dropped. Model outputs are told by name as in a C3D without its POINT lists: segment points
+(``LFEO``) and joint centres (``LHJC``) go to ``extra_points``; angles, forces, moments and
+powers (``LKneeAngles``) are left out. Each of these is in ``Take.notes``. Anything else (a row
+with too many values, a cell that is not a number, a missing or cut header line) is a
 :class:`ReaderError` naming the line.
 
 TRC has no up-axis metadata: the axes are kept as stored (OpenSim's files are often Y up).
@@ -34,7 +41,6 @@ import codecs
 import io
 import os
 import re
-from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -42,7 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from replay_tools.atomic import atomic_write_bytes
-from replay_tools.c3d import is_positional_output, listing, resolve_length_scale, unique_labels
+from replay_tools.c3d import classify_points, listing, resolve_length_scale, unique_labels
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 
@@ -62,7 +68,13 @@ def _cells(line: str) -> list[str]:
 
 
 def _header_fields(path: Path, lines: list[str]) -> dict[str, str]:
-    """The ``DataRate ... OrigNumFrames`` block (lines 2 and 3) as a key -> value map."""
+    """The ``DataRate ... OrigNumFrames`` block (lines 2 and 3) as a key -> value map.
+
+    Cells pair by position, so that an empty value (a blank ``Units``) stays empty. A line
+    whose empty cells are only doubled separators (MATLAB's widely copied ``writeTRCFile``
+    prints ``'%7.1f\\t\\t%7.1f ...'``) has as many values as names once they are skipped, as
+    OpenSim's TRCFileAdapter skips them; such lines pair without their empty cells.
+    """
     keys = [k.strip() for k in _cells(lines[1])]
     values = [v.strip() for v in _cells(lines[2])]
     if "DataRate" not in keys and "CameraRate" not in keys:
@@ -70,12 +82,21 @@ def _header_fields(path: Path, lines: list[str]) -> dict[str, str]:
             f"{path}: line 2 should name the header fields (DataRate CameraRate NumFrames "
             f"NumMarkers Units ...), got {lines[1][:80]!r}"
         )
+    named = [k for k in keys if k]
+    given = [v for v in values if v]
+    if len(given) == len(named) and _trimmed(keys) != _trimmed(values):
+        keys, values = named, given
     fields = {k: v for k, v in zip(keys, values, strict=False) if k}
     if "NumMarkers" not in keys:
         raise ReaderError(f"{path}: line 2 has no NumMarkers field")
     if not fields.get("NumMarkers"):
         raise ReaderError(f"{path}: line 3 gives no value for NumMarkers")
     return fields
+
+
+def _trimmed(cells: list[str]) -> int:
+    """The number of cells up to the last non-empty one (trailing tabs are not cells)."""
+    return max((i + 1 for i, c in enumerate(cells) if c), default=0)
 
 
 def _number(path: Path, fields: dict[str, str], key: str, line: int) -> float:
@@ -166,20 +187,37 @@ def _split_header(path: Path, raw: bytes) -> tuple[list[str], bytes, str | None]
     return head, parts[_HEADER_LINES], note
 
 
-_NUMBER_SHAPE = re.compile(rb"^[+-]?\d*(?:\.(\d*))?(?:[eE][+-]?(\d+))?$")
+_NUMBER_SHAPE = re.compile(rb"^[+-]?(\d*)(?:\.(\d*))?(?:[eE][+-]?(\d+))?$")
 _LOOK_BACK_ROWS = 20
+# A number cut before its decimal point reads as a tenth (or less) of what it was: a value
+# below this share of the one above it, with fewer digits before the point, was cut there.
+_CUT_MAGNITUDE = 0.15
 
 
 def _number_shape(cell: bytes) -> tuple[int, int] | None:
     """(digits after the point, exponent digits) of a printed number; None for other text.
 
-    Writers print every coordinate with the same format, so a last number with fewer digits
-    than the others of its row (or its column above) was cut while being written.
+    Writers that print every coordinate with the same format (``%.5f``) give every number the
+    same shape, so a last number with fewer digits than the others was cut while being written.
     """
     m = _NUMBER_SHAPE.match(cell)
     if m is None or not any(ch in b"0123456789" for ch in cell):
         return None
-    return len(m.group(1) or b""), len(m.group(2) or b"")
+    return len(m.group(2) or b""), len(m.group(3) or b"")
+
+
+def _significant_digits(cell: bytes) -> int:
+    """Digits of a printed number's mantissa past its leading zeros ("0.0120" has 3)."""
+    mantissa = re.split(rb"[eE]", cell, maxsplit=1)[0]
+    return len(mantissa.lstrip(b"+-").replace(b".", b"").lstrip(b"0"))
+
+
+def _integer_digits(cell: bytes) -> int | None:
+    """Digits before the point past leading zeros ("0.5" has none); None in e-notation."""
+    m = _NUMBER_SHAPE.match(cell)
+    if m is None or m.group(3) is not None:
+        return None
+    return len(m.group(1).lstrip(b"0"))
 
 
 def _rows_above(block: bytes, end: int) -> list[bytes]:
@@ -195,8 +233,26 @@ def _rows_above(block: bytes, end: int) -> list[bytes]:
     return rows
 
 
-def _cut_reason(last: bytes, above: list[bytes], width: int) -> str | None:
-    """Why an unterminated last line looks cut mid-row, or None when it looks whole."""
+def _has_short_rows(block: bytes, width: int) -> bool:
+    """Whether any non-blank line of ``block`` has fewer than ``width`` cells: whether the
+    writer ends a row after its last marker seen (numpy over the bytes, no loop over rows)."""
+    buf = np.frombuffer(block, dtype=np.uint8)
+    ends = np.flatnonzero(buf == 0x0A)
+    starts = np.r_[0, ends[:-1] + 1]
+    tab_pos = np.flatnonzero(buf == 0x09)
+    tabs = np.searchsorted(tab_pos, ends) - np.searchsorted(tab_pos, starts)
+    blank = (ends - starts) == tabs
+    return bool((~blank & (tabs + 1 < width)).any())
+
+
+def _cut_reason(last: bytes, above: list[bytes], width: int, short_rows: bool) -> str | None:
+    """Why an unterminated last line looks cut mid-row, or None when it looks whole.
+
+    A row is cut only where it is incomplete in a way no row of the file is: a row without
+    its line break is otherwise complete. It may be short (its last markers missing) if the
+    writer ends other rows early too, but it must still end where a row can end: after a
+    marker's Z, or after the Time cell when nothing was seen.
+    """
     cells = last.split(b"\t")
     j = max(k for k, c in enumerate(cells) if c)  # the last value written
     value = cells[j].decode("latin-1")[:30]
@@ -206,27 +262,50 @@ def _cut_reason(last: bytes, above: list[bytes], width: int) -> str | None:
         return f"its last cell {value!r} is not a number"
     if j >= 2 and (j - 2) % 3 != 2:
         return f"stops inside marker {(j - 2) // 3 + 1} (after its {'XYZ'[(j - 2) % 3]})"
-    n_above = above[0].count(b"\t") + 1 if above else 0
-    if len(cells) < min(width, n_above):
-        return f"has {len(cells)} cells where the row above has {n_above}"
-    ref = _reference_shape(cells, j, above)
-    if ref is not None and _number_shape(cells[j]) != ref:
+    times_above = [r.split(b"\t", 2)[1:2] for r in above]  # [] or [the Time cell]
+    if j == 0 and any(t and t[0] for t in times_above):
+        return "stops after its Frame# cell where the rows above have a Time"
+    if len(cells) < width and not short_rows:
+        return f"has {len(cells)} cells where every other row has {width}"
+    if _number_looks_cut(cells, j, above):
         return f"its last number {value!r} has fewer digits than the numbers written before it"
     return None
 
 
-def _reference_shape(cells: list[bytes], j: int, above: list[bytes]) -> tuple[int, int] | None:
-    """How cell ``j`` should look: as most other coordinates of its row (writers print every
-    coordinate alike), else as the same column in the nearest row above that has it."""
-    shapes = Counter(_number_shape(c) for c in cells[2:j] if c)
-    shapes.pop(None, None)
-    if shapes:
-        return shapes.most_common(1)[0][0]
-    for row in above:
-        ref = row.split(b"\t")
-        if j < len(ref) and ref[j]:
-            return _number_shape(ref[j])
-    return None
+def _number_looks_cut(cells: list[bytes], j: int, above: list[bytes]) -> bool:
+    """Whether cell ``j``, the last of the row, was cut while being written, judged against
+    the numbers before it: the coordinates of its row and of the rows above (for Frame# and
+    Time, the same column above).
+
+    A writer with one format for every number (``%.5f``, ``%.6e``) gives them all one shape,
+    and a cut number has another. Writers with shortest or ``%g`` printing give each number
+    its own digits, so there a cut number is one with fewer significant digits than any other,
+    one ending in its decimal point, or one cut before its point (a tenth of the value above).
+    """
+    rows = [r.split(b"\t") for r in above]
+    if j >= 2:
+        ref = [c for c in cells[2:j] if c] + [c for r in rows for c in r[2:] if c]
+    else:
+        ref = [r[j] for r in rows if j < len(r) and r[j]]
+    # exact zeros are left out: some writers print a gap as "0" in any format
+    ref = [c for c in ref if _number_shape(c) is not None and c.strip(b"+-0.") != b""]
+    if not ref:
+        return False
+    cell = cells[j]
+    shapes = {_number_shape(c) for c in ref}
+    if len(shapes) == 1:
+        return _number_shape(cell) not in shapes
+    if cell.endswith(b".") and not any(c.endswith(b".") for c in ref):
+        return True
+    if _significant_digits(cell) < min(_significant_digits(c) for c in ref):
+        return True
+    column = next((r[j] for r in rows if j < len(r) and r[j]), None)
+    if column is None or j < 1:
+        return False
+    mine, theirs = _integer_digits(cell), _integer_digits(column)
+    if mine is None or theirs is None or mine >= theirs:
+        return False
+    return abs(float(cell)) < _CUT_MAGNITUDE * abs(float(column))
 
 
 def _drop_cut_row(block: bytes, width: int, first_line: int) -> tuple[bytes, str | None]:
@@ -235,8 +314,8 @@ def _drop_cut_row(block: bytes, width: int, first_line: int) -> tuple[bytes, str
     A writer that is killed leaves a file whose last line has no line break and may stop
     inside a number ("612.34567" cut to "61"), which would read as a wrong coordinate, or
     inside a row, which would read as missing markers. Such a line is dropped when it looks
-    cut: not a number at its end, fewer cells than the row above, or a last number printed
-    with fewer digits than its column above. An unterminated line that looks whole is kept.
+    cut (see :func:`_cut_reason`). An unterminated line that looks whole is kept: many
+    writers (MATLAB scripts, pandas joins) simply end the file without a line break.
     """
     if block.endswith(b"\n"):
         return block, None
@@ -244,7 +323,8 @@ def _drop_cut_row(block: bytes, width: int, first_line: int) -> tuple[bytes, str
     last = block[start:]
     if not last.strip(b"\t"):
         return block, None
-    reason = _cut_reason(last, _rows_above(block, start), width)
+    short_rows = last.count(b"\t") + 1 < width and _has_short_rows(block[:start], width)
+    reason = _cut_reason(last, _rows_above(block, start), width, short_rows)
     if reason is None:
         return block, None
     line = first_line + block.count(b"\n")
@@ -264,11 +344,13 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     Returns
     -------
     Take
-        ``markers`` ``(T, M, 3)`` float64 metres, NaN where a cell is empty (or a marker is
-        exactly (0, 0, 0), which some writers use for gaps); ``frames`` from the ``Frame#``
-        column; ``times`` from the ``Time`` column (``(frame - first) / rate`` where empty);
-        ``rate`` from ``DataRate``. Markers never seen are dropped and repeated labels made
-        unique with ``#2``, as for C3D; each correction is in ``notes``.
+        ``markers`` ``(T, M, 3)`` float64 metres, NaN where a cell is empty or infinite (or
+        a marker is exactly (0, 0, 0), which some writers use for gaps); ``frames`` from the
+        ``Frame#`` column (stepping by k in an export of every k-th frame); ``times`` from
+        the ``Time`` column (``(frame - first) / rate`` where empty); ``rate`` from
+        ``DataRate``, unless the Time column clearly disagrees. Markers never seen are
+        dropped, repeated labels made unique with ``#2`` and model outputs set aside, as
+        for C3D; each correction is in ``notes``.
 
     Raises
     ------
@@ -308,24 +390,32 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         raise ReaderError(
             f"{p}: line 4 names {len(labels)} markers but line 3 says NumMarkers={n_markers}"
         )
-    coord_cells = _cells(head[4])
-    # tab-separated files leave the Frame#/Time cells empty; whitespace splitting drops them
-    coord_cells = coord_cells[2:] if "\t" in head[4] else coord_cells
-    n_coords = sum(1 for c in coord_cells if c.strip())
-    if n_coords != 3 * n_markers:
-        raise ReaderError(
-            f"{p}: line 5 names {n_coords} coordinates (X1 Y1 Z1 ...), expected "
-            f"3 x {n_markers} markers = {3 * n_markers}"
-        )
+    first_line = _HEADER_LINES + 1  # of the data rows
+    coord_note = None
+    if _is_data_row(head[4]):
+        # some writers leave the X1 Y1 Z1 line out: line 5 is then the first row of data
+        block = head[4].encode("utf-8") + b"\n" + block
+        first_line = _HEADER_LINES
+        coord_note = "header: no X1 Y1 Z1 line; line 5 is a row of data and read as the first"
+    else:
+        coord_cells = _cells(head[4])
+        # tab-separated files leave the Frame#/Time cells empty; whitespace splitting drops them
+        coord_cells = coord_cells[2:] if "\t" in head[4] else coord_cells
+        n_coords = sum(1 for c in coord_cells if c.strip())
+        if n_coords != 3 * n_markers:
+            raise ReaderError(
+                f"{p}: line 5 names {n_coords} coordinates (X1 Y1 Z1 ...), expected "
+                f"3 x {n_markers} markers = {3 * n_markers}"
+            )
 
     width = 2 + 3 * n_markers
     block, spaced = _normalised(block)
-    block, cut_note = _drop_cut_row(block, width, first_line=_HEADER_LINES + 1)
-    data, line_no = _parse_rows(p, block, width, _HEADER_LINES + 1, spaced)
-    notes = [n for n in (encoding_note, label_note, cut_note) if n]
+    block, cut_note = _drop_cut_row(block, width, first_line)
+    data, line_no = _parse_rows(p, block, width, first_line, spaced)
+    notes = [n for n in (encoding_note, label_note, coord_note, cut_note) if n]
     frames_f, times, xyz = data[:, 0], data[:, 1], data[:, 2:].reshape(-1, n_markers, 3)
 
-    bad_frame = np.isnan(frames_f) | (frames_f != np.round(frames_f))
+    bad_frame = ~np.isfinite(frames_f) | (frames_f != np.round(frames_f))
     if bad_frame.any():
         k = int(np.flatnonzero(bad_frame)[0])
         raise ReaderError(
@@ -337,12 +427,15 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         notes.append(
             f"frames: header says NumFrames={declared_frames}, file has {len(frames)} rows"
         )
-    rate, rate_note, seconds = _rate_from_times(rate, rate_key, frames, times)
-    if rate_note:
-        notes.append(rate_note)
+    times = np.where(np.isfinite(times), times, np.nan)  # an infinite time is no time
+    frames, times, xyz, repeat_note = _drop_repeated_frames(frames, times, xyz)
+    camera_rate = _optional_number(fields.get("CameraRate"))
+    step, step_note = _sample_step(rate, camera_rate, frames, times)
+    rate, rate_note, seconds = _rate_from_times(rate, rate_key, (frames - frames[0]) // step, times)
+    notes += [n for n in (repeat_note, step_note, rate_note) if n]
     if not seconds:  # recomputed from Frame# and the rate below
         times = np.full_like(times, np.nan)
-    frames, times, xyz, gap_note = _fill_missing_rows(frames, times, xyz)
+    frames, times, xyz, gap_note = _fill_missing_rows(frames, times, xyz, step)
     if gap_note:
         notes.append(gap_note)
     if np.isnan(times).any():
@@ -350,21 +443,43 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         # on the file's own clock: from the first row that has a time, else from zero
         known = np.flatnonzero(~fill)
         t0, f0 = (times[known[0]], frames[known[0]]) if known.size else (0.0, frames[0])
-        times = np.where(fill, t0 + (frames - f0) / rate, times)
+        times = np.where(fill, t0 + (frames - f0) / (step * rate), times)
         notes.append(f"times: {int(fill.sum())} empty Time cells computed from Frame# and rate")
 
-    nan = np.isnan(xyz)
-    partial = nan.any(axis=2) & ~nan.all(axis=2)
+    labels, label_notes = unique_labels(labels)
+    notes += label_notes
+    # Model outputs by name, by the rule of the C3D reader (for a C3D without its POINT
+    # lists): a TRC converted from a Plug-in Gait C3D carries them all as points.
+    kinds = classify_points(labels, {})
+    kinetic = kinds == "kinetic"
+    if kinetic.all():
+        raise ReaderError(
+            f"{p}: no marker trajectories: all {len(labels)} columns are model outputs by name "
+            f"(angles, forces, moments, powers): {listing(labels)}"
+        )
+    if kinetic.any():
+        gone = [s for s, k in zip(labels, kinetic, strict=True) if k]
+        notes.append(
+            f"model outputs: excluded {len(gone)} non-positional points (angles, forces, "
+            f"moments, powers): {listing(gone)}"
+        )
+        xyz = xyz[:, ~kinetic]
+        labels = [s for s, k in zip(labels, kinetic, strict=True) if not k]
+        kinds = kinds[~kinetic]
+
+    unseen = ~np.isfinite(xyz)  # empty cells (NaN) and inf, as the C3D reader reads them
+    infinite = np.isinf(xyz).any(axis=2)
+    partial = unseen.any(axis=2) & ~unseen.all(axis=2)
     zero = (xyz == 0.0).all(axis=2)
-    missing = nan.any(axis=2) | zero
+    missing = unseen.any(axis=2) | zero
     xyz[missing] = np.nan
+    if infinite.any():
+        notes.append(f"gaps: {int(infinite.sum())} samples stored as infinite set to NaN")
     if partial.any():
         notes.append(f"gaps: {int(partial.sum())} samples with only some coordinates set to NaN")
     if zero.any():
         notes.append(f"gaps: {int(zero.sum())} samples stored as exact (0,0,0) set to NaN")
 
-    labels, label_notes = unique_labels(labels)
-    notes += label_notes
     never = missing.all(axis=0)
     if never.all():
         raise ReaderError(f"{p}: no marker is ever seen (every cell is empty or zero)")
@@ -375,10 +490,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         )
         xyz = xyz[:, ~never]
         labels = [s for s, n in zip(labels, never, strict=True) if not n]
+        kinds = kinds[~never]
 
-    # joint centres exported beside the markers (LHJC, RKneeJointCentre ...): model
-    # outputs by name, as in a C3D without its POINT:MODELED list
-    model = np.array([is_positional_output(s) for s in labels], bool)
+    # segment points and joint centres exported beside the markers (LFEO, LHJC ...)
+    model = kinds == "positional"
     if model.all():
         model[:] = False  # nothing else to fit: keep them, the user asked for these
     units = fields.get("Units") or None  # missing or empty: inferred from the data
@@ -389,7 +504,10 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     extra = {s: np.ascontiguousarray(xyz[:, j] * factor) for j, s in enumerate(labels) if model[j]}
     if extra:
         names = listing(list(extra))
-        notes.append(f"model outputs: {len(extra)} joint centres moved to extra_points: {names}")
+        notes.append(
+            f"model outputs: {len(extra)} segment points and joint centres moved to "
+            f"extra_points: {names}"
+        )
     return Take(
         markers=np.ascontiguousarray(xyz[:, ~model] * factor, dtype=np.float64),
         labels=tuple(s for s, m in zip(labels, model, strict=True) if not m),
@@ -402,36 +520,172 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     )
 
 
+def _is_data_row(line: str) -> bool:
+    """Whether a header line is a row of numbers (Frame#, Time, coordinates) rather than
+    the X1 Y1 Z1 names that should stand there."""
+    cells = [c.strip() for c in _cells(line) if c.strip()]
+    if len(cells) < 2:
+        return False
+    try:
+        [float(c) for c in cells]
+    except ValueError:
+        return False
+    return True
+
+
+def _optional_number(text: str | None) -> float | None:
+    """A header value as a number, or None where it is missing or not a number."""
+    try:
+        return float(text) if text else None
+    except ValueError:
+        return None
+
+
+def _drop_repeated_frames(
+    frames: NDArray[np.int64], times: NDArray[np.float64], xyz: NDArray[np.float64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], str | None]:
+    """The rows without those whose Frame# an earlier row already has, and a note.
+
+    Takes exported in overlapping parts and joined (frames 291-300 at the end of one part
+    and the start of the next), or a writer that appended over itself, repeat frames; kept,
+    the motion would run back in time. The first row of each frame is kept, in file order.
+    """
+    _, first = np.unique(frames, return_index=True)
+    if first.size == frames.size:
+        return frames, times, xyz, None
+    keep = np.sort(first)
+    n = frames.size - keep.size
+    return (
+        frames[keep],
+        times[keep],
+        xyz[keep],
+        (
+            f"frames: dropped {n} rows whose Frame# an earlier row already has (overlapping "
+            "or repeated rows); the first row of each frame is kept"
+        ),
+    )
+
+
+def _sample_step(
+    rate: float,
+    camera_rate: float | None,
+    frames: NDArray[np.int64],
+    times: NDArray[np.float64],
+) -> tuple[int, str | None]:
+    """How many capture frames one sample spans (1 but for decimated exports), and a note.
+
+    An export of every k-th frame that keeps the capture frame numbers (Frame# 1, 3, 5 ...
+    under a DataRate of 60 from a 120 Hz capture) has rows one sample apart: the Time column
+    steps by 1 / DataRate per row (or, without times, CameraRate is k times DataRate).
+    Read by their frame numbers they would be every other frame of a 120 Hz take, half of
+    it empty. Where every Frame# step is a multiple of k > 1 and the clock agrees with one
+    row per sample, the rows are consecutive samples; otherwise frame numbers count samples.
+    """
+    if frames.size < 2:
+        return 1, None
+    d = np.diff(frames)
+    if not (d > 0).all():
+        return 1, None
+    k = int(np.gcd.reduce(d))
+    if k == 1:
+        return 1, None
+    ok = np.isfinite(times)
+    if ok.sum() >= _MIN_TIMES:
+        one_per_sample = _header_agrees(rate, ((frames - frames[0]) // k)[ok], times[ok])
+        evidence = "the Time column"
+    else:
+        one_per_sample = (
+            camera_rate is not None and abs(camera_rate / (k * rate) - 1.0) <= _RATE_TOLERANCE
+        )
+        evidence = f"CameraRate {camera_rate:g} Hz" if camera_rate is not None else ""
+    if not one_per_sample:
+        return 1, None
+    return k, (
+        f"frames: Frame# steps by {k} (one capture frame in {k} exported, numbered as "
+        f"captured) while {evidence} steps by one sample at {rate:g} Hz: rows read as "
+        "consecutive samples, the frame numbers kept"
+    )
+
+
 _RATE_TOLERANCE = 0.01  # header rate and Time column may differ by rounding, not more
 _PLAUSIBLE_RATE_HZ = (1.0, 20_000.0)  # a Time column implying a rate outside is not seconds
 _MAX_FILL_RATIO = 10  # absent rows filled only up to this many times the rows present
+_MIN_TIMES = 3  # Time cells needed to judge the header's rate by
+_MAX_TIME_DECIMALS = 9
+
+
+def _printed_step(values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The step of each value's last printed decimal (0.001 for "1.234"), 0 where unknown.
+
+    The file's text is gone once parsed, but a decimal number comes back as the nearest
+    double, so the fewest decimals that give it back are those printed (or fewer, for a
+    value that ends in zeros: a coarser step, which only makes its cell more lenient). This
+    follows ``%.3f`` and ``%g`` alike (6 significant digits leave 3 decimals past 100 s).
+    """
+    step = np.zeros(values.shape)
+    todo = np.isfinite(values)
+    for d in range(_MAX_TIME_DECIMALS + 1):
+        scaled = values * 10.0**d
+        exact = todo & (np.abs(scaled - np.round(scaled)) <= 1e-9 + 1e-15 * np.abs(scaled))
+        step[exact] = 10.0**-d
+        todo &= ~exact
+    return step
+
+
+def _median_step(samples: NDArray[np.int64], times: NDArray[np.float64]) -> float | None:
+    """The Time advance per sample, or None: the median over pairs of rows half the take
+    apart. A median is not thrown by a stray time, and over so many samples the printing
+    is too fine to skew it (neighbouring rows printed to 3 decimals at 120 Hz step by 0.008
+    or 0.009 s, whose median is 125 Hz)."""
+    lag = max(1, samples.size // 2)
+    ds = (samples[lag:] - samples[:-lag]).astype(np.float64)
+    dt = times[lag:] - times[:-lag]
+    forward = ds > 0
+    if not forward.any():
+        return None
+    per = float(np.median(dt[forward] / ds[forward]))
+    return per if np.isfinite(per) and per > 0 else None
+
+
+def _header_agrees(rate: float, samples: NDArray[np.int64], times: NDArray[np.float64]) -> bool:
+    """Whether the Time cells (all finite) agree with ``samples / rate`` on some clock.
+
+    They agree when one start time puts every row within half its printed step (times
+    printed to 0.01 s at 120 Hz round by up to 5 ms) or within half a sample (jitter) of
+    its sample time: what a column printed from that rate looks like, however coarsely. Or
+    when the median step per sample is within rounding of ``1 / rate``: a clock that drifts
+    (times accumulated in float32) but ticks at that rate, or jitters more than that.
+    """
+    tol = np.maximum(0.5 * _printed_step(times), 0.5 / rate) + 1e-9 * (1.0 + np.abs(times))
+    offset = times - samples / rate
+    if float(np.max(offset - tol)) <= float(np.min(offset + tol)):
+        return True
+    per = _median_step(samples, times)
+    return per is not None and abs(1.0 / (per * rate) - 1.0) <= _RATE_TOLERANCE
 
 
 def _rate_from_times(
-    rate: float, key: str, frames: NDArray[np.int64], times: NDArray[np.float64]
+    rate: float, key: str, samples: NDArray[np.int64], times: NDArray[np.float64]
 ) -> tuple[float, str | None, bool]:
-    """The frame rate, from the Time column where it disagrees with the header; a note;
-    and whether the Time column is in seconds at all.
+    """The frame rate, from the Time column where it clearly disagrees with the header; a
+    note; and whether the Time column is in seconds at all.
 
     The Time cells are written row by row with the data; the header's rate is one number
     that an editor or a resampling script may leave stale (a DataRate of 12 over rows
-    1/120 s apart). Where they differ by more than rounding the rows win, with a note.
+    1/120 s apart). The header stands wherever the Time column agrees with it to within the
+    column's own rounding (see :func:`_header_agrees`); where the rows clearly disagree they
+    win, with a note. ``samples`` is each row's sample number from the first.
     """
     ok = np.isfinite(times)
-    if ok.sum() < 3:
+    if ok.sum() < _MIN_TIMES:
         return rate, None, True
-    df = np.diff(frames[ok]).astype(np.float64)
-    dt = np.diff(times[ok])
-    step = df > 0
-    if not step.any():
+    s, t = samples[ok], times[ok]
+    if _header_agrees(rate, s, t):
         return rate, None, True
-    per_frame = float(np.median(dt[step] / df[step]))
-    if not (np.isfinite(per_frame) and per_frame > 0):
+    per_frame = _median_step(s, t)
+    if per_frame is None:
         return rate, None, True
-    implied = 1.0 / per_frame
-    if abs(implied / rate - 1.0) <= _RATE_TOLERANCE:
-        return rate, None, True
-    if not _PLAUSIBLE_RATE_HZ[0] <= implied <= _PLAUSIBLE_RATE_HZ[1]:
+    if not _PLAUSIBLE_RATE_HZ[0] <= 1.0 / per_frame <= _PLAUSIBLE_RATE_HZ[1]:
         # a Time column in other units (ms, frame numbers): the header stays
         return (
             rate,
@@ -441,6 +695,7 @@ def _rate_from_times(
             ),
             False,
         )
+    implied = 1.0 / per_frame
     near = round(implied)
     implied = float(near) if near > 0 and abs(implied / near - 1.0) < 1e-3 else implied
     return (
@@ -454,21 +709,22 @@ def _rate_from_times(
 
 
 def _fill_missing_rows(
-    frames: NDArray[np.int64], times: NDArray[np.float64], xyz: NDArray[np.float64]
+    frames: NDArray[np.int64], times: NDArray[np.float64], xyz: NDArray[np.float64], step: int
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], str | None]:
     """Rows absent from the file (Frame# jumps: an exporter that skips frames with nothing
     seen, or rows deleted by hand) come back as frames with nothing seen, so that frame k
-    of the take is ``k / rate`` after the first: the fit assumes evenly spaced frames."""
+    of the take is ``k / rate`` after the first: the fit assumes evenly spaced frames.
+    ``step`` is the Frame# advance of one sample (see :func:`_sample_step`)."""
     if frames.size < 2:
         return frames, times, xyz, None
     d = np.diff(frames)
-    if not (d > 0).all() or (d == 1).all():
+    if not (d > 0).all() or (d == step).all():
         return frames, times, xyz, None
-    span = int(frames[-1] - frames[0]) + 1
+    span = int(frames[-1] - frames[0]) // step + 1
     if span > _MAX_FILL_RATIO * frames.size:
         return frames, times, xyz, None
-    full = np.arange(frames[0], frames[-1] + 1, dtype=np.int64)
-    at = frames - frames[0]
+    full = frames[0] + step * np.arange(span, dtype=np.int64)
+    at = (frames - frames[0]) // step
     out = np.full((span, *xyz.shape[1:]), np.nan)
     out[at] = xyz
     t = np.full(span, np.nan)

@@ -528,3 +528,242 @@ def test_rows_missing_from_the_file_come_back_as_frames_not_seen(tmp_path: Path)
     np.testing.assert_allclose(take.markers[5, 0], [6, 2, 3])
     np.testing.assert_allclose(take.times, np.arange(7) / 50.0, atol=1e-9)
     assert any("2 frame numbers have no row" in n for n in take.notes)
+
+
+# --------------------------------------------------------------------------------------------
+# Reader fuzzing: frame rate, last rows, model outputs, header variants, frame numbering
+# --------------------------------------------------------------------------------------------
+
+
+def _rows(frames: np.ndarray, times: list[str]) -> str:
+    """Rows of two markers in metres (the first moving along Z) with the given Time cells."""
+    return "".join(
+        f"{f}\t{t}\t1\t2\t{3 + 0.01 * k:.5f}\t4\t5\t6\n"
+        for k, (f, t) in enumerate(zip(frames, times, strict=True))
+    )
+
+
+@pytest.mark.parametrize(
+    ("rate", "fmt", "first"),
+    [
+        (60, "%.6f", 258),  # OpenSim's walk files: (frame - 1) / 60 rounded to 1 ms
+        (120, "%.3f", 1),
+        (120, "%.2f", 1),
+        (150, "%.3f", 1),
+        (240, "%.3f", 1),
+        (120, "%g", 12001),  # 6 significant digits: 3 decimals past 100 s
+    ],
+)
+def test_a_time_column_printed_with_few_decimals_keeps_the_header_rate(
+    tmp_path: Path, rate: int, fmt: str, first: int
+) -> None:
+    """Rounding to 1 ms makes 1/120 s steps of 0.008 and 0.009 s, whose median is 125 Hz:
+    the header's rate stands wherever the column agrees with it to its own precision."""
+    frames = first + np.arange(200)
+    t = np.round((frames - 1) / rate, 3) if first == 258 else (frames - 1) / rate
+    cells = [fmt % x for x in t]
+    path = tmp_path / "r.trc"
+    path.write_text(HEADER.format(rate=rate, frames=200, units="m") + _rows(frames, cells))
+    take = read_trc(path)
+    assert take.rate == rate, take.notes
+    assert not any(n.startswith("rate") for n in take.notes), take.notes
+    np.testing.assert_array_equal(take.times, [float(c) for c in cells])  # the file's clock
+
+
+def test_a_stale_header_rate_gives_way_to_coarse_times_at_their_rate(tmp_path: Path) -> None:
+    """Where the Time column clearly disagrees, its rate is read over the take, not from
+    steps between neighbours that rounding skews (0.008 / 0.009 s: 125 Hz)."""
+    frames = 1 + np.arange(200)
+    path = tmp_path / "r.trc"
+    rows = _rows(frames, [f"{(f - 1) / 120:.3f}" for f in frames])
+    path.write_text(HEADER.format(rate=12, frames=200, units="m") + rows)
+    take = read_trc(path)
+    assert take.rate == 120.0
+    assert any("DataRate is 12 Hz" in n and "120 Hz used" in n for n in take.notes)
+
+
+@pytest.mark.parametrize("clock", ["jitter", "float32"])
+def test_a_jittered_or_drifting_time_column_keeps_the_header_rate(
+    tmp_path: Path, clock: str
+) -> None:
+    """Times that jitter by 0.5 ms, or drift as a float32 clock rounds each step, still tick
+    at the header's rate: neither is a different rate."""
+    frames = 1 + np.arange(600)
+    if clock == "jitter":
+        t = (frames - 1) / 120 + np.random.default_rng(0).normal(0, 0.0005, frames.size)
+    else:  # a writer adding float32(1/120) to a float32 clock from 500 s on
+        steps = np.r_[np.float32(500), np.full(frames.size - 1, np.float32(1 / 120))]
+        t = np.cumsum(steps, dtype=np.float32).astype(np.float64)
+    path = tmp_path / "r.trc"
+    path.write_text(
+        HEADER.format(rate=120, frames=600, units="m") + _rows(frames, [f"{x:.6f}" for x in t])
+    )
+    take = read_trc(path)
+    assert take.rate == 120.0 and not any(n.startswith("rate") for n in take.notes)
+
+
+def _printed_rows(markers: np.ndarray, number: str, short: bool = False) -> str:
+    """Rows of ``markers`` (mm) printed as ``%g`` or shortest repr, NaN as empty cells (and
+    cut off after the last marker seen when ``short``), without a line break at the end."""
+    rows = []
+    for k, frame in enumerate(markers):
+        cells = [str(k + 1), repr(k / 100) if number == "repr" else f"{k / 100:g}"]
+        for x in frame.ravel() * 1000:
+            cells.append("" if np.isnan(x) else repr(float(x)) if number == "repr" else f"{x:g}")
+        while short and cells[-1] == "":
+            cells.pop()
+        rows.append("\t".join(cells))
+    return "\n".join(rows)
+
+
+@pytest.mark.parametrize("number", ["%g", "repr"])
+def test_a_complete_last_row_without_line_break_is_kept_in_any_number_format(
+    tmp_path: Path, number: str
+) -> None:
+    """MATLAB's %g and Python's repr print each number with its own digits: a last number
+    with fewer decimals than the one before it is not cut for that."""
+    markers = _walk(30, 4, seed=3)
+    path = tmp_path / "g.trc"
+    header = HEADER.replace("\tLASI\t\t\tRASI\t\t", "\tA\t\t\tB\t\t\tC\t\t\tD\t\t")
+    header = header.replace("Z2\n", "Z2\tX3\tY3\tZ3\tX4\tY4\tZ4\n")
+    path.write_text(
+        header.format(rate=100, frames=30, units="mm").replace("\t2\tmm", "\t4\tmm")
+        + _printed_rows(markers, number)
+    )
+    take = read_trc(path)
+    assert take.n_frames == 30 and not any("truncated" in n for n in take.notes), take.notes
+    np.testing.assert_allclose(take.markers, markers, atol=1e-8, rtol=1e-5)
+    text = path.read_bytes()
+    start = text.rfind(b"\n") + 1
+    for cut in range(start + 1, len(text)):  # every cut is dropped or reads within 1 mm
+        path.write_bytes(text[:cut])
+        cut_take = read_trc(path)
+        if cut_take.n_frames == 30:
+            seen = ~np.isnan(cut_take.markers[-1])
+            assert seen.all(), text[start:cut]
+            np.testing.assert_allclose(cut_take.markers[-1], markers[-1], atol=1e-3, rtol=0)
+
+
+def test_a_short_last_row_is_kept_where_the_writer_ends_rows_early(tmp_path: Path) -> None:
+    """Its last markers missing, the last row ends after the last one seen, as other rows
+    of the file do: it is a short row like theirs, not a cut one."""
+    markers = _walk(20, 2, seed=5)
+    markers[7, 1] = np.nan  # row 7 ends after LASI
+    markers[-1, 1] = np.nan  # and so does the last row
+    path = tmp_path / "s.trc"
+    path.write_text(
+        HEADER.format(rate=100, frames=20, units="mm") + _printed_rows(markers, "%g", short=True)
+    )
+    take = read_trc(path)
+    assert take.n_frames == 20 and not any("truncated" in n for n in take.notes), take.notes
+    assert np.isnan(take.markers[-1, 1]).all() and not np.isnan(take.markers[-1, 0]).any()
+
+
+def test_plug_in_gait_outputs_are_left_out_of_the_markers(tmp_path: Path) -> None:
+    """A TRC converted from a Plug-in Gait C3D carries its angles, moments, powers, forces
+    and segment points as points: told apart by name, by the C3D reader's rule."""
+    rng = np.random.default_rng(0)
+    labels = ["LASI", "LHipAngles", "LKneeMoment", "LAnklePower", "LGroundReactionForce"]
+    labels += ["LFEO", "LFEA", "LFEL", "LFEP", "RASI", "C7"]
+    X = rng.uniform(-0.5, 0.5, (30, len(labels), 3)) + np.array([0.0, 0.0, 1.0])
+    path = tmp_path / "pig.trc"
+    write_trc(path, X, labels, 100.0)
+    take = read_trc(path)
+    assert take.labels == ("LASI", "RASI", "C7")
+    assert set(take.extra_points) == {"LFEO", "LFEA", "LFEL", "LFEP"}
+    np.testing.assert_allclose(take.markers[:, 2], X[:, 10], atol=1e-7)
+    assert any("excluded 4 non-positional points" in n for n in take.notes), take.notes
+    assert any("4 segment points and joint centres moved" in n for n in take.notes)
+
+
+def test_header_values_separated_by_double_tabs(tmp_path: Path) -> None:
+    """MATLAB's writeTRCFile prints '%7.1f\\t\\t%7.1f\\t\\t%7d ...': the empty cells are
+    separators, skipped as OpenSim's TRCFileAdapter skips them."""
+    values = f"{60:7.1f}\t\t{60:7.1f}\t\t{2:7d}\t\t{2:7d}\t\t mm\t{60:7.1f}\t{1:7d}\t{2:7d}"
+    lines = HEADER.format(rate=60, frames=2, units="mm").split("\n")
+    lines[2] = values
+    path = tmp_path / "matlab.trc"
+    path.write_text("\n".join(lines) + "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.01667\t1\t2\t3\t4\t5\t6\n")
+    take = read_trc(path)
+    assert take.rate == 60.0 and take.labels == ("LASI", "RASI")
+    np.testing.assert_allclose(take.markers[0], [[0.001, 0.002, 0.003], [0.004, 0.005, 0.006]])
+    assert not any("units" in n and "inferred" in n for n in take.notes), take.notes
+
+
+def test_infinite_cells_are_missing(tmp_path: Path) -> None:
+    rows = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.01\tinf\tinf\tinf\t4\t5\t6\n3\t0.02\t1\t-inf\t3\t4\t5\t6\n"
+    take = read_trc(_trc(tmp_path / "inf.trc", rows, units="m"))
+    assert np.isnan(take.markers[1:, 0]).all() and not np.isnan(take.markers[:, 1]).any()
+    assert any("2 samples stored as infinite" in n for n in take.notes), take.notes
+
+
+def test_a_file_without_the_coordinate_line_keeps_its_first_row(tmp_path: Path) -> None:
+    # no X1 Y1 Z1 line, no blank line: line 5 is the first row
+    header = "".join(HEADER.format(rate=100, frames=3, units="m").splitlines(True)[:4])
+    rows = "1\t0\t1\t2\t3\t4\t5\t6\n2\t0.01\t1\t2\t3.5\t4\t5\t6\n3\t0.02\t1\t2\t4\t4\t5\t6\n"
+    path = tmp_path / "nocoord.trc"
+    path.write_text(header + rows)
+    take = read_trc(path)
+    np.testing.assert_array_equal(take.frames, [1, 2, 3])
+    np.testing.assert_allclose(take.markers[:, 0, 2], [3, 3.5, 4])
+    assert any("no X1 Y1 Z1 line" in n for n in take.notes), take.notes
+    with pytest.raises(ReaderError, match=r"line 7, cell 4 .*'abc' is not a number"):
+        path.write_text(header + rows.replace("\t2\t4", "\tabc\t4"))
+        read_trc(path)  # lines still numbered as in the file
+
+
+def test_repeated_frame_rows_are_dropped_keeping_the_first(tmp_path: Path) -> None:
+    """Frames 4-5 written twice (an export joined from overlapping parts)."""
+    frames = np.r_[1:6, 4:9]
+    rows = "".join(
+        f"{f}\t{(f - 1) / 50:.4f}\t1\t2\t{f + (10 if i >= 5 else 0)}\t4\t5\t6\n"
+        for i, f in enumerate(frames)
+    )
+    take = read_trc(_trc(tmp_path / "dup.trc", rows, rate=50, frames=10, units="m"))
+    np.testing.assert_array_equal(take.frames, np.arange(1, 9))
+    np.testing.assert_allclose(take.markers[:, 0, 2], [1, 2, 3, 4, 5, 16, 17, 18])
+    np.testing.assert_allclose(take.times, np.arange(8) / 50, atol=1e-9)
+    assert any("dropped 2 rows whose Frame# an earlier row" in n for n in take.notes)
+
+
+@pytest.mark.parametrize(("k", "rate"), [(2, 60), (20, 6)])
+def test_every_kth_frame_numbered_as_captured_is_read_at_the_data_rate(
+    tmp_path: Path, k: int, rate: int
+) -> None:
+    """Frame# 1, 3, 5 ... of a 120 Hz capture exported at 60 Hz: the Time column steps by
+    1/60 s a row, so the rows are consecutive samples, not every other frame of 120 Hz."""
+    frames = 1 + k * np.arange(12)
+    path = tmp_path / "dec.trc"
+    rows = _rows(frames, [f"{j / rate:.5f}" for j in range(12)])
+    path.write_text(HEADER.format(rate=rate, frames=12, units="m") + rows)
+    take = read_trc(path)
+    assert take.rate == rate and take.n_frames == 12 and not np.isnan(take.markers).any()
+    np.testing.assert_array_equal(take.frames, frames)
+    np.testing.assert_allclose(take.times, np.arange(12) / rate, atol=1e-5)
+    assert any(f"Frame# steps by {k}" in n for n in take.notes), take.notes
+
+
+def test_every_other_frame_with_a_sample_missing_and_no_times(tmp_path: Path) -> None:
+    """Without times, CameraRate twice DataRate says the same; a sample without its row
+    (Frame# 7 absent) comes back as one sample with nothing seen."""
+    frames = np.array([1, 3, 5, 9, 11])
+    lines = HEADER.format(rate=60, frames=5, units="m").split("\n")
+    lines[2] = "60\t120\t5\t2\tm\t60\t1\t5"
+    path = tmp_path / "dec.trc"
+    path.write_text("\n".join(lines) + _rows(frames, [""] * 5))
+    take = read_trc(path)
+    assert take.rate == 60.0
+    np.testing.assert_array_equal(take.frames, [1, 3, 5, 7, 9, 11])
+    assert np.isnan(take.markers[3]).all() and not np.isnan(take.markers[[0, 1, 2, 4, 5]]).any()
+    np.testing.assert_allclose(take.times, np.arange(6) / 60, atol=1e-12)
+    assert any("CameraRate 120 Hz" in n for n in take.notes), take.notes
+
+
+def test_frame_numbers_stepping_by_two_on_the_capture_clock_stay_frames(tmp_path: Path) -> None:
+    """Frame# 1, 3, 5 with times (frame - 1) / 120 under a DataRate of 120: frames every
+    other of which has no row, filled as before (the clock ticks per frame, not per row)."""
+    frames = 1 + 2 * np.arange(6)
+    rows = _rows(frames, [f"{(f - 1) / 120:.6f}" for f in frames])
+    take = read_trc(_trc(tmp_path / "gap.trc", rows, rate=120, frames=6, units="m"))
+    assert take.rate == 120.0 and take.n_frames == 11
+    assert not any("steps by" in n for n in take.notes), take.notes
