@@ -82,6 +82,15 @@ def summary(skel: Skeleton, report: FitReport) -> str:
         )
     if report.cut_edges:
         lines.append(f"spanning-tree edges cut as implausible: {report.cut_edges}")
+    jointed = {b for j in skel.joints for b in (j.parent, j.child)}
+    alone = [b for b in skel.bodies if b.name not in jointed]
+    if alone and len(skel.bodies) > 1:
+        # a tree of one body: a floor or prop marker, or a segment no joint tied in
+        lines.append(
+            "bodies joined to nothing (a reference or prop marker, or a segment whose joint "
+            "the take did not show): "
+            + ", ".join(f"{b.name} ({' '.join(b.markers)})" for b in alone)
+        )
     return "\n".join(lines)
 
 

@@ -91,6 +91,32 @@ def test_fit_sets_unlabelled_trajectories_aside_unless_asked(chain_c3d, tmp_path
     assert "*7" in Skeleton.load(tmp_path / "b.json").marker_labels
 
 
+def test_fit_names_a_marker_on_no_segment(chain_c3d, tmp_path, capsys) -> None:
+    """A still reference marker beside the rods (a floor marker): the fit ends, the marker
+    is a body of its own, and the summary says it is joined to nothing."""
+    import numpy as np
+
+    from replay_tools.take import load_take
+    from replay_tools.trc import write_trc
+
+    take = load_take(chain_c3d)
+    T = take.markers.shape[0]
+    floor = np.array([1.0, 0.5, 0.0]) + np.random.default_rng(0).normal(0, 0.0002, (T, 3))
+    trc = tmp_path / "with_floor.trc"
+    write_trc(
+        trc,
+        np.concatenate([take.markers, floor[:, None]], axis=1),
+        [*take.labels, "FLOOR"],
+        take.rate,
+    )
+    assert main(["fit", str(trc), "--out", str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert "4 bodies, 2 joints" in out and "2 tree(s)" in out
+    line = next(x for x in out.splitlines() if x.startswith("bodies joined to nothing"))
+    assert "(FLOOR)" in line
+    assert Skeleton.load(tmp_path / "a.json").marker_map["FLOOR"].body in line
+
+
 def test_fit_sets_a_noisy_marker_aside_unless_asked(chain_c3d, tmp_path, capsys) -> None:
     """One rod marker with 5 mm of noise (the rest 0.5 mm), written to a real TRC: the
     summary names it as too noisy; ``--keep-noisy`` fits it."""
