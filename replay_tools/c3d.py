@@ -105,6 +105,7 @@ _NEIGHBOUR_GAP_M = (0.05, 0.5)
 # the exporter's default on centimetres: 9 mm; "cm" on millimetres: 0.9 m) lands outside.
 _BELIEVED_NEIGHBOUR_M = (0.012, 0.6)
 _WHOLE_BODY_MARKERS = 20  # a full-body set (more than a hand's): its spacing can be judged
+_SIZED_MARKERS = 6  # a sparse set (12 markers on a person) is sized, for a note only
 _EXTENT_PERCENTILE = 5.0  # the box spans percentiles 5-95 of the markers seen in a frame
 _SCALE_FRAMES = 400  # frames sampled to measure the subject
 _SCALE_PAIRS = 1_000_000  # marker pairs measured at most (memory: 8 bytes each, a few arrays)
@@ -176,17 +177,18 @@ def resolve_length_scale(
             # ... and the markers' spacing on the subject is that of markers on a body: a
             # unit off by 10 (cm and mm) keeps the volume possible but not the spacing
             # (judged on a full marker set only: a few markers say little about spacing)
-            whole = _n_seen_markers(xyz) >= _WHOLE_BODY_MARKERS
-            scale = _subject_scale(xyz) if whole else None
+            n_seen = _n_seen_markers(xyz)
+            whole = n_seen >= _WHOLE_BODY_MARKERS
+            # the size alone is noted from a sparse set on, not judged: a hand is that small
+            sized = _subject_scale(xyz) if n_seen >= _SIZED_MARKERS else None
+            scale = sized if whole else None
             gap = None if scale is None else scale.neighbour * factor
             lo, hi = _BELIEVED_NEIGHBOUR_M
             if gap is None or lo <= gap <= hi:
-                small = scale is not None and scale.extent * factor < _SUBJECT_EXTENT_M[0]
-                if small:
-                    assert scale is not None
+                if sized is not None and sized.extent * factor < _SUBJECT_EXTENT_M[0]:
                     return factor, [
                         f"units: with the declared {declared!r} the markers span only "
-                        f"{scale.extent * factor:.3g} m per frame: if this is a whole person "
+                        f"{sized.extent * factor:.3g} m per frame: if this is a whole person "
                         "and not a hand, the file's units are wrong (cm written as mm?)"
                     ]
                 return factor, []

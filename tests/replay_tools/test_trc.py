@@ -767,3 +767,19 @@ def test_frame_numbers_stepping_by_two_on_the_capture_clock_stay_frames(tmp_path
     take = read_trc(_trc(tmp_path / "gap.trc", rows, rate=120, frames=6, units="m"))
     assert take.rate == 120.0 and take.n_frames == 11
     assert not any("steps by" in n for n in take.notes), take.notes
+
+
+def test_a_sparse_set_written_in_cm_under_mm_is_noted(tmp_path: Path) -> None:
+    """Twelve markers of a person whose centimetres are labelled mm: ten times too small,
+    the person spans about 0.15 m. The spacing test needs a full set (20 markers), so this
+    went without a word; the size is now noted (the units are kept: a hand is that small)."""
+    from replay_tools.synth import make_case
+
+    synth = make_case("human", seed=0, duration=2.0)
+    pick = list(range(0, 48, 4))  # 12 markers spread over the body
+    path = tmp_path / "sparse_cm.trc"
+    cm_as_mm = synth.take.markers[:, pick] * 0.1  # metres / 10: cm numbers written as mm
+    write_trc(path, cm_as_mm, [synth.take.labels[i] for i in pick], synth.take.rate, units="mm")
+    take = read_trc(path)
+    np.testing.assert_allclose(take.markers, cm_as_mm, atol=1e-6)  # kept as declared
+    assert any("span only" in n and "cm written as mm" in n for n in take.notes), take.notes
