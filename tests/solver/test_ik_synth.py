@@ -109,9 +109,9 @@ def test_true_skeleton_sparse_markers():
     (``solver.ik._group_start``), and the bodies below from its joints. Seeds 0-3, 8 s:
     joints 2.6-2.9 mm median, 90th percentile 9-20 mm (seed 0: 2.6 and 9.3 mm); with
     every frame started from the rest pose (before the group start) 9.8-15.9 mm and 66-99
-    mm (seed 0: 14.8 and 92 mm). With a single marker
-    on each link of a chain (the arms) a link's twist is not seen, and the data-only prior
-    holds it at the last twist the markers determined (the rest twist if never).
+    mm (seed 0: 14.8 and 92 mm). With a single marker on each link of a chain (the arms)
+    a link's twist is not seen, and the data-only prior holds it at the last twist the
+    markers determined (the rest twist if never).
     """
     synth = make_case("sparse", seed=0, duration=8.0)
     skel = synth.truth.to_skeleton()
