@@ -272,6 +272,7 @@ def _bundle(
     mb_all = skel.marker_body_index
     tree = skel.tree_index
     near0 = _nearest_marker(skel, o_all, j_all)
+    Xs = X[sub]
     # each tree, with its accepted run (None if every run went astray), for the joints'
     # covariances; these free the joints held below: held for being loose, which is
     # what the covariances are to tell
@@ -289,19 +290,20 @@ def _bundle(
         free_j = free_all[3 * M :].reshape(-1, 3)[bodies]
         root = bodies[par < 0]
         p = np.where(np.isfinite(pos[:, root]), pos[:, root], 0.0)
+        unheld = np.concatenate([free_o.reshape(-1), free_j.reshape(-1)])
+        problem = BundleProblem(
+            Xs[:, marks],
+            w_all[:, marks],
+            par,
+            skel.path_matrix[np.ix_(bodies, bodies)],
+            mb,
+            np.zeros(bodies.size, np.intp),
+            unheld,
+        )
+        start = BundleState(R_all[:, bodies], p, o_all[marks], j_all[bodies])
         for _ in range(3):
             free = np.concatenate([free_o.reshape(-1), free_j.reshape(-1)])
-            problem = BundleProblem(
-                X[sub][:, marks],
-                w_all[:, marks],
-                par,
-                skel.path_matrix[np.ix_(bodies, bodies)],
-                mb,
-                np.zeros(bodies.size, np.intp),
-                free,
-            )
-            start = BundleState(R_all[:, bodies], p, o_all[marks], j_all[bodies])
-            res = bundle_adjust(start, problem, n_iter=n_iter)
+            res = bundle_adjust(start, dataclasses.replace(problem, free=free), n_iter=n_iter)
             o_try, j_try = o_all.copy(), j_all.copy()
             o_try[marks], j_try[bodies] = res.marker_offsets, res.joint_offsets
             near = _nearest_marker(skel, o_try, j_try)[bodies]
@@ -321,18 +323,11 @@ def _bundle(
             free_o[astray[mb]] = False
         else:
             res = None
-        unheld = np.concatenate(
-            [
-                free_all[: 3 * M].reshape(M, 3)[marks].reshape(-1),
-                free_all[3 * M :].reshape(-1, 3)[bodies].reshape(-1),
-            ]
-        )
-        trees.append(_TreeRun(bodies, marks, par, mb, p, unheld, res))
+        trees.append(_TreeRun(bodies, marks, problem, p, res))
     trial = with_offsets(skel, o_all, j_all)
     trial_poses = PoseSolver(trial).solve_take(X)
     trial_rms = _rms(trial, X, trial_poses)
     kept = trial_rms < rms
-    Xs = X[sub]
     for t in trees:  # a loop over performers
         if kept and t.run is not None and t.run.linearised is not None:
             state, normal = t.run.linearised.state, t.run.linearised.normal
@@ -341,13 +336,8 @@ def _bundle(
                 R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies]
             )
             normal = None
-        problem = BundleProblem(
-            Xs[:, t.marks], w_all[:, t.marks], t.par,
-            skel.path_matrix[np.ix_(t.bodies, t.bodies)], t.mb,
-            np.zeros(t.bodies.size, np.intp), t.free,
-        )  # fmt: skip
         try:
-            cov = joint_covariances(state, problem, normal)
+            cov = joint_covariances(state, t.problem, normal)
             sd = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[:, ::-1], 0.0, None))
         except np.linalg.LinAlgError:  # a degenerate system: the joints stay unestimated
             continue
@@ -364,16 +354,14 @@ def _bundle(
 @dataclass
 class _TreeRun:
     """One performer's part of the bundle adjustment: its bodies and markers (indices into
-    the skeleton's), their local parent and body indices, its roots' origins at the
-    start, the offsets the covariances may free, and the run kept (None: every run went
+    the skeleton's), its problem with the offsets the covariances may free (every run's
+    holds undone), its roots' origins at the start, and the run kept (None: every run went
     astray)."""
 
     bodies: IntArray
     marks: IntArray
-    par: IntArray
-    mb: IntArray
+    problem: BundleProblem
     p0: Array
-    free: NDArray[np.bool_]
     run: BundleResult | None
 
 
