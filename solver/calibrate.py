@@ -45,7 +45,13 @@ from solver.preprocess import (
 )
 from solver.reassign import SKIN_M as SKIN_M_PLACE
 from solver.reassign import Move, joint_line_moves, place_markers
-from solver.refine import BUNDLE_ITERATIONS, RefineReport, refine_skeleton
+from solver.refine import (
+    BUNDLE_ITERATIONS,
+    BUNDLE_MAX_NEAREST_M,
+    RefineReport,
+    farthest_joint_m,
+    refine_skeleton,
+)
 from solver.rigid_skeleton import (
     Rounds,
     choose_rest_frame,
@@ -422,7 +428,7 @@ def _fit_bodies(
         warm_skel, warm_rep = refine_skeleton(
             warm, X, rate=rate, n_bundle=settings.bundle_iterations, n_iter=WARM_ITERATIONS
         )
-        if _kept_rms(warm_rep) < _kept_rms(refined):
+        if _better_start(warm_skel, warm_rep, skel, refined):
             other_rms = _kept_rms(refined)
             skel, refined, began = warm_skel, warm_rep, "previous pass"
         else:
@@ -443,6 +449,24 @@ def _fit_bodies(
     skel = _with_uncertainty(skel, refined.joint_sd_m, report)
     _add_time(report, "refinement", t)
     return skel
+
+
+def _better_start(a: Skeleton, a_rep: RefineReport, b: Skeleton, b_rep: RefineReport) -> bool:
+    """Whether refinement result ``a`` is to be kept over ``b``: the lower marker RMS,
+    unless only one of them puts a joint further than :data:`BUNDLE_MAX_NEAREST_M` from
+    every marker of its two bodies, which no real joint is.
+
+    Why: on a hinge the centre is free along the axis, and one start can run it far along
+    while fitting the markers a little better. On real-skin seed 11, once its split thigh
+    was whole, the previous pass's start refined to 4.30 mm against the fresh start's
+    4.77 mm, with a knee 42 cm from its markers (38 cm from the truth: too far for the
+    hinge slide to bring back); the fresh start's joints were all within 12 cm.
+    """
+    far_a = farthest_joint_m(a) > BUNDLE_MAX_NEAREST_M
+    far_b = farthest_joint_m(b) > BUNDLE_MAX_NEAREST_M
+    if far_a != far_b:
+        return far_b
+    return _kept_rms(a_rep) < _kept_rms(b_rep)
 
 
 def _kept_rms(rep: RefineReport) -> float:

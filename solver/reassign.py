@@ -231,6 +231,18 @@ def _group_moves(
     does not (17-58 mm). A marker that rides both bones goes up by the proximal
     convention of the module docstring. The stillest candidate goes first.
 
+    The joint to the body the candidate marker comes from is left out of its fit: it is
+    the joint the merge would place anew, and the IK put it between a one-marker piece
+    and that body, so it carries the split's error rather than the bone's. On real-skin
+    seed 19 it kept a soft left thigh (LTHI1 wobbling 7.8 mm) at 14.2 mm, past the limit,
+    and the thigh stayed in one-marker pieces with its knee marker on the shank (ARI
+    0.94, worst joint 108 mm); without it the thigh is whole (exact, 83 mm). On seed 11
+    the same joint spread 19-20 mm; with the thigh whole, one start of the refinement ran
+    that knee 42 cm from its markers, which the choice of start now refuses
+    (:func:`solver.calibrate._better_start`): ARI 0.94 -> 0.95, its false edge gone. The
+    top body's proximal joint, placed from the well-marked body above, keeps the test's
+    power. Real-skin seeds 0-10, 12-18 and 20-25 fit as before (medians within 0.2 mm).
+
     ``X`` (t, M, 3) are the markers on the frames of the IK poses whose body origins,
     each body's proximal joint in the solver's convention, are ``joints_at`` (t, B, 3).
 
@@ -251,11 +263,12 @@ def _group_moves(
     pj = skel.proximal_joint_index
     of_body = [np.flatnonzero(mb == b) for b in range(len(par))]
 
-    def spread(members: list[int], ms: NDArray[np.intp]) -> Array | None:
-        """Per-marker spread of the group fitted with its outside joints; None where a
-        point is too rarely seen or past the skin level of two wobbles."""
+    def spread(members: list[int], ms: NDArray[np.intp], donor: int = -1) -> Array | None:
+        """Per-marker spread of the group fitted with its outside joints (but the joint to
+        ``donor``, the body a candidate marker comes from); None where a point is too
+        rarely seen or past the skin level of two wobbles."""
         ties = [members[0]] if par[members[0]] >= 0 else []
-        ties += [c for b in members for c in children.get(b, []) if c not in members]
+        ties += [c for b in members for c in children.get(b, []) if c not in (*members, donor)]
         pts = np.concatenate([X[:, ms], joints_at[:, ties]], axis=1)
         sp = rigid_spread(pts, MIN_SEEN)
         if not np.isfinite(sp).all() or sp.max() > SINGLE_SKIN_M:
@@ -279,7 +292,7 @@ def _group_moves(
             if at_home is None or ms.size < 2:  # a bone needs three markers to be tested
                 continue
             for k, m in enumerate(map(int, of_body[c])):
-                sp = spread(members, np.append(ms, m))
+                sp = spread(members, np.append(ms, m), c)
                 if sp is not None and _joint_line(sp[-1], at_home[k]):
                     cands.append((float(sp.max()), members, c, m, sp, float(at_home[k])))
     names = skel.body_names

@@ -365,6 +365,13 @@ class _TreeRun:
     run: BundleResult | None
 
 
+def farthest_joint_m(skel: Skeleton) -> float:
+    """The largest distance (metres) from a joint to the nearest marker of its two bodies,
+    for a skeleton in the solver's convention (0 without joints): real centres sit 3-10
+    cm from one (see :data:`BUNDLE_MAX_NEAREST_M`)."""
+    return float(_nearest_marker(skel, skel.marker_offsets, _joint_offsets(skel)).max(initial=0.0))
+
+
 def _nearest_marker(skel: Skeleton, o: Array, j: Array) -> Array:
     """(B,) distance from each body's proximal joint to the nearest marker of the joint's
     two bodies (0 for roots), from offsets ``o`` (M, 3) and ``j`` (B, 3)."""

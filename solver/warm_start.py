@@ -20,7 +20,8 @@ the previous pass did not place) keeps what steps 2-4 gave.
 
 The caller refines both starts and keeps the one that fits the markers better
 (:func:`solver.calibrate._fit_bodies`): the previous pass may itself have gone wrong on
-the marker that has just moved.
+the marker that has just moved. A start that ends with a joint far from all its markers
+is not kept for a better fit (:func:`solver.calibrate._better_start`).
 """
 
 from __future__ import annotations

@@ -420,12 +420,55 @@ def test_realskin_soft_thigh_keeps_its_leg_attached() -> None:
     shank) weighed over five times the tree's median and was cut: shank and foot came out
     as a second performer (ARI 0.90, joints 7.2 mm median). A body of two markers has no
     rigid frame of its own; with the located hip as a third point rigid on the thigh the
-    knee fits within the cut's limits and the edge goes back (ARI 0.94, 5.8 mm)."""
+    knee fits within the cut's limits and the edge goes back (ARI 0.94, 5.8 mm). The
+    right thigh was left as two one-marker bodies, a false edge: the short-body test fitted
+    it with the knee the IK had put between its lower piece and the shank (spread 19-20
+    mm); without that joint it is one bone, and the refinement's start that then ran that
+    knee 42 cm from its markers is refused (ARI 0.95, 5.7 mm)."""
     _, skel, _, m = fit_case("human_realskin", seed=11)
     assert sum(b.parent is None for b in skel.bodies) == 1, "one performer, one tree"
     assert frozenset({"thigh_l", "shank_l"}) not in m.missing_edges
-    assert not m.missing_edges
+    assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
+def test_realskin_soft_thigh_marker_past_the_skin_level_of_its_split_thigh() -> None:
+    """Real-skin seed 19: the left thigh came out of step 1 as two one-marker bodies, its
+    knee marker with the shank. Fitted as one bone with the hip and with the knee the IK
+    had placed below the lower piece, the softer thigh marker (7.8 mm of wobble) spread
+    14.2 mm, past the 12.5 mm limit, and the thigh stayed in pieces (ARI 0.94, a false
+    edge, 6.7 mm median). The knee is the joint the merge places anew, so it is left out
+    of that fit: exact, 5.6 mm."""
+    _, _, _, m = fit_case("human_realskin", seed=19)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
+def test_refinement_start_with_a_joint_far_from_its_markers_is_not_kept() -> None:
+    """Of two refined starts the lower marker RMS is kept, unless only one of them puts a
+    joint further from every marker of its two bodies than a real joint sits (12 cm): a
+    hinge centre is free along its axis, and a start that runs it 42 cm along (real-skin
+    seed 11) can fit the markers a little better (4.30 against 4.77 mm)."""
+    from solver.calibrate import _better_start
+    from solver.refine import RefineReport, _joint_offsets, farthest_joint_m, with_offsets
+    from tests.solver.ik_fixtures import human_skeleton
+
+    near = human_skeleton()
+    o, j = near.marker_offsets.copy(), _joint_offsets(near)
+    b = int(np.flatnonzero(near.parent_index >= 0)[-1])  # a body with a proximal joint
+    shift = np.array([0.0, 0.42, 0.0])
+    j[b] += shift  # the joint moves; its body's markers and joints below stay in the world
+    o[near.marker_body_index == b] -= shift
+    j[near.parent_index == b] -= shift
+    far = with_offsets(near, o, j)
+    assert farthest_joint_m(near) < 0.12 < farthest_joint_m(far)
+    np.testing.assert_allclose(far.rest_marker_positions, near.rest_marker_positions, atol=1e-12)
+    low = RefineReport(rms_after_m=0.0043, kept=True)
+    high = RefineReport(rms_after_m=0.0048, kept=True)
+    assert not _better_start(far, low, near, high)
+    assert _better_start(near, high, far, low)
+    assert _better_start(near, low, near, high) and not _better_start(near, high, near, low)
 
 
 def test_lone_still_marker_beside_the_performer_is_a_body_of_its_own() -> None:
