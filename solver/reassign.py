@@ -35,7 +35,12 @@ end of a chain) there is nothing to contrast with, and it must stay within the p
 skin level :data:`SKIN_M`: a hand's one marker moved 10.5 mm in its forearm's frame when
 the wrist barely turned, a wobbling thigh marker 6-12 mm in its thigh's. A true
 one-marker segment is articulated, so its marker moves centimetres in every neighbour's
-frame. A body whose marker leaves disappears: its joint was the marker's wobble.
+frame. A body whose marker leaves disappears: its joint was the marker's wobble. It
+stays, though, when a marker of a child body rides it (by the parent rule above) more
+stilly than its own marker rides away: that is a two-marker segment of which step 1 saw
+one marker alone and gave the other to the bone below (real-skin seed 21: the clavicle's
+LCLV 12.1 mm in the thorax's frame, its acromion marker LSHO, put on the upper arm by
+step 1, 10.5 mm in the clavicle's frame and 10.9 mm on the upper arm).
 
 **Short bodies** (one or two markers) are looked at first, on the raw trajectories
 rather than in IK frames: a chain of them with the marker of the body below that sits on
@@ -176,7 +181,8 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     r = r.copy()
     r[:, sorted(held)] = np.nan  # bodies a group move reshapes take part in nothing else
     r[np.isin(mb, sorted(held))] = np.nan
-    moves, gone = _singleton_moves(skel, r, children, single)
+    wanted = _wanted_singletons(skel, r, single)
+    moves, gone = _singleton_moves(skel, r, children, single, wanted)
     moves = grouped + moves
     for k, lab in enumerate(skel.marker_labels):
         b = int(mb[k])
@@ -344,14 +350,41 @@ def _short_sets(short: NDArray[np.bool_], children: dict[int, list[int]]) -> lis
     return out
 
 
+def _wanted_singletons(skel: Skeleton, r: Array, single: NDArray[np.bool_]) -> dict[int, float]:
+    """Per one-marker body, the stillest RMS motion (m) in its frame of a marker of a
+    child body (of two markers or more) that rides it by the parent rule
+    (:func:`_rides_parent`): a lone marker rising less stilly than that stays where it
+    is, to take the child's marker (module docstring)."""
+    par = skel.parent_index
+    mb = skel.marker_body_index
+    count = np.bincount(mb, minlength=len(par))
+    out: dict[int, float] = {}
+    for k in range(len(mb)):
+        b = int(mb[k])
+        p = int(par[b])
+        if p < 0 or not single[p] or count[b] < 2:
+            continue
+        own, up = float(r[k, b]), float(r[k, p])
+        if np.isfinite(own) and np.isfinite(up) and _rides_parent(up, own):
+            out[p] = min(out.get(p, np.inf), up)
+    return out
+
+
 def _singleton_moves(
-    skel: Skeleton, r: Array, children: dict[int, list[int]], single: NDArray[np.bool_]
+    skel: Skeleton,
+    r: Array,
+    children: dict[int, list[int]],
+    single: NDArray[np.bool_],
+    wanted: dict[int, float] | None = None,
 ) -> tuple[list[Move], set[int]]:
     """One-marker bodies absorbed by the neighbour they ride on (module docstring).
 
     Taken stillest first; a body that has just lost its marker cannot take one, and a body
     that has just taken one is not dissolved in turn, so two one-marker neighbours merge
     instead of swapping.
+
+    ``wanted`` (:func:`_wanted_singletons`): a one-marker body that a child's marker rides
+    more stilly than its own marker rides away stays, to take that marker.
 
     A one-marker body whose neighbours all have one marker too (a link of a sparse arm)
     stays: a one-marker body's frame is turned to fit its marker about the joint, so a
@@ -378,6 +411,8 @@ def _singleton_moves(
                 continue
         elif r[k, best] > SKIN_M:
             continue  # nothing to contrast with: the plain skin level
+        if wanted and wanted.get(b, np.inf) < r[k, best]:
+            continue  # a child's marker rides this body more stilly than it rides away
         cands.append((float(r[k, best]), k, b, best))
     moves: list[Move] = []
     gone: set[int] = set()

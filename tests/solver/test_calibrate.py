@@ -238,10 +238,10 @@ def test_sparse_bundle_adjustment_runs_with_a_joint_held() -> None:
 
 
 @pytest.mark.xfail(
-    reason="sparse: lumbar single marker merges with the thorax; joint centres "
-    "54-60 mm median on seeds 0-1 (target 10 mm; 68-73 before knees and ankles were "
-    "placed from the joint above them): a joint between bodies with fewer than 4 markers "
-    "in all cannot be located (reported as not identifiable)",
+    reason="sparse: lumbar single marker merges with the thorax (ARI 0.87); joint "
+    "centres 57-60 mm median on seeds 0-1 (2026-12-24; target 10 mm), 57 mm even with "
+    "the true bodies and tree: a joint between bodies with fewer than 4 markers in all "
+    "cannot be located (reported as not identifiable)",
     strict=False,
 )
 def test_sparse_exact_and_joints_within_10mm(sparse) -> None:
@@ -440,6 +440,21 @@ def test_realskin_soft_thigh_marker_past_the_skin_level_of_its_split_thigh() -> 
     edge, 6.7 mm median). The knee is the joint the merge places anew, so it is left out
     of that fit: exact, 5.6 mm."""
     _, _, _, m = fit_case("human_realskin", seed=19)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
+def test_realskin_clavicle_seen_as_one_marker_takes_its_acromion_back() -> None:
+    """Real-skin seed 21: step 1 left the left clavicle's LCLV alone and put its acromion
+    marker LSHO (5.8 mm s.d. to LCLV, 8-11 mm to the upper arm's markers) on the upper
+    arm. The second look dissolved the one-marker clavicle into the thorax (12.1 mm in
+    its frame) before LSHO could ride up to it (10.5 mm there, 10.9 mm at home): the
+    clavicle was gone, the upper arm hung from the thorax (ARI 0.93, two edges missing,
+    one false, 8.4 mm median). The lone marker now stays to take the stiller rider:
+    exact, 4.2 mm."""
+    _, skel, _, m = fit_case("human_realskin", seed=21)
+    assert skel.marker_map["LSHO"].body == skel.marker_map["LCLV"].body
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0

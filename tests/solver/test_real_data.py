@@ -44,8 +44,9 @@ def test_arm_three_groups_and_chain(real_data_dir) -> None:
 
 
 @pytest.mark.xfail(
-    reason="real 44-marker take: torso and shoulders (cross s.d. 9-10 mm vs "
-    "torso's own 8-15 mm) merge; 12-15 groups instead of 17",
+    reason="real 44-marker take: torso and shoulders merge (torso-shoulder pairs "
+    "within 3-4 mm s.d. while the torso's own pairs deform 2.4-14.7 mm); 15 groups "
+    "instead of 17 (2026-12-24)",
     strict=False,
 )
 def test_fullbody_17_groups(real_data_dir) -> None:

@@ -199,3 +199,17 @@ def test_one_marker_body_rule(monkeypatch) -> None:
     assert _moves_for(monkeypatch, leaf, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 10.5}) == {}
     got = _moves_for(monkeypatch, leaf, {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 6.0})
     assert got == {"m1_0": "b0"}
+
+
+def test_one_marker_body_a_child_marker_rides_stays(monkeypatch) -> None:
+    """A one-marker body that a marker of its child rides more stilly than it rides away
+    keeps its marker and takes the child's: real-skin seed 21's clavicle, its LCLV 12.1 mm
+    in the thorax's frame, its acromion marker LSHO put on the upper arm by step 1 and
+    10.5 mm in the clavicle's frame (10.9 mm at home). Where the lone marker rides away
+    more stilly, it goes, and the child's marker stays where it is."""
+    skel = _chain((3, 1, 3))
+    base = {("m1_0", "b1"): 0.3, ("m1_0", "b0"): 12.1, ("m1_0", "b2"): 40.0}
+    got = _moves_for(monkeypatch, skel, {**base, ("m2_0", "b2"): 10.9, ("m2_0", "b1"): 10.5})
+    assert got == {"m2_0": "b1"}
+    got = _moves_for(monkeypatch, skel, {**base, ("m2_0", "b2"): 12.8, ("m2_0", "b1"): 12.4})
+    assert got == {"m1_0": "b0"}
