@@ -548,6 +548,11 @@ class Session:
                 return None
         if msg.stage != self.settings.stage:
             c["wrong_stage"] += 1
+            # the integrator's first question when nothing calibrates: say why
+            self.last_error = (
+                f"markers frame for stage {msg.stage!r} ignored: this service serves "
+                f"stage {self.settings.stage!r} (--stage)"
+            )
             return None
         if not self._accept_number(msg.frame, msg.rate, now_ns):
             c["dropped"] += 1

@@ -175,6 +175,8 @@ def test_malformed_and_foreign_frames_are_counted(take) -> None:  # type: ignore
     c = s.counters
     assert (c["received"], c["malformed"], c["wrong_stage"], c["accepted"]) == (4, 3, 1, 0)
     assert s.state is State.WAITING
+    s.receive_frame(P.Markers(stage="other", frame=2, t_src=0, ids=m.ids, xyz=m.xyz), NOW)
+    assert "'other'" in s.last_error and "'default'" in s.last_error, s.last_error
     s.receive_frame(P.encode(m), NOW)  # bytes are decoded by the core
     assert s.state is State.CALIBRATING
 
