@@ -23,7 +23,7 @@ body and its parent both had one). Each frame:
 1. **Rigidity screen.** Distances between markers of one body do not depend on the pose;
    a marker inconsistent with at least as many of its body's markers as it agrees with is
    set aside (not used for the start nor the first steps; re-tested against the pose later).
-2. **Closed-form start.** Absolute orientation (Kabsch, one batched SVD over all bodies)
+2. **Closed-form start.** Absolute orientation (Kabsch, one batched fit over all bodies)
    from each body's markers; then passes over the bodies still unsolved (fewer than three
    non-collinear points), adding as points the joints to neighbours already solved, until a
    pass solves nothing new. That is how a bone with one or two markers gets a start. A

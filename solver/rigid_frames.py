@@ -1,6 +1,7 @@
 """Rigid point sets: batched absolute orientation, reference shapes and body frames.
 
-Everything here is vectorised over frames: one batched SVD over ``(T, 3, 3)``. Missing
+Everything here is vectorised over frames: one batched rotation fit over ``(T, 3, 3)``
+covariances (:func:`solver.rotations.absolute_rotations`). Missing
 points (NaN) simply get zero weight, so a body whose markers are partly occluded still
 gets a frame whenever three of its points are seen.
 """
@@ -9,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+
+from solver.rotations import absolute_rotations
 
 Array = NDArray[np.float64]
 
@@ -46,15 +49,10 @@ def kabsch(
     a = (r - cr[:, None]) * w[..., None]
     b = np.where(seen[..., None], o - co[:, None], 0.0)
     H = np.einsum("tni,tnj->tij", a, b)
-    U, S, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("tji,tkj->tik", Vt, U)))
-    d[d == 0] = 1.0
-    D = np.ones((T, 3))
-    D[:, 2] = d
-    R = np.einsum("tji,tj,tkj->tik", Vt, D, U)
+    bound = 0.5 * (np.einsum("tni,tni->t", a, r - cr[:, None]) + np.einsum("tni,tni->t", b, b))
+    R, s0, s1 = absolute_rotations(H, bound)
     # Three non-collinear points: the second singular value must be clearly non-zero.
-    scale = np.maximum(S[:, 0], 1e-300)
-    ok = (seen.sum(axis=1) >= 3) & (S[:, 1] > 1e-6 * scale) & (S[:, 0] > 0)
+    ok = (seen.sum(axis=1) >= 3) & (s1 > 1e-6 * np.maximum(s0, 1e-300)) & (s0 > 0)
     R[~ok] = np.eye(3)
     t = co - np.einsum("tij,tj->ti", R, cr)
     t[~ok] = np.nan
@@ -67,8 +65,9 @@ def reference_shape(points: Array, n_iter: int = 3, max_frames: int = 600) -> Ar
     Uses frames where every point is seen, at most ``max_frames`` of them evenly spread;
     returns None when there are none (the caller then falls back to frames with partial
     visibility). Why 600 (was 2000; the callers pass up to 1200): a median over 600
-    frames is the same shape to well under the skin's wobble, and the batched 3x3 SVDs
-    of the Procrustes passes are most of the rigid-skeleton stage. Measured 2026-12-23:
+    frames is the same shape to well under the skin's wobble, and the batched rotation
+    fits of the Procrustes passes (then 3x3 SVDs) were most of the rigid-skeleton stage.
+    Measured 2026-12-23:
     0.65 -> 0.45 s of the 60 s human's fit (1.04 -> 0.51 s on ``two_per_limb`` seed 3,
     1.8 -> 1.5 s on the real-skin subject), joint medians within 0.15 mm on human 0-3,
     occluded 0-1, ``two_per_limb`` 0-3, real-skin 1-7, two subjects and the chain, the

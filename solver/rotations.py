@@ -88,6 +88,203 @@ def cayley(v: F64) -> F64:
     return out
 
 
+FAST_MIN_BATCH = 256
+"""Batches of at least this many point sets get their rotations from the vectorised
+quaternion fit (:func:`_quaternion_fit`); smaller ones from LAPACK's SVD, whose cost is per
+matrix (3-6 us for a 3x3 here) while the fit's is some 400 array operations whatever the
+batch: on a live frame's 18 bodies the SVD is as fast, at 300 sets the fit x1.45, at
+1,000 x3.5 (`benchmarks/bench_rotations.py`)."""
+
+FAST_MIN_QUALITY = 1e-4
+"""Below this ratio of the covariance's second singular value to its first (points in a
+line, or too few), a set's rotation and figures come from the SVD even in a large batch.
+Above it the quaternion fit's rotation is exact to about 1e-12 (its eigenvalue gap is
+twice that ratio times the first singular value) and its ratio to about 1e-8 of itself,
+so the callers' thresholds on it (1e-3 and 0.02 in the IK) decide as they did; the
+rigidity test's 1e-6 lies below, in the SVD's range. Half of the IK's point sets in a fit
+are nearly in a line (median ratio 0.03: a body seen through two markers and a joint)."""
+
+
+def absolute_rotations(H: F64, bound: F64 | None = None) -> tuple[F64, F64, F64]:
+    """Proper rotations ``R`` maximising ``sum y_i . R a_i`` for covariances
+    ``H = sum a_i y_i^T`` (..., 3, 3), with the covariances' first two singular values.
+
+    ``bound`` (...), optional: ``(sum |a_i|^2 + sum |y_i|^2) / 2`` over the same (centred,
+    weighted) points, an upper bound of the best ``sum y_i . R a_i`` that is within the
+    fit's squared residual of it, so the quaternion fit's Newton steps start next to their
+    root (from the generic bound, sets nearly in a line did not settle in time).
+
+    The Kabsch rotation of a batch, without the batched SVD where the batch is large: the
+    SVDs were a sixth of a fit, 0.8-1.2 s of the 60 s human's (:data:`FAST_MIN_BATCH`).
+    Returns ``R`` (..., 3, 3) and ``s0 >= s1`` (...). Where the set does not determine its
+    rotation the SVD's choice is returned, as before.
+    """
+    H = np.asarray(H, np.float64)
+    n = H.size // 9
+    if n < FAST_MIN_BATCH:
+        return _svd_rotations(H)
+    start = None if bound is None else np.broadcast_to(bound, H.shape[:-2]).reshape(n)
+    R, s0, s1, ok = _quaternion_fit(H.reshape(n, 3, 3), start)
+    weak = ~(ok & (s1 > FAST_MIN_QUALITY * s0))
+    if weak.any():
+        R[weak], s0[weak], s1[weak] = _svd_rotations(H.reshape(n, 3, 3)[weak])
+    shape = H.shape[:-2]
+    return R.reshape(*shape, 3, 3), s0.reshape(shape), s1.reshape(shape)
+
+
+def _svd_rotations(H: F64) -> tuple[F64, F64, F64]:
+    """:func:`absolute_rotations` by one batched SVD (a reflection that fits better turns
+    the weakest axis round)."""
+    U, s, Vt = _svd(H)
+    Rt = U @ Vt
+    flip = _det(Rt) < 0
+    if flip.any():
+        U[..., :, 2] *= np.where(flip, -1.0, 1.0)[..., None]
+        Rt = U @ Vt
+    return Rt.swapaxes(-1, -2), s[..., 0].copy(), s[..., 1].copy()
+
+
+def _det3(a0: F64, a1: F64, a2: F64, b0: F64, b1: F64, b2: F64, c0: F64, c1: F64, c2: F64) -> F64:
+    """Determinants of 3x3 matrices given row by row as component arrays."""
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+
+
+NEWTON_STEPS = (12, 8)
+"""Newton steps for the largest eigenvalue of Horn's matrix, from the generic upper bound
+and from the caller's closer one: the characteristic polynomial has real roots only, so
+the steps fall monotonically onto the largest, quadratically once nearer than the next
+root. A set not settled after these goes to the SVD. Over two fits (human and real-skin,
+20 s) 8 steps from the closer bound settled 78.75 % of the sets, 12 steps 78.84 %, 20
+steps as many; the rest are nearly in a line, with the two largest roots close."""
+
+
+ADJUGATE_MIN = 1e-4
+"""Smallest length of the adjugate column, relative to the cube of the largest eigenvalue,
+that the quaternion fit takes as its eigenvector (rounding in it is then below 1e-11)."""
+
+
+def _quaternion_fit(H: F64, bound: F64 | None = None) -> tuple[F64, F64, F64, NDArray[np.bool_]]:
+    """Horn's closed form, vectorised over ``H`` (n, 3, 3): the rotation's quaternion is
+    the eigenvector of the largest eigenvalue of a traceless symmetric 4x4 matrix built
+    from ``H``. That eigenvalue comes from Newton steps on the characteristic polynomial
+    (the QCP method, Theobald 2005), the eigenvector from a column of the adjugate of
+    ``K - lambda I`` (the longest of the four, as the matrix has rank 3 there), and the
+    singular values of ``H`` from the eigenvalues of ``H^T H``. Every step is an
+    elementwise operation on arrays of n, about 1 us per set in all against 3-6 us for a
+    LAPACK SVD. Returns ``R``, ``s0``, ``s1`` and where the fit holds: the Newton steps
+    settled and the largest eigenvalue is single (:data:`ADJUGATE_MIN`).
+    """
+    n = H.shape[0]
+    h = np.ascontiguousarray(H.reshape(n, 9).T)
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = h
+    k00, k11 = sxx + syy + szz, sxx - syy - szz
+    k22, k33 = syy - sxx - szz, szz - sxx - syy
+    k01, k02, k03 = syz - szy, szx - sxz, sxy - syx
+    k12, k13, k23 = sxy + syx, szx + sxz, syz + szy
+    f2 = np.einsum("ij,ij->j", h, h)
+    det_h = _det3(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz)
+    # det K by the complementary 2x2 minors of rows (0, 1) and (2, 3)
+    r0, r1 = (k00, k01, k02, k03), (k01, k11, k12, k13)
+    r2, r3 = (k02, k12, k22, k23), (k03, k13, k23, k33)
+
+    def m(a: tuple[F64, ...], b: tuple[F64, ...], i: int, j: int) -> F64:
+        return a[i] * b[j] - a[j] * b[i]
+
+    det_k = (
+        m(r0, r1, 0, 1) * m(r2, r3, 2, 3)
+        - m(r0, r1, 0, 2) * m(r2, r3, 1, 3)
+        + m(r0, r1, 0, 3) * m(r2, r3, 1, 2)
+        + m(r0, r1, 1, 2) * m(r2, r3, 0, 3)
+        - m(r0, r1, 1, 3) * m(r2, r3, 0, 2)
+        + m(r0, r1, 2, 3) * m(r2, r3, 0, 1)
+    )
+    # det(K - lam I) = lam^4 + c2 lam^2 + c1 lam + c0; lam_max <= s0 + s1 + s2 <= sqrt(3 f2)
+    c2, c1 = -2.0 * f2, -8.0 * det_h
+    lam = np.sqrt(3.0 * f2)
+    if bound is not None:  # rounding must not put the start below the root
+        lam = np.minimum(lam, np.where(np.isfinite(bound), bound, np.inf) * (1.0 + 1e-9))
+    step = lam
+    for _ in range(NEWTON_STEPS[bound is not None]):
+        l2 = lam * lam
+        p = (l2 + c2) * l2 + c1 * lam + det_k
+        dp = (4.0 * l2 + 2.0 * c2) * lam + c1
+        step = p / np.where(dp > 0, dp, np.inf)
+        lam = lam - step
+    settled = np.abs(step) <= 1e-10 * np.maximum(lam, 1e-300)
+    a = (k00 - lam, k01, k02, k03)
+    b = (k01, k11 - lam, k12, k13)
+    c = (k02, k12, k22 - lam, k23)
+    d = (k03, k13, k23, k33 - lam)
+
+    def cofactors(p: tuple[F64, ...], q: tuple[F64, ...], r: tuple[F64, ...]) -> F64:
+        return np.stack(
+            [
+                _det3(p[1], p[2], p[3], q[1], q[2], q[3], r[1], r[2], r[3]),
+                -_det3(p[0], p[2], p[3], q[0], q[2], q[3], r[0], r[2], r[3]),
+                _det3(p[0], p[1], p[3], q[0], q[1], q[3], r[0], r[1], r[3]),
+                -_det3(p[0], p[1], p[2], q[0], q[1], q[2], r[0], r[1], r[2]),
+            ]
+        )
+
+    v = cofactors(b, c, d)
+    best = np.einsum("ij,ij->j", v, v)
+    for rows in ((a, c, d), (a, b, d), (a, b, c)):
+        u = cofactors(*rows)
+        nu = np.einsum("ij,ij->j", u, u)
+        longer = nu > best
+        v = np.where(longer, u, v)
+        best = np.where(longer, nu, best)
+    v = v * (1.0 / np.sqrt(np.maximum(best, 1e-300)))
+    qw, qx, qy, qz = v
+    ww, xx, yy, zz = qw * qw, qx * qx, qy * qy, qz * qz
+    xy, xz, yz, wx, wy, wz = qx * qy, qx * qz, qy * qz, qw * qx, qw * qy, qw * qz
+    R = np.stack(
+        [
+            ww + xx - yy - zz, 2.0 * (xy - wz), 2.0 * (xz + wy),
+            2.0 * (xy + wz), ww - xx + yy - zz, 2.0 * (yz - wx),
+            2.0 * (xz - wy), 2.0 * (yz + wx), ww - xx - yy + zz,
+        ],
+        axis=-1,
+    ).reshape(n, 3, 3)  # fmt: skip
+    # singular values: the largest from the eigenvalues of H^T H (trigonometric form,
+    # accurate for the largest), the second from invariants (the trigonometric form loses
+    # the smaller two where they nearly coincide, i.e. for points nearly in a line)
+    g00 = sxx * sxx + syx * syx + szx * szx
+    g11 = sxy * sxy + syy * syy + szy * szy
+    g22 = sxz * sxz + syz * syz + szz * szz
+    g01 = sxx * sxy + syx * syy + szx * szy
+    g12 = sxy * sxz + syy * syz + szy * szz
+    g02 = sxx * sxz + syx * syz + szx * szz
+    e_big = np.maximum(_sym3_largest_eigenvalue(g00, g11, g22, g01, g12, g02), 1e-300)
+    # sum of the products of eigenvalue pairs = sum of the squared 2x2 minors of H
+    # (Cauchy-Binet); their product = det(H)^2
+    minors2 = np.zeros_like(f2)
+    for i0, i1 in ((0, 1), (0, 2), (1, 2)):
+        for j0, j1 in ((0, 1), (0, 2), (1, 2)):
+            minor = h[3 * i0 + j0] * h[3 * i1 + j1] - h[3 * i0 + j1] * h[3 * i1 + j0]
+            minors2 += minor * minor
+    prod_small = det_h * det_h / e_big
+    sum_small = (minors2 - prod_small) / e_big
+    e_mid = 0.5 * (sum_small + np.sqrt(np.maximum(sum_small * sum_small - 4.0 * prod_small, 0.0)))
+    # the adjugate's longest column is the product of the other eigenvalues' gaps to the
+    # largest (times at least a half): a near-double largest eigenvalue (a family of
+    # equally good rotations) leaves it short, and its direction to rounding
+    ok = settled & (np.sqrt(best) > ADJUGATE_MIN * lam**3) & np.isfinite(lam)
+    return R, np.sqrt(e_big), np.sqrt(np.maximum(e_mid, 0.0)), ok
+
+
+def _sym3_largest_eigenvalue(a: F64, b: F64, c: F64, d: F64, e: F64, f: F64) -> F64:
+    """Largest eigenvalue of symmetric 3x3 matrices ``[[a, d, f], [d, b, e], [f, e, c]]``
+    (component arrays), by the trigonometric solution of the cubic."""
+    q = (a + b + c) / 3.0
+    aa, bb, cc = a - q, b - q, c - q
+    p = np.sqrt((aa * aa + bb * bb + cc * cc + 2.0 * (d * d + e * e + f * f)) / 6.0)
+    inv = 1.0 / np.where(p > 0, p, 1.0)
+    aa, bb, cc, d, e, f = aa * inv, bb * inv, cc * inv, d * inv, e * inv, f * inv
+    half_det = 0.5 * (aa * (bb * cc - e * e) - d * (d * cc - e * f) + f * (d * e - bb * f))
+    return q + 2.0 * p * np.cos(np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0)
+
+
 def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
     """Absolute orientation, batched: the rotation and origin taking model points ``a``
     onto observed points ``y`` in least squares (Kabsch / Umeyama without scale).
@@ -102,22 +299,20 @@ def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
     R : (..., 3, 3) proper rotations with ``y ≈ origin + R a``; origin : (..., 3);
     quality : (...) the second singular value of the covariance over the first (0 with
         fewer than three points): how far from collinear the set is, so how well it
-        determines the rotation about its long axis. One batched SVD over all sets.
+        determines the rotation about its long axis. Vectorised over all sets
+        (:func:`absolute_rotations`).
     """
     sw = np.add.reduce(w, -1)
     wn = w * (1.0 / np.maximum(sw, 1.0))[..., None]
     abar = wn[..., None, :] @ a  # (..., 1, 3) centroids
     ybar = wn[..., None, :] @ y
     H = (a * wn[..., None]).swapaxes(-1, -2) @ y - abar.swapaxes(-1, -2) * ybar
-    U, s, Vt = _svd(H)
-    Rt = U @ Vt
-    flip = _det(Rt) < 0
-    if flip.any():  # a reflection fits better: turn the weakest axis round
-        U[..., :, 2] *= np.where(flip, -1.0, 1.0)[..., None]
-        Rt = U @ Vt
-    R = Rt.swapaxes(-1, -2)
-    quality = (sw >= 3) * (s[..., 1] / np.maximum(s[..., 0], 1e-300))
-    origin = ybar[..., 0, :] - (abar @ Rt)[..., 0, :]
+    # sum of squares about the centroids: sum wn |p|^2 - |pbar|^2
+    ga = np.add.reduce(wn * np.add.reduce(a * a, -1), -1) - np.add.reduce(abar * abar, (-1, -2))
+    gy = np.add.reduce(wn * np.add.reduce(y * y, -1), -1) - np.add.reduce(ybar * ybar, (-1, -2))
+    R, s0, s1 = absolute_rotations(H, 0.5 * (ga + gy))
+    quality = (sw >= 3) * (s1 / np.maximum(s0, 1e-300))
+    origin = ybar[..., 0, :] - (abar @ R.swapaxes(-1, -2))[..., 0, :]
     return R, origin, quality
 
 

@@ -6,6 +6,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from solver.rotations import (
+    FAST_MIN_BATCH,
+    _quaternion_fit,
+    _svd_rotations,
+    absolute_rotations,
     cayley,
     exp_so3,
     kabsch,
@@ -78,6 +82,70 @@ def test_kabsch_recovers_rotation_and_flags_degenerate_sets():
     line = np.zeros((1, 4, 3))
     line[0, :, 0] = [0.0, 0.1, 0.2, 0.3]
     assert kabsch(line, line, np.ones((1, 4)))[2][0] < 1e-12
+
+
+def _covariances(rng, n: int, points: int, noise: float, mirror: bool = False):  # type: ignore[no-untyped-def]
+    """Covariances ``sum a y^T`` of centred model points ``a`` and their rotated, noisy
+    images ``y``, with the rotations used."""
+    a = rng.normal(scale=0.1, size=(n, points, 3))
+    a -= a.mean(axis=1, keepdims=True)
+    R = Rotation.random(n, random_state=rng).as_matrix()
+    if mirror:
+        R = R * np.array([1.0, 1.0, -1.0])  # a reflection: the best proper rotation differs
+    y = np.einsum("nij,nsj->nsi", R, a) + rng.normal(scale=noise, size=(n, points, 3))
+    y -= y.mean(axis=1, keepdims=True)
+    return a.swapaxes(1, 2) @ y, R
+
+
+def test_large_batches_give_the_svd_rotations():
+    """Large batches take the vectorised quaternion fit: rotations and singular values as
+    the SVD gives them, to rounding, on three- and four-point sets with noise, mirrored
+    sets (whose best proper rotation turns the weakest axis), arbitrary covariances; and
+    sets that do not determine a rotation (two points, none, a family of equally good
+    rotations) keep the SVD's own choice exactly."""
+    rng = np.random.default_rng(7)
+    n = 4 * FAST_MIN_BATCH
+    H3, R3 = _covariances(rng, n, 3, 0.0)
+    np.testing.assert_allclose(absolute_rotations(H3)[0], R3, atol=1e-12)  # noise-free: exact
+    sets = [
+        _covariances(rng, n, 4, 0.005)[0],
+        _covariances(rng, n, 3, 0.005)[0],
+        _covariances(rng, n, 4, 0.005, mirror=True)[0],
+        rng.normal(size=(n, 3, 3)),
+    ]
+    for H in sets:
+        # the fast path is the one tested (the SVD takes sets nearly in a line, and
+        # those whose two best rotations nearly tie)
+        assert _quaternion_fit(H)[3].mean() > 0.95
+        R, s0, s1 = absolute_rotations(H)
+        Rs, s0s, s1s = _svd_rotations(H)
+        np.testing.assert_allclose(R, Rs, atol=1e-11)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+        np.testing.assert_allclose(s1 / s0, s1s / s0s, rtol=1e-8)
+    # with the bound kabsch passes, sets nearly in a line settle too
+    a = rng.normal(scale=0.1, size=(n, 3, 3))
+    a -= a.mean(axis=1, keepdims=True)
+    y = np.einsum("nij,nsj->nsi", Rotation.random(n, random_state=rng).as_matrix(), a)
+    H = a.swapaxes(1, 2) @ y
+    bound = 0.5 * ((a * a).sum(axis=(1, 2)) + (y * y).sum(axis=(1, 2)))
+    _, s0, s1, settled = _quaternion_fit(H, bound)
+    assert (s1 < 0.02 * s0).any() and settled[s1 > 1e-3 * s0].all()
+    # not determined: two points (a line), nothing seen, and s1 == s2 with det < 0
+    two, _ = _covariances(rng, n, 2, 0.005)
+    family = np.einsum(
+        "nij,j,nkj->nik",
+        Rotation.random(n, random_state=rng).as_matrix(),
+        np.array([1.0, 0.5, -0.5]),
+        Rotation.random(n, random_state=rng).as_matrix(),
+    )
+    for H in (two, np.zeros((n, 3, 3)), family):
+        R, s0, s1 = absolute_rotations(H)
+        Rs, s0s, s1s = _svd_rotations(H)
+        assert np.array_equal(R, Rs)
+        assert np.array_equal(s1, s1s)
+    # leading axes are kept
+    H = sets[0].reshape(4, FAST_MIN_BATCH, 3, 3)
+    np.testing.assert_allclose(absolute_rotations(H)[0], _svd_rotations(H)[0], atol=1e-11)
 
 
 def test_quaternion_algebra():
