@@ -51,3 +51,28 @@ def test_rigid_spread_needs_three_points_and_frames() -> None:
     P[10:, 3] = np.nan
     got = rigid_spread(P, min_frames=20)
     assert np.isnan(got[3]) and np.allclose(got[:3], 0.0, atol=1e-9), got
+
+
+def test_kabsch_frames_weighted_and_occluded() -> None:
+    """Per-frame fits of a set seen with noise and a point lost in some frames, with and
+    without weights, recover the frames the SVD gives (the fit's start is bounded by the
+    weighted sums of squares: an unweighted bound would sit below the optimum for weights
+    over one)."""
+    import solver.rotations as rotations
+    from solver.rigid_frames import kabsch
+
+    rng = np.random.default_rng(3)
+    shape = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.15, 0], [0, 0, 0.2]])
+    obs = _moving(shape, 2000, rng) + rng.normal(scale=0.003, size=(2000, 4, 3))
+    obs[::7, 2] = np.nan
+    for w in (None, np.array([3.0, 0.5, 2.0, 1.0]), np.array([3.0, 2.5, 2.0, 3.0])):
+        R, t, ok = kabsch(shape, obs, w)
+        fast = rotations.FAST_MIN_BATCH
+        rotations.FAST_MIN_BATCH = 10**12  # every frame by the SVD
+        try:
+            Rs, ts, oks = kabsch(shape, obs, w)
+        finally:
+            rotations.FAST_MIN_BATCH = fast
+        assert ok.all() and oks.all()
+        np.testing.assert_allclose(R, Rs, atol=1e-11)
+        np.testing.assert_allclose(t, ts, atol=1e-11)
