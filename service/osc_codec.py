@@ -55,6 +55,7 @@ __all__ = [
     "MAX_BUNDLE_BYTES",
     "body_address",
     "decode_markers_packet",
+    "decode_markers_packet_with_skipped",
     "decode_pose_packets",
     "encode_markers_message",
     "encode_markers_message_reference",
@@ -175,11 +176,22 @@ def decode_markers_packet(
     skipped. Raises :class:`ProtocolError` if the datagram or any markers message in it is
     malformed (one bad message spoils the datagram: a half-read bundle is worse than none).
     """
+    return decode_markers_packet_with_skipped(dgram, stage=stage, seq=seq, t_pub=t_pub)[0]
+
+
+def decode_markers_packet_with_skipped(
+    dgram: bytes, *, stage: str = DEFAULT_STAGE, seq: int = 0, t_pub: int = 0
+) -> tuple[list[Markers], list[str]]:
+    """:func:`decode_markers_packet` and the addresses of the messages it skipped, so
+    that a sender writing to a wrong address can be told (the live service names them)."""
     out: list[Markers] = []
+    skipped: list[str] = []
     for address, args in parse_packet(dgram):
         if address == MARKERS_ADDRESS:
             out.append(markers_from_osc_args(args, stage=stage, seq=seq + len(out), t_pub=t_pub))
-    return out
+        else:
+            skipped.append(address)
+    return out, skipped
 
 
 # --------------------------------------------------------------------------- building

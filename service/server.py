@@ -113,13 +113,19 @@ class _OscIn(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
         now = time.monotonic_ns()
         try:
-            frames = osc_codec.decode_markers_packet(
+            frames, skipped = osc_codec.decode_markers_packet_with_skipped(
                 data, stage=self.server.config.stage, seq=self._seq, t_pub=time.time_ns()
             )
         except P.ProtocolError as exc:
             self.server.session.count_malformed(f"malformed OSC datagram from {addr}: {exc}")
             self.server.bad_input(f"malformed OSC datagram from {addr}: {exc}")
             return
+        if not frames:  # other traffic on the port is allowed, but a typo must show
+            shown = ", ".join(sorted(set(skipped))[:3]) or "an empty bundle"
+            self.server.session.count_ignored(
+                "osc_ignored",
+                f"OSC datagram from {addr} ignored: {shown}, no {osc_codec.MARKERS_ADDRESS}",
+            )
         self._seq += len(frames)
         for m in frames:
             self.server.enqueue(m, now)

@@ -493,6 +493,14 @@ class Session:
         self.counters["malformed"] += 1
         self.last_error = reason
 
+    def count_ignored(self, name: str, reason: str) -> None:
+        """Input that is neither a frame nor malformed (an OSC datagram without a markers
+        message: a capture tool may send other messages on the port) is counted under
+        ``name`` and named in ``last_error``, so that a sender writing to a wrong address
+        sees why nothing calibrates."""
+        self.count(name)
+        self.last_error = reason
+
     def receive_frame(self, msg: P.Markers | bytes, now_ns: int) -> list[Outgoing]:
         """Take one markers payload received at ``now_ns`` (``clock`` time); see the
         ingest rules in the module docstring. Returns what to publish / run."""
