@@ -141,7 +141,7 @@ def _svd_rotations(H: F64) -> tuple[F64, F64, F64]:
     if flip.any():
         U[..., :, 2] *= np.where(flip, -1.0, 1.0)[..., None]
         Rt = U @ Vt
-    return Rt.swapaxes(-1, -2), s[..., 0].copy(), s[..., 1].copy()
+    return Rt.swapaxes(-1, -2), s[..., 0], s[..., 1]
 
 
 def _det3(a0: F64, a1: F64, a2: F64, b0: F64, b1: F64, b2: F64, c0: F64, c1: F64, c2: F64) -> F64:
@@ -307,10 +307,15 @@ def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
     abar = wn[..., None, :] @ a  # (..., 1, 3) centroids
     ybar = wn[..., None, :] @ y
     H = (a * wn[..., None]).swapaxes(-1, -2) @ y - abar.swapaxes(-1, -2) * ybar
-    # sum of squares about the centroids: sum wn |p|^2 - |pbar|^2
-    ga = np.add.reduce(wn * np.add.reduce(a * a, -1), -1) - np.add.reduce(abar * abar, (-1, -2))
-    gy = np.add.reduce(wn * np.add.reduce(y * y, -1), -1) - np.add.reduce(ybar * ybar, (-1, -2))
-    R, s0, s1 = absolute_rotations(H, 0.5 * (ga + gy))
+    bound = None
+    if H.size >= 9 * FAST_MIN_BATCH:  # the quaternion fit's start; a live frame needs none
+        # sums of squares about the centroids: sum wn |p|^2 - |pbar|^2
+        ga = np.add.reduce(wn * np.add.reduce(a * a, -1), -1)
+        gy = np.add.reduce(wn * np.add.reduce(y * y, -1), -1)
+        ga -= np.add.reduce(abar * abar, (-1, -2))
+        gy -= np.add.reduce(ybar * ybar, (-1, -2))
+        bound = 0.5 * (ga + gy)
+    R, s0, s1 = absolute_rotations(H, bound)
     quality = (sw >= 3) * (s1 / np.maximum(s0, 1e-300))
     origin = ybar[..., 0, :] - (abar @ R.swapaxes(-1, -2))[..., 0, :]
     return R, origin, quality
