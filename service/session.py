@@ -496,10 +496,12 @@ class Session:
     def count_ignored(self, name: str, reason: str) -> None:
         """Input that is neither a frame nor malformed (an OSC datagram without a markers
         message: a capture tool may send other messages on the port) is counted under
-        ``name`` and named in ``last_error``, so that a sender writing to a wrong address
-        sees why nothing calibrates."""
+        ``name``, and named in ``last_error`` while no frame has been accepted yet: a
+        sender writing to a wrong address sees why nothing calibrates, and other traffic
+        beside a working stream does not hide the errors that matter."""
         self.count(name)
-        self.last_error = reason
+        if not self.counters["accepted"]:
+            self.last_error = reason
 
     def receive_frame(self, msg: P.Markers | bytes, now_ns: int) -> list[Outgoing]:
         """Take one markers payload received at ``now_ns`` (``clock`` time); see the

@@ -416,6 +416,19 @@ def test_osc_in_and_out(take, skeleton_file: Path) -> None:  # type: ignore[no-u
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
                 assert (await c.command("load", path=str(skeleton_file))).ok
+                # a well-formed message to a wrong address: counted and named, not dropped
+                # without a word (a capture tool may send other messages to the port)
+                from pythonosc.osc_message_builder import OscMessageBuilder
+
+                typo = OscMessageBuilder(address="/bonestream/marker")
+                typo.add_arg(7)
+                tx.sendto(typo.build().dgram, ("127.0.0.1", server.endpoints["osc_in"]))
+                for _ in range(200):
+                    if server.session.counters.get("osc_ignored"):
+                        break
+                    await asyncio.sleep(0.01)
+                assert server.session.counters.get("osc_ignored") == 1
+                assert "/bonestream/marker," in server.session.last_error
                 xyz = take.markers.astype(np.float32)
                 for k in range(5):
                     m = P.Markers(frame=k, t_src=k * 8_333_333, ids=take.labels, xyz=xyz[k])
@@ -426,18 +439,11 @@ def test_osc_in_and_out(take, skeleton_file: Path) -> None:  # type: ignore[no-u
                 p = await c.next("pose")
                 assert p.frame == 0
                 tx.sendto(b"/junk\0\0\0", ("127.0.0.1", server.endpoints["osc_in"]))
-                # a well-formed message to a wrong address: counted and named, not dropped
-                # without a word (a capture tool may send other messages to the port)
-                from pythonosc.osc_message_builder import OscMessageBuilder
-
-                typo = OscMessageBuilder(address="/bonestream/marker")
-                typo.add_arg(7)
-                tx.sendto(typo.build().dgram, ("127.0.0.1", server.endpoints["osc_in"]))
-                for _ in range(200):
+                for _ in range(200):  # the junk is counted, and hides nothing once frames flow
                     if server.session.counters.get("osc_ignored", 0) >= 2:
                         break
                     await asyncio.sleep(0.01)
-                assert server.session.counters.get("osc_ignored") == 2  # /junk and the typo
+                assert server.session.counters.get("osc_ignored") == 2
                 assert "/bonestream/marker," in server.session.last_error
                 dgrams = []
                 frame = None
