@@ -81,18 +81,16 @@ SKIN_M = 0.010
 it: real soft-tissue artefact is 1-8 mm RMS per marker; articulation moves a marker
 centimetres."""
 
-SINGLE_SKIN_M = 0.014
+SINGLE_SKIN_M = 0.0125
 """Largest RMS motion of a one-marker body's marker in a neighbour's frame that still
 counts as skin on that neighbour: two 8 mm wobbles (marker and the neighbour's frame,
 itself set by wobbling markers) add to about 11 mm; an articulated one-marker segment was
 measured at 18 mm and more (a finger marker 8 cm past the wrist) on the sparse takes.
-14 mm is their geometric mean, a margin of x1.27 on either side; it was 12.5 mm (x1.14 to
-skin, x1.44 to articulation) until real-skin seed 13's upper-arm marker LUPA1, a body of
-its own, measured 12.5 mm in its upper arm's frame and stayed out (ARI 0.98, a false
-edge). At 14 mm seed 13 is exact (7.8 -> 6.8 mm median, worst 33 -> 17 mm); every other
-real-skin seed of 0-33, human 0, occluded 0, sparse 0-2 (whose articulated one-marker
-segments stay), two_per_limb 3 and 5, chain 0, two subjects 0 and the four real takes fit
-as before (seed 16 7.0 -> 6.9 mm)."""
+The two overlap near this level, so no level separates them everywhere: at 14 mm real-skin
+seed 13's upper-arm marker LUPA1, a body of its own at 12.5 mm in its upper arm's frame,
+rejoined (exact), but a clavicle left with its one marker RCLV (the synthetic human with
+RSHO seen for 2 s only) moved 12.9 mm in the thorax's frame and was merged into it, its
+body lost (2026-12-24)."""
 
 SINGLE_CONTRAST = 3.0
 """A one-marker body joins a neighbour only if every other neighbour is this much further."""

@@ -436,23 +436,10 @@ def test_realskin_soft_thigh_marker_past_the_skin_level_of_its_split_thigh() -> 
     """Real-skin seed 19: the left thigh came out of step 1 as two one-marker bodies, its
     knee marker with the shank. Fitted as one bone with the hip and with the knee the IK
     had placed below the lower piece, the softer thigh marker (7.8 mm of wobble) spread
-    14.2 mm, past the then 12.5 mm limit, and the thigh stayed in pieces (ARI 0.94, a false
+    14.2 mm, past the 12.5 mm limit, and the thigh stayed in pieces (ARI 0.94, a false
     edge, 6.7 mm median). The knee is the joint the merge places anew, so it is left out
     of that fit: exact, 5.6 mm."""
     _, _, _, m = fit_case("human_realskin", seed=19)
-    assert m.ari == pytest.approx(1.0)
-    assert not m.missing_edges and not m.false_edges
-    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
-
-
-def test_realskin_upper_arm_marker_at_two_wobbles_rejoins() -> None:
-    """Real-skin seed 13: the upper arm's LUPA1 came out of step 1 as a body of its own
-    and moved 12.5 mm RMS in its upper arm's frame, at the one-marker skin level of the
-    time (12.5 mm), so it stayed out (ARI 0.98, a false edge, 7.8 mm median). The level
-    is now 14 mm, the geometric mean of two skin wobbles (11 mm) and the least
-    articulated one-marker segment measured (18 mm): exact, 6.8 mm."""
-    _, skel, _, m = fit_case("human_realskin", seed=13)
-    assert skel.marker_map["LUPA1"].body == skel.marker_map["LUPA2"].body
     assert m.ari == pytest.approx(1.0)
     assert not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
