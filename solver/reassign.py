@@ -186,7 +186,7 @@ def joint_line_moves(skel: Skeleton, markers: Array) -> list[Move]:
     r = r.copy()
     r[:, sorted(held)] = np.nan  # bodies a group move reshapes take part in nothing else
     r[np.isin(mb, sorted(held))] = np.nan
-    wanted = _wanted_singletons(skel, r, single)
+    wanted = _wanted_singletons(skel, r, count)
     moves, gone = _singleton_moves(skel, r, children, single, wanted)
     moves = grouped + moves
     for k, lab in enumerate(skel.marker_labels):
@@ -355,19 +355,18 @@ def _short_sets(short: NDArray[np.bool_], children: dict[int, list[int]]) -> lis
     return out
 
 
-def _wanted_singletons(skel: Skeleton, r: Array, single: NDArray[np.bool_]) -> dict[int, float]:
+def _wanted_singletons(skel: Skeleton, r: Array, count: NDArray[np.intp]) -> dict[int, float]:
     """Per one-marker body, the stillest RMS motion (m) in its frame of a marker of a
     child body (of two markers or more) that rides it by the parent rule
     (:func:`_rides_parent`): a lone marker rising less stilly than that stays where it
-    is, to take the child's marker (module docstring)."""
+    is, to take the child's marker (module docstring). ``count`` (B,): markers per body."""
     par = skel.parent_index
     mb = skel.marker_body_index
-    count = np.bincount(mb, minlength=len(par))
     out: dict[int, float] = {}
     for k in range(len(mb)):
         b = int(mb[k])
         p = int(par[b])
-        if p < 0 or not single[p] or count[b] < 2:
+        if p < 0 or count[p] != 1 or count[b] < 2:
             continue
         own, up = float(r[k, b]), float(r[k, p])
         if np.isfinite(own) and np.isfinite(up) and _rides_parent(up, own):
@@ -380,7 +379,7 @@ def _singleton_moves(
     r: Array,
     children: dict[int, list[int]],
     single: NDArray[np.bool_],
-    wanted: dict[int, float] | None = None,
+    wanted: dict[int, float],
 ) -> tuple[list[Move], set[int]]:
     """One-marker bodies absorbed by the neighbour they ride on (module docstring).
 
@@ -416,7 +415,7 @@ def _singleton_moves(
                 continue
         elif r[k, best] > SKIN_M:
             continue  # nothing to contrast with: the plain skin level
-        if wanted and wanted.get(b, np.inf) < r[k, best]:
+        if wanted.get(b, np.inf) < r[k, best]:
             continue  # a child's marker rides this body more stilly than it rides away
         cands.append((float(r[k, best]), k, b, best))
     moves: list[Move] = []

@@ -124,10 +124,11 @@ def absolute_rotations(H: F64, bound: F64 | None = None) -> tuple[F64, F64, F64]
     if n < FAST_MIN_BATCH:
         return _svd_rotations(H)
     start = None if bound is None else np.broadcast_to(bound, H.shape[:-2]).reshape(n)
-    R, s0, s1, ok = _quaternion_fit(H.reshape(n, 3, 3), start)
+    flat = H.reshape(n, 3, 3)
+    R, s0, s1, ok = _quaternion_fit(flat, start)
     weak = ~(ok & (s1 > FAST_MIN_QUALITY * s0))
     if weak.any():
-        R[weak], s0[weak], s1[weak] = _svd_rotations(H.reshape(n, 3, 3)[weak])
+        R[weak], s0[weak], s1[weak] = _svd_rotations(flat[weak])
     shape = H.shape[:-2]
     return R.reshape(*shape, 3, 3), s0.reshape(shape), s1.reshape(shape)
 
