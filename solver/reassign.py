@@ -45,7 +45,8 @@ step 1, 10.5 mm in the clavicle's frame and 10.9 mm on the upper arm).
 **Short bodies** (one or two markers) are looked at first, on the raw trajectories
 rather than in IK frames: a chain of them with the marker of the body below that sits on
 their joint line (a thigh split in two one-marker bodies, its knee marker with the
-shank) becomes one body when the group, with the joints that tie it to the rest of the
+shank), or a chain of them with four markers or more on its own (a thigh or shank split
+into two pairs), becomes one body when the group, with the joints that tie it to the rest of the
 skeleton, moves as one rigid bone (:func:`_group_moves`). Those bodies then take part in
 no other move of the round. The caller refits from step 2 with the new bodies.
 """
@@ -111,6 +112,11 @@ spread 11.0 mm in a two-marker forearm's group against 1.2 mm in its hand (x9)."
 MAX_CHAIN = 3
 """Tree-connected short bodies taken together at most (a segment split in three by its
 skin markers)."""
+
+OWN_BONE_MARKERS = 4
+"""Markers a set of short bodies needs for its own rigid fit (with its joints) to test it
+as one bone without a marker from the body below: three wrist and finger markers fit one
+rigid body whenever the wrist barely turns (:func:`_group_moves`)."""
 
 FRAMES = 600
 MIN_SEEN = 20
@@ -221,7 +227,9 @@ def _group_moves(
     skel: Skeleton, X: Array, joints_at: Array, children: dict[int, list[int]]
 ) -> tuple[list[Move], set[int]]:
     """Short bodies that make one rigid bone with a marker of the body below them become
-    one body with that marker; returns the moves and every body they touch.
+    one body with that marker, and four markers or more of short bodies that make one
+    rigid bone by themselves become one body; returns the moves and every body they
+    touch.
 
     On real skin a thigh or upper arm often comes out of step 1 as a chain of one- or
     two-marker bodies (two soft markers drift 10-16 mm apart), with the epicondyle marker
@@ -260,10 +268,19 @@ def _group_moves(
     Measured on the real-skin subject (markers alone, seeds 0-6): true thighs and upper
     arms with their epicondyle spread 3.1-5.5 mm RMS (worst marker 6.7 mm); a thigh pair
     with the fibula head below the knee 9-13 mm (worst marker 12-20 mm). Merging short
-    bodies with no marker from below was tried and dropped: on the Plug-in Gait walk it
-    put the finger marker with the two wrist markers (the wrist barely turned in 5 s),
-    and the refit then hung the one-marker thigh from the head; on the real-skin seeds
-    the one-marker rule merged the same bodies anyway.
+    bodies with no marker from below was tried and dropped for sets of three markers: on
+    the Plug-in Gait walk it put the finger marker with the two wrist markers (the wrist
+    barely turned in 5 s), and the refit then hung the one-marker thigh from the head; on
+    the real-skin seeds the one-marker rule merged the same bodies anyway. A set of
+    :data:`OWN_BONE_MARKERS` or more is tested by itself, with its joints, when it has a
+    joint at both ends (a bone between them). The real rolling take's (numediart) left
+    thigh cluster, which step 1 splits into two pairs while the performer rolls on the
+    floor, has no marker from below on its joint line, and is one body again (5 of its 6
+    named clusters whole, against 4); so is a shank split into knee and fibula-head,
+    tibia and malleolus pairs (real-skin seeds 14 and 19 when two groups were let merge
+    only within 2.2 times their deviation, not 2.5). Every synthetic case fits as
+    before. A wrist pair with the hand's pair below it, the end of the arm, is not
+    tested so.
     """
     par = skel.parent_index
     mb = skel.marker_body_index
@@ -286,6 +303,14 @@ def _group_moves(
             return None
         return sp[: ms.size]
 
+    def held_at_both_ends(members: list[int]) -> bool:
+        """Whether the set has a joint above it and one below it. Held at one end only it
+        can turn about that end unseen: a wrist pair, whose line is the wrist's flexion
+        axis, its proximal joint beside it, and a hand pair below fit one rigid body
+        however the wrist flexes (real-skin seed 42 under the 2.2 tolerance above)."""
+        below = any(c not in members for b in members for c in children.get(b, []))
+        return bool(par[members[0]] >= 0 and below)
+
     # each child's own spread, the yardstick for its markers, is the same whichever set
     # of short bodies above it asks
     home_of = {
@@ -296,6 +321,10 @@ def _group_moves(
     cands: list[tuple[float, list[int], int, int, Array, float]] = []
     for members in _short_sets(short, children):
         ms = np.concatenate([of_body[b] for b in members])
+        if len(members) > 1 and ms.size >= OWN_BONE_MARKERS and held_at_both_ends(members):
+            sp = spread(members, ms)
+            if sp is not None:  # a bone of its own markers: none comes up from below
+                cands.append((float(sp.max()), members, -1, -1, sp, 0.0))
         for c in (c for b in members for c in children.get(b, [])):
             if c not in home_of or c in members:
                 continue
@@ -311,12 +340,12 @@ def _group_moves(
     moves: list[Move] = []
     held: set[int] = set()
     for _, members, child, up, sp, home in sorted(cands, key=lambda x: x[0]):
-        touched = {*members, child}
+        touched = {*members, child} - {-1}
         if touched & held:
             continue
         held |= touched
         top = members[0]  # the group keeps its most proximal body's name
-        group = [int(k) for b in members for k in of_body[b]] + [up]
+        group = [int(k) for b in members for k in of_body[b]] + ([up] if up >= 0 else [])
         for k, mk_spread in zip(group, sp, strict=True):
             if mb[k] == top:
                 continue

@@ -540,6 +540,27 @@ def test_low_noise_system_clusters_and_tree_exact() -> None:
     assert not m.missing_edges and not m.false_edges
 
 
+@pytest.mark.xfail(
+    reason="measured 2026-12-24: a child of 1.1-1.2 m under the adult's 1 mm noise and "
+    "2 mm skin loses a body: seed 0's right hand merges into its forearm (its markers "
+    "5-8 mm against the forearm's, their own pairs 1.6-2.6 mm; ARI 0.95, elbow 108 mm "
+    "off), seed 3's right clavicle is lost (ARI 0.94). A tighter tolerance for merging "
+    "two groups (2.2 instead of 2.5) made both exact but split the real rolling take's "
+    "pelvis front from back (pairs 6-9 mm against 2 mm): the same ratio",
+    strict=False,
+)
+@pytest.mark.parametrize(("seed", "height"), [(0, 1.1), (3, 1.2)])
+def test_small_performer_clusters_and_tree_exact(seed: int, height: float) -> None:
+    """A child (clinical gait labs capture many): an articulation's signal shrinks with
+    the body, the noise does not."""
+    synth = make_case("human", seed=seed, height=height)
+    skel, _ = fit_with_report(synth.take.markers, synth.take.rate, synth.take.labels)
+    m = match(skel, synth)
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 5.0
+
+
 def test_realskin_soft_markers_rejoin_their_segment(realskin) -> None:  # type: ignore[no-untyped-def]
     """Thigh and upper-arm skin markers that step 1 leaves as one-marker bodies (their
     pair distances drift 11-16 mm) end on a body with another marker of their segment."""

@@ -146,14 +146,14 @@ def test_numediart_legs_hang_thigh_shank_foot(numediart) -> None:
                     assert mm[a].body not in _strict_ancestors(skel, mm[b].body), (a, b)
 
 
-@pytest.mark.xfail(
-    reason="measured: 4 of 6 named multi-marker clusters kept whole: the left thigh "
-    "cluster splits in two pairs (it deforms 10-20 mm while the performer rolls on the "
-    "floor), and LL_SK1 rides with the knee-line LL_FLE (the right thigh, split by two "
-    "labels swapped after a gap, is whole since those runs are dropped)",
-    strict=False,
-)
 def test_numediart_clusters_follow_segment_names(numediart) -> None:
+    """The named multi-marker clusters (thigh ``TH1-4``, shank ``SK1-4``, forefoot ``FM``
+    per side) each on one body but at most one. Measured 2026-12-24: 5 of 6. The left
+    thigh cluster, which step 1 splits into two pairs while the performer rolls on the
+    floor (it deforms 10-20 mm), is one body since four markers of short bodies held
+    between two joints are tested as one bone by themselves (``solver.reassign``); before
+    that, 4 of 6. ``LL_SK1`` still rides with the knee-line ``LL_FLE``. (The right thigh,
+    split by two labels swapped after a gap, is whole since those runs are dropped.)"""
     take, skel, _ = numediart
     # markers of one named cluster (e.g. LL_TH1..4) must share one body
     prefixes: dict[str, list[str]] = {}
@@ -169,7 +169,7 @@ def test_numediart_clusters_follow_segment_names(numediart) -> None:
             total += 1
             agree += len(set(bodies)) == 1
     assert total >= 3
-    assert agree / total >= 0.75, (agree, total)
+    assert agree / total >= 0.8, (agree, total)
 
 
 def test_numediart_humanoid_sides_read_through_the_subject_prefix(numediart) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
@@ -61,10 +62,12 @@ def test_joint_line_marker_goes_back_up(realskin, label, wrong, right) -> None:
         assert m.to_body == tr.marker_segment[m.label], m
 
 
-@pytest.mark.parametrize("case", ["human", "human_realskin"])
+@pytest.mark.parametrize("case", ["human", "human_realskin", "two_per_limb"])
 def test_true_skeleton_keeps_its_markers(case) -> None:
     """Their two-marker clavicles and hands are short bodies: every upper-arm marker is
-    tried with each clavicle pair, and none goes up."""
+    tried with each clavicle pair, and none goes up. The ``two_per_limb`` subject's
+    thigh, shank and foot carry two markers each: their four to six markers are tried as
+    one bone of their own (with the hip, knee and ankle), and none merges."""
     synth = make_case(case, seed=1, duration=30.0)
     truth = synth.truth.to_skeleton()
     X = to_skeleton_order(truth, synth.take.markers, synth.take.labels)
@@ -122,6 +125,80 @@ def test_split_thigh_takes_its_knee_marker_back(realskin) -> None:
     seg = tr.marker_segment
     # any other move is a joint-line marker onto the segment it is blended with
     assert all(to in (seg[lab], blend[lab]) for lab, to in moves.items()), moves
+
+
+def _split_pair(skel: Skeleton, synth, segment: str, pair: tuple[str, str], at) -> Skeleton:  # type: ignore[no-untyped-def]
+    """``skel`` with the markers ``pair`` of ``segment`` on a body of their own, "piece",
+    jointed to ``segment`` at the rest-pose point ``at`` (world, metres), the body below
+    ``segment`` hanging from the piece: a bone in two short pieces, as step 1 leaves one."""
+    tr = synth.truth
+    below = next(j for j in skel.joints if j.parent == segment)
+    off = np.asarray(at) - tr.rest_segment_positions[tr.segment_index[segment]]
+
+    def vec(v) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    bodies = []
+    for bd in skel.bodies:
+        parent = "piece" if bd.name == below.child else bd.parent
+        kept = tuple(x for x in bd.markers if x not in pair)
+        bodies.append(dataclasses.replace(bd, parent=parent, markers=kept))
+        if bd.name == segment:
+            bodies.append(Body("piece", segment, pair, vec(at)))
+    moved = np.asarray(below.offset_in_parent) - off
+    joints = [
+        dataclasses.replace(j, parent="piece", offset_in_parent=vec(moved)) if j is below else j
+        for j in skel.joints
+    ]
+    joints.append(Joint(f"{segment}-piece", segment, "piece", vec(off), (0.0, 0.0, 0.0)))
+    rest = {lab: tr.rest_markers[k] for k, lab in enumerate(tr.marker_labels)}
+    markers = tuple(
+        (lab, MarkerModel("piece", vec(rest[lab] - at), mk.sd) if lab in pair else mk)
+        for lab, mk in skel.markers
+    )
+    return dataclasses.replace(skel, bodies=tuple(bodies), joints=tuple(joints), markers=markers)
+
+
+def test_shank_split_in_two_pairs_is_one_bone_again(realskin) -> None:
+    """The left shank in two pairs, as step 1 split it on real-skin seeds 14 and 19 under a
+    tighter group tolerance: the knee's joint-line marker LKNE with the fibula head LFIB,
+    and LTIB with the malleolus LANK on a piece jointed midway down the shank. The two
+    pieces have no marker from below on their joint line
+    (the foot's markers are not on the ankle's axis), but their four markers and the
+    joints that tie them to the thigh and the foot fit one rigid bone: the lower pair
+    goes up, and nothing else moves but joint-line markers onto their blended segment."""
+    tr = realskin.truth
+    knee_on_shank = _with_marker_on(tr.to_skeleton(), realskin, "LKNE", "shank_l")
+    ankle = next(j for j in knee_on_shank.joints if j.parent == "shank_l")
+    midway = tr.rest_segment_positions[tr.segment_index["shank_l"]] + 0.5 * np.asarray(
+        ankle.offset_in_parent
+    )
+    spoiled = _split_pair(knee_on_shank, realskin, "shank_l", ("LTIB", "LANK"), midway)
+    X = to_skeleton_order(spoiled, realskin.take.markers, realskin.take.labels)
+    moves = {m.label: m.to_body for m in joint_line_moves(spoiled, X)}
+    assert moves.get("LTIB") == "shank_l" and moves.get("LANK") == "shank_l", moves
+    blend = dict(zip(tr.marker_labels, tr.marker_blend_segment, strict=True))
+    seg = tr.marker_segment
+    others = {lab: to for lab, to in moves.items() if lab not in ("LTIB", "LANK")}
+    assert all(to in (seg[lab], blend[lab]) for lab, to in others.items()), moves
+
+
+def test_wrist_pair_and_hand_at_the_end_of_the_arm_stay_apart() -> None:
+    """Four markers of short bodies are tested as one bone of their own only between a
+    joint above and one below: a wrist pair (its line nearly the wrist's flexion axis)
+    with its proximal joint beside it and the hand's pair below fit one rigid body
+    however the wrist flexes, and on real-skin seed 42 they merged."""
+    synth = make_case("human_realskin", seed=42, duration=30.0)
+    tr = synth.truth
+    pair = ("LWRA", "LWRB")
+    # jointed between the two wrist markers, where a fit puts the joint of a piece whose
+    # markers are all there
+    between = tr.rest_markers[[tr.marker_labels.index(lab) for lab in pair]].mean(axis=0)
+    spoiled = _split_pair(tr.to_skeleton(), synth, "forearm_l", pair, between)
+    X = to_skeleton_order(spoiled, synth.take.markers, synth.take.labels)
+    moves = {m.label: m.to_body for m in joint_line_moves(spoiled, X)}
+    assert "LFIN" not in moves and "LMC5" not in moves, moves
+    assert moves.get("LWRA") != "hand_l" and moves.get("LWRB") != "hand_l", moves
 
 
 @pytest.mark.parametrize("label", ["RTHI1", "LUPA2"])
