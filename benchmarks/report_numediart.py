@@ -13,14 +13,16 @@ estimate and the skin moves under it, so read the figures as a reference, not tr
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
-
-import numpy as np
 
 from replay_tools.c3d import read_c3d
 from solver.calibrate import fit_with_report
 from solver.ik import solve_take
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks.report_pig import nearest_joint, print_report
 
 PAIRS = {
     "knee": ("FLE", "FME"),
@@ -45,20 +47,9 @@ def compare(data_dir: Path) -> dict[str, tuple[str, float]]:
             if la not in labels or lb not in labels:
                 continue
             mid = 0.5 * (take.markers[:, labels.index(la)] + take.markers[:, labels.index(lb)])
-            with np.errstate(all="ignore"):
-                med = np.nanmedian(np.linalg.norm(joints - mid[:, None], axis=2), axis=0)
-            k = int(np.nanargmin(med))
-            out[f"{name} {side}"] = (skel.joints[k].name, float(med[k]))
+            out[f"{name} {side}"] = nearest_joint(skel, joints, mid)
     return out
 
 
-def main() -> None:
-    here = Path(__file__).resolve().parents[1]
-    data = Path(sys.argv[1]) if len(sys.argv) > 1 else here.parent / "shared" / "data" / "real"
-    print(f"{'landmarks':<10} {'our joint':<10} {'median distance':>16}")
-    for ref, (name, d) in compare(data).items():
-        print(f"{ref:<10} {name:<10} {d * 1e3:13.1f} mm")
-
-
 if __name__ == "__main__":
-    main()
+    print_report("landmarks", compare)

@@ -14,13 +14,18 @@ a functional method: read the figures as a reference.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from replay_tools.c3d import read_c3d
 from solver.calibrate import fit_with_report
 from solver.ik import solve_take
+from solver.skeleton import Skeleton
+
+Array = NDArray[np.float64]
 
 PIG_POINTS = ("LFEP", "RFEP", "LFEO", "RFEO", "LTIO", "RTIO", "LHUO", "RHUO")
 
@@ -38,22 +43,29 @@ def compare(data_dir: Path) -> dict[str, tuple[str, float]]:
     out = {}
     for ref in PIG_POINTS:
         P = gait.extra_points.get(ref)
-        if P is None:
-            continue
-        with np.errstate(all="ignore"):
-            med = np.nanmedian(np.linalg.norm(joints - P[:, None], axis=2), axis=0)
-        k = int(np.nanargmin(med))
-        out[ref] = (skel.joints[k].name, float(med[k]))
+        if P is not None:
+            out[ref] = nearest_joint(skel, joints, P)
     return out
 
 
-def main() -> None:
+def nearest_joint(skel: Skeleton, joints: Array, point: Array) -> tuple[str, float]:
+    """The joint whose trajectory ``joints`` (T, J, 3) stays closest to ``point`` (T, 3),
+    by the median distance over the frames where both are seen: (name, metres)."""
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(np.linalg.norm(joints - point[:, None], axis=2), axis=0)
+    k = int(np.nanargmin(med))
+    return skel.joints[k].name, float(med[k])
+
+
+def print_report(title: str, compare_fn: Callable[[Path], dict[str, tuple[str, float]]]) -> None:
+    """Run ``compare_fn`` on the data folder given on the command line (default: the
+    shared real data beside the repository) and print its rows."""
     here = Path(__file__).resolve().parents[1]
     data = Path(sys.argv[1]) if len(sys.argv) > 1 else here.parent / "shared" / "data" / "real"
-    print(f"{'PiG point':<10} {'our joint':<10} {'median distance':>16}")
-    for ref, (name, d) in compare(data).items():
+    print(f"{title:<10} {'our joint':<10} {'median distance':>16}")
+    for ref, (name, d) in compare_fn(data).items():
         print(f"{ref:<10} {name:<10} {d * 1e3:13.1f} mm")
 
 
 if __name__ == "__main__":
-    main()
+    print_report("PiG point", compare)
