@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from solver.rotations import absolute_rotations
+from solver.rotations import absolute_rotations, uses_quaternion_fit
 
 Array = NDArray[np.float64]
 
@@ -49,9 +49,11 @@ def kabsch(
     a = (r - cr[:, None]) * w[..., None]
     b = np.where(seen[..., None], o - co[:, None], 0.0)
     H = np.einsum("tni,tnj->tij", a, b)
-    # (sum w |r - cr|^2 + sum w |b|^2) / 2 bounds the best fit from above (absolute_rotations)
-    ga = np.einsum("tni,tni->t", a, r - cr[:, None])
-    bound = 0.5 * (ga + np.einsum("tn,tni,tni->t", w, b, b))
+    bound = None
+    if uses_quaternion_fit(H):
+        # (sum w |r - cr|^2 + sum w |b|^2) / 2 bounds the best fit from above
+        ga = np.einsum("tni,tni->t", a, r - cr[:, None])
+        bound = 0.5 * (ga + np.einsum("tn,tni,tni->t", w, b, b))
     R, s0, s1 = absolute_rotations(H, bound)
     # Three non-collinear points: the second singular value must be clearly non-zero.
     ok = (seen.sum(axis=1) >= 3) & (s1 > 1e-6 * np.maximum(s0, 1e-300)) & (s0 > 0)

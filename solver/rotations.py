@@ -105,6 +105,12 @@ rigidity test's 1e-6 lies below, in the SVD's range. Half of the IK's point sets
 are nearly in a line (median ratio 0.03: a body seen through two markers and a joint)."""
 
 
+def uses_quaternion_fit(H: F64) -> bool:
+    """Whether :func:`absolute_rotations` fits this batch of covariances by the quaternion
+    fit (and so has a use for its ``bound``, which callers then need not compute)."""
+    return H.size // 9 >= FAST_MIN_BATCH
+
+
 def absolute_rotations(H: F64, bound: F64 | None = None) -> tuple[F64, F64, F64]:
     """Proper rotations ``R`` maximising ``sum y_i . R a_i`` for covariances
     ``H = sum a_i y_i^T`` (..., 3, 3), with the covariances' first two singular values.
@@ -120,9 +126,9 @@ def absolute_rotations(H: F64, bound: F64 | None = None) -> tuple[F64, F64, F64]
     rotation the SVD's choice is returned, as before.
     """
     H = np.asarray(H, np.float64)
-    n = H.size // 9
-    if n < FAST_MIN_BATCH:
+    if not uses_quaternion_fit(H):
         return _svd_rotations(H)
+    n = H.size // 9
     start = None if bound is None else np.broadcast_to(bound, H.shape[:-2]).reshape(n)
     flat = H.reshape(n, 3, 3)
     R, s0, s1, ok = _quaternion_fit(flat, start)
@@ -309,7 +315,7 @@ def kabsch(a: F64, y: F64, w: F64) -> tuple[F64, F64, F64]:
     ybar = wn[..., None, :] @ y
     H = (a * wn[..., None]).swapaxes(-1, -2) @ y - abar.swapaxes(-1, -2) * ybar
     bound = None
-    if H.size >= 9 * FAST_MIN_BATCH:  # the quaternion fit's start; a live frame needs none
+    if uses_quaternion_fit(H):  # the quaternion fit's start; a live frame needs none
         # sums of squares about the centroids: sum wn |p|^2 - |pbar|^2
         ga = np.add.reduce(wn * np.add.reduce(a * a, -1), -1)
         gy = np.add.reduce(wn * np.add.reduce(y * y, -1), -1)
