@@ -47,7 +47,9 @@ rather than in IK frames: a chain of them with the marker of the body below that
 their joint line (a thigh split in two one-marker bodies, its knee marker with the
 shank), or a chain of them with four markers or more on its own (a thigh or shank split
 into two pairs), becomes one body when the group, with the joints that tie it to the rest of the
-skeleton, moves as one rigid bone (:func:`_group_moves`). Those bodies then take part in
+skeleton, moves as one rigid bone; a chain of fewer markers (a clavicle in two one-marker
+pieces) does when its markers and one pivot in its parent's frame move as one rigid bone
+(:func:`_group_moves`). Those bodies then take part in
 no other move of the round. The caller refits from step 2 with the new bodies.
 """
 
@@ -61,6 +63,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from solver.ik import PoseSolver
+from solver.jointfit import sphere_fit_start
 from solver.pose import Poses
 from solver.preprocess import nanmedian0
 from solver.rigid_frames import rigid_spread
@@ -117,6 +120,21 @@ OWN_BONE_MARKERS = 4
 """Markers a set of short bodies needs for its own rigid fit (with its joints) to test it
 as one bone without a marker from the body below: three wrist and finger markers fit one
 rigid body whenever the wrist barely turns (:func:`_group_moves`)."""
+
+PIVOT_SKIN_M = 0.009
+"""Largest spread (RMS, m, its worst point) of a set of short bodies with fewer than
+:data:`OWN_BONE_MARKERS` markers, fitted rigid together with one pivot fixed in their
+parent's frame, that makes the set one bone turning about that pivot
+(:func:`_group_moves`). Measured on the second look's candidates (2026-12-24, real-skin
+seeds 0, 5, 11, 13, 19, 27, 40, 42, the sparse seeds 0-3): one bone split in two or
+three short bodies 2.7-7.9 mm (a real-skin clavicle's LCLV and LSHO 6.2 mm, thigh pairs
+3.0-7.9 mm, upper arms 5.7-7.1 mm); sets across a joint 10.4 mm and more (the sparse
+subject's two acromion markers chained 10.4 mm, an acromion marker with upper-arm
+markers 12.7-15.6 mm, a thigh marker with the knee and fibula-head markers 13.5-17.9
+mm). 9 mm is about the geometric mean of 7.9 and 10.4. The 79 synthetic fits of the
+second look's sweep came out the same at 7.5 mm but for real-skin seed 40 (7.5 against
+5.6 mm median: its left thigh pair, 7.7 mm with its pivot, is not merged in the first
+round) and seed 6 (6.3 against 6.1 mm)."""
 
 FRAMES = 600
 MIN_SEEN = 20
@@ -281,6 +299,24 @@ def _group_moves(
     only within 2.2 times their deviation, not 2.5). Every synthetic case fits as
     before. A wrist pair with the hand's pair below it, the end of the arm, is not
     tested so.
+
+    A set held at both ends with fewer markers, under a parent of three markers or
+    more, is tested against that parent alone: one bone turns about one point of its
+    parent's frame, so its markers and that point (a linear sphere fit,
+    :func:`solver.jointfit.sphere_fit_start`) fit one rigid body within
+    :data:`PIVOT_SKIN_M`. The joints of such a set cannot stand in: two one-marker
+    bodies in a chain turn as their markers' wobble lets them, and the IK placed their
+    joints accordingly. Real-skin seed 40's left clavicle, LCLV and LSHO two one-marker
+    bodies in a chain, had its shoulder 184 mm off and reported identifiable: with its
+    sternoclavicular pivot the pair spreads 6.2 mm, and the fit is exact (9.0 -> 5.6 mm
+    median, worst joint 184 -> 10.5 mm). Seed 13, whose right thigh pair now merges a
+    round earlier, is exact too (its LUPA1 had stayed a body of its own; 7.8 -> 7.1 mm,
+    but its right elbow's hinge slide goes 14 -> 80 mm). A pivot set goes only where no
+    test with the joints claimed its bodies, so every decision those tests made stands.
+    Measured over the sweep of 79 synthetic fits (real-skin seeds 0-45, the human,
+    occluded, sparse, ``two_per_limb``, chain, two-subject and small-performer cases):
+    no body or edge changed elsewhere but on real-skin seed 42 (a body fewer, one false
+    edge fewer, ARI 0.85 -> 0.87); the real takes keep their bodies and trees.
     """
     par = skel.parent_index
     mb = skel.marker_body_index
@@ -311,6 +347,16 @@ def _group_moves(
         below = any(c not in members for b in members for c in children.get(b, []))
         return bool(par[members[0]] >= 0 and below)
 
+    def pivot_spread(members: list[int], ms: NDArray[np.intp]) -> Array | None:
+        """Spread of the group's markers, and last of the pivot, fitted rigid with the one
+        point of its parent's frame its markers keep their distances to (a linear sphere
+        fit); None where the parent has no frame or a point is too rarely seen."""
+        piv = sphere_fit_start(X[:, of_body[par[members[0]]]], X[:, ms])
+        if piv is None:
+            return None
+        sp = rigid_spread(np.concatenate([X[:, ms], piv[:, None]], axis=1), MIN_SEEN)
+        return sp if np.isfinite(sp).all() else None
+
     # each child's own spread, the yardstick for its markers, is the same whichever set
     # of short bodies above it asks
     home_of = {
@@ -319,12 +365,18 @@ def _group_moves(
         if count[c] > SHORT_BODY and pj[c] >= 0 and short[par[c]]
     }
     cands: list[tuple[float, list[int], int, int, Array, float]] = []
+    pivoted: list[tuple[float, list[int], int, int, Array, float]] = []
     for members in _short_sets(short, children):
         ms = np.concatenate([of_body[b] for b in members])
-        if len(members) > 1 and ms.size >= OWN_BONE_MARKERS and held_at_both_ends(members):
+        both = len(members) > 1 and held_at_both_ends(members)
+        if both and ms.size >= OWN_BONE_MARKERS:
             sp = spread(members, ms)
             if sp is not None:  # a bone of its own markers: none comes up from below
                 cands.append((float(sp.max()), members, -1, -1, sp, 0.0))
+        elif both and not short[par[members[0]]]:
+            sp = pivot_spread(members, ms)
+            if sp is not None and sp.max() <= PIVOT_SKIN_M:  # a bone turning on its parent
+                pivoted.append((float(sp.max()), members, -1, -1, sp[: ms.size], 0.0))
         for c in (c for b in members for c in children.get(b, [])):
             if c not in home_of or c in members:
                 continue
@@ -339,7 +391,11 @@ def _group_moves(
     labels = skel.marker_labels
     moves: list[Move] = []
     held: set[int] = set()
-    for _, members, child, up, sp, home in sorted(cands, key=lambda x: x[0]):
+    # a pivot set is taken only where no test with joints claimed its bodies: a thigh pair
+    # that is one bone with its knee marker too must take that marker along
+    for _, members, child, up, sp, home in sorted(cands, key=lambda x: x[0]) + sorted(
+        pivoted, key=lambda x: x[0]
+    ):
         touched = {*members, child} - {-1}
         if touched & held:
             continue

@@ -460,6 +460,22 @@ def test_realskin_clavicle_seen_as_one_marker_takes_its_acromion_back() -> None:
     assert np.median(list(m.joint_errors_mm.values())) <= 8.0
 
 
+def test_realskin_clavicle_in_two_one_marker_bodies_is_one_bone_again() -> None:
+    """Real-skin seed 40 (held out until its first measurement): step 1 left the left
+    clavicle's LCLV and LSHO as two one-marker bodies in a chain (their distance's s.d.
+    5.4 mm, LCLV's to the sternum marker 4.7 mm). The test with the joints the IK had
+    placed in that chain could not tell them one bone, and the shoulder came out
+    184 mm off, reported identifiable (ARI 0.99, a false edge, 9.0 mm median). Their
+    markers and one pivot in the thorax's frame fit one rigid bone within 6.2 mm: exact,
+    5.6 mm median, worst joint 10.5 mm."""
+    _, skel, _, m = fit_case("human_realskin", seed=40)
+    assert skel.marker_map["LSHO"].body == skel.marker_map["LCLV"].body
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+    assert m.joint_errors_mm["shoulder_l"] < 30.0, m.joint_errors_mm
+
+
 def test_refinement_start_with_a_joint_far_from_its_markers_is_not_kept() -> None:
     """Of two refined starts the lower marker RMS is kept, unless only one of them puts a
     joint further from every marker of its two bodies than a real joint sits (12 cm): a

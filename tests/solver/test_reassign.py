@@ -201,6 +201,50 @@ def test_wrist_pair_and_hand_at_the_end_of_the_arm_stay_apart() -> None:
     assert moves.get("LWRA") != "hand_l" and moves.get("LWRB") != "hand_l", moves
 
 
+def test_clavicle_in_two_one_marker_pieces_is_one_bone_again(realskin) -> None:
+    """The left clavicle's LCLV and LSHO as two one-marker bodies in a chain, the upper
+    arm hanging from the second, as step 1 left them on real-skin seed 40 (where the
+    shoulder then came out 184 mm off). Two markers have no rigid fit of their own, and
+    the IK put the joints of such a chain where the pieces' wobble let it, so the test
+    with the joints cannot tell; but both markers keep their distances to one point of
+    the thorax's frame, the sternoclavicular joint, and with that point they fit one
+    rigid bone: LSHO goes back to the clavicle."""
+    tr = realskin.truth
+    truth = tr.to_skeleton()
+    shoulder = next(j for j in truth.joints if j.parent == "clavicle_l")
+    at = tr.rest_segment_positions[tr.segment_index["clavicle_l"]] + 0.5 * np.asarray(
+        shoulder.offset_in_parent
+    )
+    spoiled = _split_pair(truth, realskin, "clavicle_l", ("LSHO",), at)
+    X = to_skeleton_order(spoiled, realskin.take.markers, realskin.take.labels)
+    moves = {m.label: m.to_body for m in joint_line_moves(spoiled, X)}
+    assert moves.get("LSHO") == "clavicle_l", moves
+    blend = dict(zip(tr.marker_labels, tr.marker_blend_segment, strict=True))
+    seg = tr.marker_segment
+    others = {lab: to for lab, to in moves.items() if lab != "LSHO"}
+    assert all(to in (seg[lab], blend[lab]) for lab, to in others.items()), moves
+
+
+def test_clavicle_and_one_marker_upper_arm_stay_apart(realskin) -> None:
+    """The same pivot test across a joint: the two-marker clavicle and an upper arm left
+    with one marker (LUPA1) are short bodies held between the thorax and the forearm,
+    but the upper arm turns about the shoulder, not about the clavicle's pivot in the
+    thorax: nothing merges."""
+    tr = realskin.truth
+    truth = tr.to_skeleton()
+    gone = ("LUPA2", "LELB")
+    bodies = tuple(
+        dataclasses.replace(b, markers=tuple(m for m in b.markers if m not in gone))
+        for b in truth.bodies
+    )
+    markers = tuple((lab, mk) for lab, mk in truth.markers if lab not in gone)
+    thin = dataclasses.replace(truth, bodies=bodies, markers=markers)
+    X = to_skeleton_order(thin, realskin.take.markers, realskin.take.labels)
+    moves = {m.label: m.to_body for m in joint_line_moves(thin, X)}
+    assert moves.get("LUPA1") != "clavicle_l", moves
+    assert moves.get("LCLV") != "upper_arm_l" and moves.get("LSHO") != "upper_arm_l", moves
+
+
 @pytest.mark.parametrize("label", ["RTHI1", "LUPA2"])
 def test_one_marker_body_of_skin_rejoins_its_segment(realskin, label) -> None:
     truth = realskin.truth.to_skeleton()
