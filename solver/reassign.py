@@ -311,7 +311,8 @@ def _group_moves(
     sternoclavicular pivot the pair spreads 6.2 mm, and the fit is exact (9.0 -> 5.6 mm
     median, worst joint 184 -> 10.5 mm). Seed 13, whose right thigh pair now merges a
     round earlier, is exact too (its LUPA1 had stayed a body of its own; 7.8 -> 7.1 mm,
-    but its right elbow's hinge slide goes 14 -> 80 mm). A pivot set goes only where no
+    but its right elbow, a hinge slid along an axis 20 deg off square to the bone, goes
+    14 -> 80 mm). A pivot set goes only where no
     test with the joints claimed its bodies, so every decision those tests made stands.
     Measured over the sweep of 79 synthetic fits (real-skin seeds 0-45, the human,
     occluded, sparse, ``two_per_limb``, chain, two-subject and small-performer cases):
