@@ -440,6 +440,7 @@ def _fit_bodies(
         "marker_rms_after_m": refined.rms_after_m,
         "last_change_m": refined.last_change_m,
         "hinges_slid_m": refined.slid,
+        "hinges_unslid_m": refined.unslid,
         "bundle_rms_m": refined.bundle_rms_m,
         "bundle_held": refined.bundle_held,
         "note": refined.reason,

@@ -85,6 +85,19 @@ and a hip (0.29, as hinge-like as its rotations allow: its least spread is 0.27)
 slid, by 43 and 22 mm. 0.33 gave the same on all the real-skin seeds and real takes."""
 MAX_SLIDE_M = 0.15  # a hinge needing a longer slide is left where it is
 POST_SLIDE_ITERATIONS = 2  # plain refinement steps after the hinge slide
+SLIDE_CHECK_FRAMES = 300  # frames the markers' fit is compared on, before and after a slide
+SLIDE_WORSE = 2.0
+"""A hinge's slide is undone when, after the steps that follow it, the markers of its two
+bodies sit this many times further (RMS) from where the IK puts them than before it. The
+slide moves no marker only if the axis is the one the child turns about; one estimated
+from a joint that also turns about its other axes (within :data:`HINGE_RATIO`) does not
+say so. Measured (2026-12-24): real-skin seed 19's left elbow, slid 69 mm along an
+axis about 20 deg off square to the humerus, left its upper arm's LUPA1 63 mm from its
+model (5 mm before) and the elbow 83 mm off; undone, the elbow is 64 mm off and every
+marker within 15 mm. An earlier pass's 52 mm slide of the same elbow left LUPA1 at
+5.5 mm against 4.9. Over the 79-fit sweep of :mod:`solver.reassign` the check undid
+slides in three fits only: seeds 19 and 15 (5.2 -> 5.1 mm median, bones 4.1 -> 1.8 mm)
+and seed 5 at 1.3 m, a fit with five edges missing (worst joint 115 -> 144 mm)."""
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
 MIN_HINGE_MARKERS = 2
 """Markers each of the two bodies needs for its hinge to be tested. Two are enough: the
@@ -140,6 +153,7 @@ class RefineReport:
     last_change_m: float = float("nan")
     reason: str = ""
     slid: dict[str, float] = dataclasses.field(default_factory=dict)  # joint -> metres
+    unslid: dict[str, float] = dataclasses.field(default_factory=dict)  # undone: SLIDE_WORSE
     bundle_rms_m: list[float] = dataclasses.field(default_factory=list)
     bundle_held: list[str] = dataclasses.field(default_factory=list)
     # joint -> s.d. of its centre along its principal directions, largest first (metres)
@@ -215,17 +229,16 @@ def refine_skeleton(
         current, poses = skel, first
     if rep.kept:  # the IK weights markers by these: step 4's included its frames' errors
         current = _with_marker_sd(current, X, poses)
-    current, rep.slid = _slide_hinges(
-        current, poses, _usable(current, X, poses), _joint_offsets(skel)
-    )
+    usable, anchor, before = _usable(current, X, poses), _joint_offsets(skel), current
+    current, rep.slid = _slide_hinges(before, poses, usable, anchor)
     if rep.slid:
-        # The slide follows an estimated axis: a few degrees off, a 5 cm slide puts the
-        # centre 1-2 cm off the true axis, which only the data can pull back (the slide
-        # direction itself is nearly free, so it stays). Measured on human seeds 0-3:
-        # median joint error 4.5 -> 4.25 mm, seed 3's worst 15.9 -> 11.3 mm.
-        for _ in range(POST_SLIDE_ITERATIONS):
-            o2, j2 = _solve_offsets(current, X, PoseSolver(current).solve_take(X), ridge)
-            current = with_offsets(current, o2, j2)
+        current = _after_slide(current, X, ridge)
+        check = X[evenly_spaced(X.shape[0], SLIDE_CHECK_FRAMES)]
+        spoilt = _spoilt_slides(before, current, check, rep.slid)
+        if spoilt:
+            rep.unslid = {name: rep.slid[name] for name in sorted(spoilt)}
+            current, rep.slid = _slide_hinges(before, poses, usable, anchor, skip=spoilt)
+            current = _after_slide(current, X, ridge) if rep.slid else before
     if rep.kept or rep.slid:
         half = REST_SMOOTH_FRAMES if rate is None else round(REST_SMOOTH_S * rate)
         current = _rest_aligned(current, markers, skel.rest_frame, half)
@@ -592,8 +605,51 @@ def _bones(skel: Skeleton) -> tuple[Bone, ...]:
     return tuple(out)
 
 
+def _after_slide(skel: Skeleton, X: Array, ridge: float) -> Skeleton:
+    """Plain refinement steps after a hinge slide. The slide follows an estimated axis: a
+    few degrees off, a 5 cm slide puts the centre 1-2 cm off the true axis, which only
+    the data can pull back (the slide direction itself is nearly free, so it stays).
+    Measured on human seeds 0-3: median joint error 4.5 -> 4.25 mm, seed 3's worst
+    15.9 -> 11.3 mm."""
+    for _ in range(POST_SLIDE_ITERATIONS):
+        o, j = _solve_offsets(skel, X, PoseSolver(skel).solve_take(X), ridge)
+        skel = with_offsets(skel, o, j)
+    return skel
+
+
+def _marker_rms(skel: Skeleton, X: Array) -> Array:
+    """(M,) each marker's RMS distance from where the IK puts it on the frames ``X``; NaN
+    for a marker it never used."""
+    poses = PoseSolver(skel).solve_take(X)
+    w = _usable(skel, X, poses)
+    d2 = np.where(
+        w, ((_predict(skel, poses) - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2), 0.0
+    )
+    n = w.sum(axis=0)
+    return np.where(n > 0, np.sqrt(d2.sum(axis=0) / np.maximum(n, 1)), np.nan)
+
+
+def _spoilt_slides(before: Skeleton, after: Skeleton, X: Array, slid: dict[str, float]) -> set[str]:
+    """The slid hinges whose two bodies' markers ``after`` fits :data:`SLIDE_WORSE` times
+    worse (RMS over them) than ``before`` did, on the frames ``X``."""
+    r0, r1 = _marker_rms(before, X), _marker_rms(after, X)
+    mb = before.marker_body_index
+    out: set[str] = set()
+    for name in slid:  # a loop over slid hinges
+        jt = before.joints[before.joint_names.index(name)]
+        mine = np.isin(mb, [before.body_index[jt.parent], before.body_index[jt.child]])
+        ok = mine & np.isfinite(r0) & np.isfinite(r1)
+        if ok.any() and np.sqrt((r1[ok] ** 2).mean()) > SLIDE_WORSE * np.sqrt((r0[ok] ** 2).mean()):
+            out.add(name)
+    return out
+
+
 def _slide_hinges(
-    skel: Skeleton, poses: Poses, usable: NDArray[np.bool_], anchor: Array | None = None
+    skel: Skeleton,
+    poses: Poses,
+    usable: NDArray[np.bool_],
+    anchor: Array | None = None,
+    skip: set[str] | frozenset[str] = frozenset(),
 ) -> tuple[Skeleton, dict[str, float]]:
     """Slide each hinge's centre along its axis to midway between its neighbours.
 
@@ -605,9 +661,11 @@ def _slide_hinges(
     them. The local rotations of the IK tell a hinge cleanly (see
     :data:`HINGE_RATIO`): far more cleanly than the rigid frames of three skin markers.
     The slide moves the joint and, by the same amount, the child's markers and distal
-    joints, so no marker moves in the world: the fit is unchanged. ``usable`` (T, M) marks
+    joints, so no marker moves in the world: the fit is unchanged (for the axis the child
+    turns about; :data:`SLIDE_WORSE` undoes a slide that moved markers). ``usable`` (T, M) marks
     the markers the IK used in each frame; ``anchor`` (B, 3), the joint offsets steps 2-4
-    gave, is what the longest slide allowed (:data:`MAX_SLIDE_M`) is measured from.
+    gave, is what the longest slide allowed (:data:`MAX_SLIDE_M`) is measured from. The
+    joints named in ``skip`` are left where they are (:data:`SLIDE_WORSE`).
     """
     moved: dict[str, float] = {}
     axes: dict[int, Array] = {}  # joint index -> the hinge axis it was slid along
@@ -624,7 +682,7 @@ def _slide_hinges(
     full &= (np.asarray(poses.flags) & HELD) == 0
     n_markers = np.bincount(mb, minlength=len(par))
     for c in range(len(par)):  # a loop over bodies, once per fit
-        if par[c] < 0 or par[par[c]] < 0:
+        if par[c] < 0 or par[par[c]] < 0 or skel.joints[pj[c]].name in skip:
             continue  # no bone line above a root's joints (a hip has no joint above it)
         kids = np.flatnonzero(par == c)
         if min(n_markers[c], n_markers[par[c]]) < MIN_HINGE_MARKERS:

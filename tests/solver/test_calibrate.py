@@ -476,6 +476,34 @@ def test_realskin_clavicle_in_two_one_marker_bodies_is_one_bone_again() -> None:
     assert m.joint_errors_mm["shoulder_l"] < 30.0, m.joint_errors_mm
 
 
+def test_realskin_hinge_slide_that_moves_markers_is_undone() -> None:
+    """Real-skin seed 19: the left elbow passed the hinge test, but its fitted axis was
+    about 20 deg off square to the humerus. Slid 69 mm along it, the elbow no longer let
+    the IK fit the upper arm: LUPA1 sat 63 mm from its model on every frame (5 mm before
+    the slide), LUPA2 20 mm, and the elbow was 83 mm off. A slide is meant to move no
+    marker, so one that leaves its bodies' markers twice as far from the model is undone
+    (solver.refine ``SLIDE_WORSE``): every marker fits within 15 mm again, and the elbow,
+    left where the fit put it, is 64 mm off."""
+    from solver.ik import PoseSolver, to_skeleton_order
+    from solver.rotations import matrix_from_quat
+
+    synth, skel, report, m = fit_case("human_realskin", seed=19)
+    elbow = next(n for n, k in m.joint_index.items() if synth.truth.joints[k] == "elbow_l")
+    assert elbow in report.refinement["hinges_unslid_m"], report.refinement
+    X = to_skeleton_order(skel, synth.take.markers, synth.take.labels)[::20]
+    poses = PoseSolver(skel).solve_take(X)
+    R = matrix_from_quat(np.asarray(poses.body_rotations))
+    mb = skel.marker_body_index
+    model = np.asarray(poses.body_positions)[:, mb] + np.einsum(
+        "tmab,mb->tma", R[:, mb], skel.marker_offsets
+    )
+    rms = np.sqrt(np.nanmean(((model - X) ** 2).sum(axis=2), axis=0))
+    worst = int(np.nanargmax(rms))
+    assert rms[worst] < 0.015, (skel.marker_labels[worst], rms[worst])
+    assert m.ari == pytest.approx(1.0)
+    assert m.joint_errors_mm["elbow_l"] < 75.0, m.joint_errors_mm
+
+
 def test_refinement_start_with_a_joint_far_from_its_markers_is_not_kept() -> None:
     """Of two refined starts the lower marker RMS is kept, unless only one of them puts a
     joint further from every marker of its two bodies than a real joint sits (12 cm): a
