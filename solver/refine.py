@@ -95,9 +95,9 @@ say so. Measured (2026-12-24): real-skin seed 19's left elbow, slid 69 mm along 
 axis about 20 deg off square to the humerus, left its upper arm's LUPA1 63 mm from its
 model (5 mm before) and the elbow 83 mm off; undone, the elbow is 64 mm off and every
 marker within 15 mm. An earlier pass's 52 mm slide of the same elbow left LUPA1 at
-5.5 mm against 4.9. Over the 79-fit sweep of :mod:`solver.reassign` the check undid
-slides in three fits only: seeds 19 and 15 (5.2 -> 5.1 mm median, bones 4.1 -> 1.8 mm)
-and seed 5 at 1.3 m, a fit with five edges missing (worst joint 115 -> 144 mm)."""
+5.5 mm against 4.9. Over the 79-fit sweep of :mod:`solver.reassign` the check changed
+three fits only: seeds 19 and 15 (5.2 -> 5.1 mm median, bones 4.1 -> 1.8 mm) and seed 5
+at 1.3 m, a fit with five edges missing (worst joint 115 -> 144 mm)."""
 MIN_HINGE_DEG = 5.0  # a hinge that turned less than this (s.d.) is left where it is
 MIN_HINGE_MARKERS = 2
 """Markers each of the two bodies needs for its hinge to be tested. Two are enough: the
