@@ -574,13 +574,20 @@ def with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
     return dataclasses.replace(out, bones=_bones(out))
 
 
+def _marker_residuals(skel: Skeleton, X: Array, poses: Poses) -> tuple[Array, NDArray[np.intp]]:
+    """(M,) each marker's RMS distance from where ``poses`` put it (0 where never usable)
+    and (M,) the frames it was usable on."""
+    w = _usable(skel, X, poses)
+    d2 = np.where(
+        w, ((_predict(skel, poses) - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2), 0.0
+    )
+    n = w.sum(axis=0)
+    return np.sqrt(d2.sum(axis=0) / np.maximum(n, 1)), n
+
+
 def _with_marker_sd(skel: Skeleton, X: Array, poses: Poses) -> Skeleton:
     """Each marker's ``sd`` from its residual under the refined skeleton's poses."""
-    pred = _predict(skel, poses)
-    w = _usable(skel, X, poses)
-    d2 = np.where(w, ((pred - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2), 0.0)
-    n = w.sum(axis=0)
-    sd = np.sqrt(d2.sum(axis=0) / np.maximum(n, 1))  # RMS distance, as step 4 measures it
+    sd, n = _marker_residuals(skel, X, poses)  # RMS distance, as step 4 measures it
     markers = tuple(
         (lab, dataclasses.replace(m, sd=float(max(sd[k], 5e-4))) if n[k] >= 20 else m)
         for k, (lab, m) in enumerate(skel.markers)
@@ -620,13 +627,8 @@ def _after_slide(skel: Skeleton, X: Array, ridge: float) -> Skeleton:
 def _marker_rms(skel: Skeleton, X: Array) -> Array:
     """(M,) each marker's RMS distance from where the IK puts it on the frames ``X``; NaN
     for a marker it never used."""
-    poses = PoseSolver(skel).solve_take(X)
-    w = _usable(skel, X, poses)
-    d2 = np.where(
-        w, ((_predict(skel, poses) - np.where(w[..., None], X, 0.0)) ** 2).sum(axis=2), 0.0
-    )
-    n = w.sum(axis=0)
-    return np.where(n > 0, np.sqrt(d2.sum(axis=0) / np.maximum(n, 1)), np.nan)
+    rms, n = _marker_residuals(skel, X, PoseSolver(skel).solve_take(X))
+    return np.where(n > 0, rms, np.nan)
 
 
 def _spoilt_slides(before: Skeleton, after: Skeleton, X: Array, slid: dict[str, float]) -> set[str]:
