@@ -448,6 +448,7 @@ def _fit_bodies(
         "other_start_rms_m": other_rms,
     }
     skel = _with_uncertainty(skel, refined.joint_sd_m, report)
+    skel = _unslid_not_identifiable(skel, set(refined.unslid), report)
     _add_time(report, "refinement", t)
     return skel
 
@@ -512,6 +513,41 @@ def _with_uncertainty(
                 )
         joints.append(replace(j, uncertainty=unc, identifiable=j.identifiable and not loose))
     return replace(skel, joints=tuple(joints))
+
+
+def _unslid_not_identifiable(skel: Skeleton, unslid: set[str], report: FitReport) -> Skeleton:
+    """The joints whose hinge slide was undone (:data:`solver.refine.SLIDE_WORSE`) marked
+    not identifiable, in ``skel`` and in ``report.joints``, and located only loosely (as
+    :func:`_with_uncertainty` marks them): it moved enough, and more of the same motion
+    will not pin it, so the live calibration does not wait for it to converge.
+
+    Why: such a joint turned as a hinge, which leaves its centre free along the axis; the
+    slide that sets it there by convention was undone because the axis was not the one
+    the child turned about, so along the axis the centre is wherever noise left it, and
+    the bundle adjustment's bound, which takes the model as right, does not show it.
+    Measured (2026-12-24): on real-skin seed 19 the left elbow, undone, was 64 mm off and
+    reported identifiable at 2.1 mm (1 s.d.); over the 79 fits of the second look's
+    sweep the only other undone slide, a knee of a fit with five edges missing (real-skin
+    seed 5 at 1.3 m), 144 mm off, was already not identifiable (28 mm).
+    """
+    if not unslid:
+        return skel
+    undone = "its hinge slide moved markers and was undone"
+    for e in report.joints:  # a loop over joints
+        if e["name"] not in unslid:
+            continue
+        if e["identifiable"]:
+            e["identifiable"], e["loosely_located"] = False, True  # more motion won't help
+            e["why_not_identifiable"] = (
+                "it turned as a hinge, which leaves its centre free along the axis, and "
+                f"{undone}: along the axis it is where the fit left it"
+            )
+        else:
+            e["why_not_identifiable"] = "; ".join(
+                filter(None, (e.get("why_not_identifiable"), undone))
+            )
+    joints = tuple(replace(j, identifiable=False) if j.name in unslid else j for j in skel.joints)
+    return replace(skel, joints=joints)
 
 
 def _interpolated_starts(

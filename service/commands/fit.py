@@ -40,12 +40,8 @@ def summary(skel: Skeleton, report: FitReport) -> str:
         for bone in skel.bones:
             name = f"{bone.body} {role[bone.body]}" if bone.body in role else bone.body
             lines.append(f"  {name:<19} {bone.start} -> {bone.end}  {bone.length:.3f}")
-    unslid = report.refinement.get("hinges_unslid_m", {})
-    weak = [
-        j
-        for j in skel.joints
-        if not j.identifiable or j.coverage < 0.5 or j.hinge_axis or j.name in unslid
-    ]
+    # (a joint whose hinge slide was undone is not identifiable: its reason says so)
+    weak = [j for j in skel.joints if not j.identifiable or j.coverage < 0.5 or j.hinge_axis]
     reasons = {e["name"]: e.get("why_not_identifiable", "") for e in report.joints}
     for j in weak:
         why = []
@@ -67,11 +63,6 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             )
         elif j.hinge_axis is not None:
             why.append("moved as a hinge: centre fixed only up to a slide along its axis")
-        elif j.name in unslid:
-            why.append(
-                "moved nearly as a hinge, but sliding it along its fitted axis moved markers: "
-                "its centre along that axis is where the fit left it"
-            )
         lines.append(f"  joint {j.name}: " + "; ".join(why))
     if report.unused_markers:
         lines.append("markers set aside: " + _grouped(report.unused_markers))

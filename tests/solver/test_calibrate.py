@@ -483,7 +483,10 @@ def test_realskin_hinge_slide_that_moves_markers_is_undone() -> None:
     the slide), LUPA2 20 mm, and the elbow was 83 mm off. A slide is meant to move no
     marker, so one that leaves its bodies' markers twice as far from the model is undone
     (solver.refine ``SLIDE_WORSE``): every marker fits within 15 mm again, and the elbow,
-    left where the fit put it, is 64 mm off."""
+    left where the fit put it, is 64 mm off. It had been reported identifiable, at 2.1 mm
+    (1 s.d.): along its axis nothing locates it, so it is now reported not identifiable,
+    located only loosely (the live fit does not wait for it), and the summary says why."""
+    from service.commands.fit import summary
     from solver.ik import PoseSolver, to_skeleton_order
     from solver.rotations import matrix_from_quat
 
@@ -502,6 +505,41 @@ def test_realskin_hinge_slide_that_moves_markers_is_undone() -> None:
     assert rms[worst] < 0.015, (skel.marker_labels[worst], rms[worst])
     assert m.ari == pytest.approx(1.0)
     assert m.joint_errors_mm["elbow_l"] < 75.0, m.joint_errors_mm
+    assert not next(j for j in skel.joints if j.name == elbow).identifiable
+    entry = next(e for e in report.joints if e["name"] == elbow)
+    assert entry["loosely_located"] and "hinge slide" in entry["why_not_identifiable"], entry
+    assert f"joint {elbow}: not identifiable: it turned as a hinge" in summary(skel, report)
+    located = {k for n, k in m.joint_index.items() if n != elbow}
+    assert all(  # the other joints keep their flags: none of seed 19's is loose
+        j.identifiable for j in skel.joints if m.joint_index.get(j.name) in located
+    )
+
+
+def test_undone_hinge_slide_is_reported_loose_and_keeps_other_reasons() -> None:
+    """A joint whose hinge slide was undone is not identifiable and located only loosely
+    (so the live fit's convergence test does not wait for motion that cannot pin it);
+    one already not identifiable for another reason keeps that reason, with the undone
+    slide added, and keeps its own looseness flag (a joint that barely moved still asks
+    for motion). Joints not named are left as they were."""
+    from solver.calibrate import FitReport, _loosely_located, _unslid_not_identifiable
+    from tests.solver.ik_fixtures import human_skeleton
+
+    skel = human_skeleton()
+    a, b, c = (j.name for j in skel.joints[1:4])
+    report = FitReport()
+    report.joints = [
+        {"name": j.name, "identifiable": j.name != b, "loosely_located": False}
+        | ({"why_not_identifiable": "barely moved (2.0 deg of swing)"} if j.name == b else {})
+        for j in skel.joints
+    ]
+    out = _unslid_not_identifiable(skel, {a, b}, report)
+    flags = {j.name: j.identifiable for j in out.joints}
+    assert not flags[a] and not flags[b] and flags[c]
+    entry = {e["name"]: e for e in report.joints}
+    assert "hinge slide" in entry[a]["why_not_identifiable"]
+    assert entry[b]["why_not_identifiable"].startswith("barely moved (2.0 deg of swing); ")
+    assert _loosely_located(report) == {a}
+    assert _unslid_not_identifiable(skel, set(), FitReport()) is skel
 
 
 def test_refinement_start_with_a_joint_far_from_its_markers_is_not_kept() -> None:
