@@ -509,10 +509,8 @@ def test_realskin_hinge_slide_that_moves_markers_is_undone() -> None:
     entry = next(e for e in report.joints if e["name"] == elbow)
     assert entry["loosely_located"] and "hinge slide" in entry["why_not_identifiable"], entry
     assert f"joint {elbow}: not identifiable: it turned as a hinge" in summary(skel, report)
-    located = {k for n, k in m.joint_index.items() if n != elbow}
-    assert all(  # the other joints keep their flags: none of seed 19's is loose
-        j.identifiable for j in skel.joints if m.joint_index.get(j.name) in located
-    )
+    others = [j for j in skel.joints if j.name != elbow and j.name in m.joint_index]
+    assert all(j.identifiable for j in others)  # the rule takes the undone joint only
 
 
 def test_undone_hinge_slide_is_reported_loose_and_keeps_other_reasons() -> None:
