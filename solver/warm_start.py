@@ -15,7 +15,10 @@ Carried over as world positions in the rest pose: both passes take the same rest
 a joint is a point and a marker is a point, whatever body they belong to. A body of the
 new skeleton is matched to the previous body that holds most of its markers (one to one);
 a new joint whose two bodies match the two bodies of a previous joint takes that joint's
-centre. Everything else (joints between bodies that changed, the root's origin, markers
+centre. Failing that, it takes the centre of the one previous joint between a body
+holding markers of its parent and a body holding markers of its child, if there is
+exactly one (a body pieced together from several previous ones: :func:`_spanning_joint`).
+Everything else (joints between bodies that changed otherwise, the root's origin, markers
 the previous pass did not place) keeps what steps 2-4 gave.
 
 The caller refines both starts and keeps the one that fits the markers better
@@ -71,6 +74,10 @@ def warm_start(new: Skeleton, prev: Skeleton) -> Skeleton | None:
     centre = {  # a joint sits at its child's origin
         frozenset((j.parent, j.child)): prev_rest[prev.body_index[j.child]] for j in prev.joints
     }
+    where = {label: m.body for label, m in prev.markers}
+    holders = {  # new body -> the previous bodies holding its markers
+        b.name: {where[m] for m in b.markers if m in where} for b in new.bodies
+    }
     rest = new.rest_positions.copy()
     par = new.parent_index
     carried = 0
@@ -79,7 +86,9 @@ def warm_start(new: Skeleton, prev: Skeleton) -> Skeleton | None:
             continue
         a, c = match.get(body.parent), match.get(body.name)
         key = frozenset((a, c)) if a is not None and c is not None else None
-        if key is not None and key in centre:
+        if key is None or key not in centre:
+            key = _spanning_joint(holders[body.parent], holders[body.name], centre)
+        if key is not None:
             rest[b] = centre[key]
             carried += 1
     if carried == 0:
@@ -93,3 +102,35 @@ def warm_start(new: Skeleton, prev: Skeleton) -> Skeleton | None:
     offsets = world - rest[new.marker_body_index]
     joints = np.where((par >= 0)[:, None], rest - rest[np.maximum(par, 0)], 0.0)
     return with_offsets(new, offsets, joints)
+
+
+def _spanning_joint(
+    parent_side: set[str], child_side: set[str], joints: dict[frozenset[str], Array]
+) -> frozenset[str] | None:
+    """The one previous joint with one body holding markers of the new parent and the
+    other markers of the new child, or None if there is none or more than one.
+
+    Why: when a body is pieced together from several previous bodies (the second look's
+    group moves: an upper arm of three one-marker bodies made whole), no previous body
+    matches it one to one, but the joint to its parent is still the previous joint from
+    that parent to its nearest piece, and the joint to its child the one from its last
+    piece. Real-skin seed 25's first pass had its right
+    shoulder 14 mm from the truth, between the clavicle and the one-marker body of
+    RUPA1; the whole upper arm was matched to its middle piece (a tie, to the name sorted
+    first), so the shoulder was not carried, steps 2-4 put it 85 mm off and the fit kept
+    it there (76 mm); carried, it is 6.6 mm off, its sternoclavicular joint 28 -> 5.3 mm
+    and the marker RMS 4.05 -> 3.45 mm. Measured over the 79 fits of the second look's
+    sweep (2026-12-24): real-skin seeds 0-45 as many exact (43; seed 11 now exact, 63 ->
+    12 mm worst joint; seed 13 not, an upper-arm marker alone again, ARI 0.98, but its
+    worst joint 80 -> 32 mm), mean of their worst joints 27.6 -> 21.9 mm, of their medians
+    6.09 -> 6.04 mm; seed 42's shoulder 204 -> 98 mm; worse: seed 23's left elbow 8 -> 33 mm
+    (median 5.9 -> 6.8) and seed 7's 23 -> 32 mm. Joints reported identifiable yet over
+    25 mm off: 22 instead of 31 (8 instead of 13 in fits with exact bodies).
+    """
+    found = [
+        key
+        for key in joints
+        if len(key) == 2
+        and any(x in parent_side and y in child_side for x in key for y in key if x != y)
+    ]
+    return found[0] if len(found) == 1 else None

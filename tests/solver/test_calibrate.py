@@ -400,6 +400,23 @@ def test_realskin_refit_after_moved_markers_starts_from_the_pass_before() -> Non
     assert max(m.joint_errors_mm.values()) < 40.0, m.joint_errors_mm
 
 
+def test_realskin_upper_arm_pieced_together_keeps_the_shoulder_of_the_pass_before() -> None:
+    """Real-skin seed 25: the first pass had the right upper arm as three one-marker
+    bodies and its shoulder 14 mm from the generator's; the second look made the arm
+    whole, and its refit, matched to the middle piece only, did not carry the shoulder
+    over: steps 2-4 put it 85 mm off and the fit kept it (76 mm, its sternoclavicular
+    joint 28 mm). Carried from the piece next to the clavicle (solver.warm_start), it is
+    6.6 mm off."""
+    _, _, report, m = fit_case("human_realskin", seed=25)
+    assert report.reassigned, "the test needs markers that change body"
+    assert report.refinement["start"] == "previous pass", report.refinement
+    assert m.ari == pytest.approx(1.0)
+    assert not m.missing_edges and not m.false_edges
+    assert m.joint_errors_mm["shoulder_r"] < 20.0, m.joint_errors_mm
+    assert m.joint_errors_mm["sternoclavicular_r"] < 15.0, m.joint_errors_mm
+    assert np.median(list(m.joint_errors_mm.values())) <= 8.0
+
+
 def test_realskin_elbow_with_skin_noise_is_slid_as_a_hinge() -> None:
     """Real-skin seed 7: the left elbow's rotations show a secondary/primary spread of
     0.25-0.26 (skin wobble turns the forearm about its other axes), which the hinge test

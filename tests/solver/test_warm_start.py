@@ -4,6 +4,7 @@ true skeleton: what carries over must land exactly where the truth has it."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -108,3 +109,87 @@ def test_a_split_body_matches_neither_half(truth: Skeleton) -> None:
     match = body_matches(split, truth)
     assert head.name not in match and "extra" not in match
     assert all(match[b.name] == b.name for b in truth.bodies if b.name != head.name)
+
+
+def _pieced(s: Skeleton, body: str, names: tuple[str, ...]) -> Skeleton:
+    """``s`` with ``body`` cut into a chain of one-marker bodies ``names`` (its markers in
+    order), as step 1 leaves a wobbling upper arm: the first piece's joint is the body's
+    proximal joint and the last piece carries the body's children. Markers keep their
+    world places; the pieces past the first sit at their own marker."""
+    src = s.bodies[s.body_index[body]]
+    assert len(names) == len(src.markers)
+    world = _marker_world(s)
+    pieces = [
+        Body(
+            name=n,
+            parent=src.parent if i == 0 else names[i - 1],
+            markers=(m,),
+            rest_position=src.rest_position if i == 0 else tuple(map(float, world[m])),  # type: ignore[arg-type]
+        )
+        for i, (n, m) in enumerate(zip(names, src.markers, strict=True))
+    ]
+    bodies: list[Body] = []
+    for b in s.bodies:
+        if b.name == body:
+            bodies.extend(pieces)
+        else:
+            bodies.append(dataclasses.replace(b, parent=names[-1]) if b.parent == body else b)
+    at = {p.name: np.array(p.rest_position) for p in pieces}
+    markers = tuple(
+        (lab, MarkerModel(body=names[src.markers.index(lab)], offset=(0.0, 0.0, 0.0)))
+        if lab in src.markers
+        else (lab, m)
+        for lab, m in s.markers
+    )
+    markers = tuple(  # the first piece's marker keeps its offset from the joint
+        (lab, dataclasses.replace(m, offset=tuple(map(float, world[lab] - at[m.body]))))  # type: ignore[arg-type]
+        if m.body in at
+        else (lab, m)
+        for lab, m in markers
+    )
+    joints = [
+        dataclasses.replace(j, child=names[0])
+        if j.child == body
+        else dataclasses.replace(j, parent=names[-1])
+        if j.parent == body
+        else j
+        for j in s.joints
+    ]
+    joints += [
+        Joint(f"{a}-{b}", a, b, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        for a, b in itertools.pairwise(names)
+    ]
+    return dataclasses.replace(
+        s, bodies=tuple(bodies), joints=tuple(joints), markers=markers, bones=()
+    )
+
+
+def test_a_body_pieced_together_takes_the_joints_of_its_end_pieces(truth: Skeleton) -> None:
+    """The previous pass had the left upper arm as three one-marker bodies in a chain (a
+    tie: the whole arm matches none of them one to one). Its shoulder is the previous
+    joint from the clavicle to the first piece, its elbow the joint from the last piece to
+    the forearm: both come back to the truth from 3 cm off. Real-skin seed 25's right
+    shoulder, in this case, was 76 mm off when not carried over, 6.6 mm when carried."""
+    arm = truth.marker_map["LUPA1"].body
+    prev = _pieced(truth, arm, ("b7", "b11", "b15"))
+    assert body_matches(truth, prev)[arm] == "b11"  # a tie, to the name sorted first
+    rng = np.random.default_rng(2)
+    j = np.array(
+        [
+            truth.rest_positions[b] - truth.rest_positions[p] if p >= 0 else np.zeros(3)
+            for b, p in enumerate(truth.parent_index)
+        ]
+    )
+    spoiled = with_offsets(
+        truth,
+        truth.marker_offsets,
+        j + rng.normal(0, 0.03, j.shape) * (truth.parent_index >= 0)[:, None],
+    )
+    warm = warm_start(spoiled, prev)
+    assert warm is not None
+    shoulder = next(jt.name for jt in truth.joints if jt.child == arm)
+    elbow = next(jt.name for jt in truth.joints if jt.parent == arm)
+    for name in (shoulder, elbow):
+        before = np.linalg.norm(_joint_world(spoiled)[name] - _joint_world(truth)[name])
+        assert before > 0.01, name
+        np.testing.assert_allclose(_joint_world(warm)[name], _joint_world(truth)[name], atol=1e-9)
