@@ -51,23 +51,29 @@ def _moved(s: Skeleton, label: str, to_body: str) -> Skeleton:
     return dataclasses.replace(s, bodies=bodies, markers=markers)
 
 
-def test_joints_and_markers_carry_over_as_world_points(truth: Skeleton) -> None:
-    """New bodies (a knee marker moved to the shank) with every joint 3 cm off, as steps
-    2-4 might leave them: each joint comes back to the previous skeleton's centre and each
-    marker, the moved one too, to its previous place."""
-    new = _moved(truth, "LKNE", truth.marker_map["LANK"].body)
-    rng = np.random.default_rng(1)
+def _spoiled(truth: Skeleton, new: Skeleton, seed: int) -> Skeleton:
+    """``new`` (the truth's bodies and tree, its markers where ``new`` has them) with
+    every joint about 3 cm from the truth's, as steps 2-4 might leave them."""
+    rng = np.random.default_rng(seed)
     j = np.array(
         [
             truth.rest_positions[b] - truth.rest_positions[p] if p >= 0 else np.zeros(3)
             for b, p in enumerate(truth.parent_index)
         ]
     )
-    spoiled = with_offsets(
+    return with_offsets(
         new,
         new.marker_offsets,
         j + rng.normal(0, 0.03, j.shape) * (truth.parent_index >= 0)[:, None],
     )
+
+
+def test_joints_and_markers_carry_over_as_world_points(truth: Skeleton) -> None:
+    """New bodies (a knee marker moved to the shank) with every joint 3 cm off, as steps
+    2-4 might leave them: each joint comes back to the previous skeleton's centre and each
+    marker, the moved one too, to its previous place."""
+    new = _moved(truth, "LKNE", truth.marker_map["LANK"].body)
+    spoiled = _spoiled(truth, new, seed=1)
     before = _joint_world(spoiled)
     assert max(np.linalg.norm(before[n] - p) for n, p in _joint_world(truth).items()) > 0.02
     warm = warm_start(spoiled, truth)
@@ -173,18 +179,7 @@ def test_a_body_pieced_together_takes_the_joints_of_its_end_pieces(truth: Skelet
     arm = truth.marker_map["LUPA1"].body
     prev = _pieced(truth, arm, ("b7", "b11", "b15"))
     assert body_matches(truth, prev)[arm] == "b11"  # a tie, to the name sorted first
-    rng = np.random.default_rng(2)
-    j = np.array(
-        [
-            truth.rest_positions[b] - truth.rest_positions[p] if p >= 0 else np.zeros(3)
-            for b, p in enumerate(truth.parent_index)
-        ]
-    )
-    spoiled = with_offsets(
-        truth,
-        truth.marker_offsets,
-        j + rng.normal(0, 0.03, j.shape) * (truth.parent_index >= 0)[:, None],
-    )
+    spoiled = _spoiled(truth, truth, seed=2)
     warm = warm_start(spoiled, prev)
     assert warm is not None
     shoulder = next(jt.name for jt in truth.joints if jt.child == arm)
