@@ -114,12 +114,12 @@ def _spanning_joint(
     group moves: an upper arm of three one-marker bodies made whole), no previous body
     matches it one to one, but the joint to its parent is still the previous joint from
     that parent to its nearest piece, and the joint to its child the one from its last
-    piece. Real-skin seed 25's first pass had its right
-    shoulder 14 mm from the truth, between the clavicle and the one-marker body of
-    RUPA1; the whole upper arm was matched to its middle piece (a tie, to the name sorted
-    first), so the shoulder was not carried, steps 2-4 put it 85 mm off and the fit kept
-    it there (76 mm); carried, it is 6.6 mm off, its sternoclavicular joint 28 -> 5.3 mm
-    and the marker RMS 4.05 -> 3.45 mm. Measured over the 79 fits of the second look's
+    piece. Real-skin seed 25's first pass had its right shoulder 14 mm from the truth,
+    between the clavicle and the one-marker body of RUPA1; the whole upper arm was
+    matched to its middle piece (a tie, to the name sorted first), so the shoulder was
+    not carried, steps 2-4 put it 85 mm off and the fit kept it there (76 mm); carried,
+    it is 6.6 mm off, its sternoclavicular joint 28 -> 5.3 mm and the marker RMS 4.05 ->
+    3.45 mm. Measured over the 79 fits of the second look's
     sweep (2026-12-24): real-skin seeds 0-45 as many exact (43; seed 11 now exact, 63 ->
     12 mm worst joint; seed 13 not, an upper-arm marker alone again, ARI 0.98, but its
     worst joint 80 -> 32 mm), mean of their worst joints 27.6 -> 21.9 mm, of their medians
