@@ -74,9 +74,9 @@ def warm_start(new: Skeleton, prev: Skeleton) -> Skeleton | None:
     centre = {  # a joint sits at its child's origin
         frozenset((j.parent, j.child)): prev_rest[prev.body_index[j.child]] for j in prev.joints
     }
-    where = {label: m.body for label, m in prev.markers}
+    where = prev.marker_map
     holders = {  # new body -> the previous bodies holding its markers
-        b.name: {where[m] for m in b.markers if m in where} for b in new.bodies
+        b.name: {where[m].body for m in b.markers if m in where} for b in new.bodies
     }
     rest = new.rest_positions.copy()
     par = new.parent_index
@@ -129,8 +129,7 @@ def _spanning_joint(
     """
     found = [
         key
-        for key in joints
-        if len(key) == 2
-        and any(x in parent_side and y in child_side for x in key for y in key if x != y)
+        for key in joints  # each a parent and a child
+        if any(x in parent_side and y in child_side for x in key for y in key if x != y)
     ]
     return found[0] if len(found) == 1 else None

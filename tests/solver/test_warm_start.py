@@ -140,18 +140,19 @@ def _pieced(s: Skeleton, body: str, names: tuple[str, ...]) -> Skeleton:
             bodies.extend(pieces)
         else:
             bodies.append(dataclasses.replace(b, parent=names[-1]) if b.parent == body else b)
-    at = {p.name: np.array(p.rest_position) for p in pieces}
+    at = {p.markers[0]: p for p in pieces}  # marker -> its piece
     markers = tuple(
-        (lab, MarkerModel(body=names[src.markers.index(lab)], offset=(0.0, 0.0, 0.0)))
-        if lab in src.markers
+        (
+            lab,
+            dataclasses.replace(
+                m,
+                body=at[lab].name,
+                offset=tuple(map(float, world[lab] - np.array(at[lab].rest_position))),  # type: ignore[arg-type]
+            ),
+        )
+        if lab in at
         else (lab, m)
         for lab, m in s.markers
-    )
-    markers = tuple(  # the first piece's marker keeps its offset from the joint
-        (lab, dataclasses.replace(m, offset=tuple(map(float, world[lab] - at[m.body]))))  # type: ignore[arg-type]
-        if m.body in at
-        else (lab, m)
-        for lab, m in markers
     )
     joints = [
         dataclasses.replace(j, child=names[0])
@@ -172,7 +173,7 @@ def _pieced(s: Skeleton, body: str, names: tuple[str, ...]) -> Skeleton:
 
 def test_a_body_pieced_together_takes_the_joints_of_its_end_pieces(truth: Skeleton) -> None:
     """The previous pass had the left upper arm as three one-marker bodies in a chain (a
-    tie: the whole arm matches none of them one to one). Its shoulder is the previous
+    tie, which gives the whole arm to the middle one). Its shoulder is the previous
     joint from the clavicle to the first piece, its elbow the joint from the last piece to
     the forearm: both come back to the truth from 3 cm off. Real-skin seed 25's right
     shoulder, in this case, was 76 mm off when not carried over, 6.6 mm when carried."""
