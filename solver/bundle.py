@@ -15,10 +15,12 @@ once, by Gauss-Newton steps with Levenberg-Marquardt damping. Each frame's pose 
 (3 per root, 3 per body) touches only that frame's markers, so it is eliminated frame by
 frame (Schur complement, batched over frames); what remains is one system in the offsets.
 
-The weights ``w`` (markers seen, not rejected by the IK, on a body the IK posed) are
-fixed for the run. Directions the data cannot see (a body frame's orientation against its
-offsets, a hinge centre's slide along its axis) are held by the damping and set
-afterwards by the caller's conventions (rest alignment, hinge slide).
+The weights ``w`` are fixed for the run: zero for a marker not seen, rejected by the IK or
+on a body the IK did not pose, else the marker's weight (the refinement weights markers
+that fit far worse than the rest down: :func:`solver.refine.bundle_weights`). Directions
+the data cannot see (a body frame's orientation against its offsets, a hinge centre's
+slide along its axis) are held by the damping and set afterwards by the caller's
+conventions (rest alignment, hinge slide).
 
 The same normal equations, at the run's last iteration, give each joint's covariance
 (:func:`joint_covariances`): how well the whole fit locates it, which is what the
@@ -50,7 +52,7 @@ class BundleProblem:
     the covariances of its result (:func:`joint_covariances`)."""
 
     X: Array  # (T, M, 3) markers
-    w: Array  # (T, M) 0/1 weights (see module doc)
+    w: Array  # (T, M) weights, 0 where unusable (see module doc)
     par: NDArray[np.intp]  # (B,) parent body, -1 for roots
     path: Array  # (B, B) path matrix
     mb: NDArray[np.intp]  # (M,) each marker's body

@@ -119,6 +119,9 @@ Each iteration costs about 0.1 s per 100 frames for 50 markers. Measured on huma
 first iteration and by under 0.05 mm after the third. With it the alternation needs
 fewer iterations (4, was 7); at 3 the real-skin case's reassignment, which works on
 the first pass's skeleton, left an upper-arm marker alone."""
+BUNDLE_WEIGHT_FLOOR = 0.25
+"""The lowest weight :func:`bundle_weights` gives a marker in the bundle adjustment."""
+BUNDLE_WEIGHT_MIN_FRAMES = 20  # a marker usable on fewer frames keeps its full weight
 BUNDLE_MAX_NEAREST_M = 0.12
 """A joint the bundle adjustment leaves further than this from every marker of its two
 bodies (and further than it was) is held (see :func:`_bundle`). Real joint centres sit
@@ -254,7 +257,8 @@ def _bundle(
     """Poses and offsets solved together from where the alternation left them
     (:mod:`solver.bundle`), on :data:`BUNDLE_FRAMES` of its frames, one tree (performer)
     at a time: trees share no parameter, and the cost grows with the cube of a tree's
-    size. Kept only if the IK then finds a lower marker residual.
+    size. Kept only if the IK then finds a lower marker residual. Markers that fit far
+    worse than the rest weigh less (:func:`bundle_weights`).
 
     Where the bodies are wrong (two segments in one body, a segment split) the model has
     freedom the data does not pin, and a joint can run along it far from every marker
@@ -264,7 +268,8 @@ def _bundle(
     with its child's markers, and the tree's run repeated (twice at most; then the tree
     keeps the alternation's offsets).
 
-    Each joint's covariance (:func:`solver.bundle.joint_covariances`) goes into
+    Each joint's covariance (:func:`solver.bundle.joint_covariances`, every marker at
+    full weight, so that the flags of loose joints mean what they meant) goes into
     ``rep.joint_sd_m``: at the run's last linearisation when the result is kept, at the
     alternation's state when it is not (a tree whose runs all went astray included), with
     the joints held here freed: they were held for being loose, which is what the
@@ -273,7 +278,8 @@ def _bundle(
     seed 1's held trunk joints: 6.7 mm held, over 8 mm freed).
     """
     sub = evenly_spaced(len(X), BUNDLE_FRAMES)
-    w_all = _usable(skel, X, poses)[sub].astype(np.float64)
+    usable = _usable(skel, X, poses)[sub].astype(np.float64)
+    w_all = usable * bundle_weights(skel, X, poses)[None, :]
     R_all = matrix_from_quat(np.asarray(poses.body_rotations)[sub])
     posed = np.asarray(np.isfinite(R_all).all(axis=(2, 3)), dtype=bool)
     R_all = np.where(posed[:, :, None, None], R_all, np.eye(3))
@@ -336,14 +342,18 @@ def _bundle(
             free_o[astray[mb]] = False
         else:
             res = None
-        trees.append(_TreeRun(bodies, marks, problem, p, res))
+        # the covariances take every marker at full weight (see bundle_weights)
+        plain = dataclasses.replace(problem, w=usable[:, marks])
+        reweighted = bool((w_all[:, marks] != usable[:, marks]).any())
+        trees.append(_TreeRun(bodies, marks, plain, p, res, reweighted))
     trial = with_offsets(skel, o_all, j_all)
     trial_poses = PoseSolver(trial).solve_take(X)
     trial_rms = _rms(trial, X, trial_poses)
     kept = trial_rms < rms
     for t in trees:  # a loop over performers
         if kept and t.run is not None and t.run.linearised is not None:
-            state, normal = t.run.linearised.state, t.run.linearised.normal
+            state = t.run.linearised.state
+            normal = None if t.reweighted else t.run.linearised.normal
         else:  # the alternation's state, which the skeleton returned keeps
             state = BundleState(
                 R_all[:, t.bodies], t.p0, skel.marker_offsets[t.marks], j0_all[t.bodies]
@@ -367,15 +377,17 @@ def _bundle(
 @dataclass
 class _TreeRun:
     """One performer's part of the bundle adjustment: its bodies and markers (indices into
-    the skeleton's), its problem with the offsets the covariances may free (every run's
-    holds undone), its roots' origins at the start, and the run kept (None: every run went
-    astray)."""
+    the skeleton's), its problem as the covariances take it (every marker at full weight,
+    the offsets every run's holds had fixed freed), its roots' origins at the start, the
+    run kept (None: every run went astray) and whether that run weighted some markers
+    down (then its last normal equations are not the covariances' and are built again)."""
 
     bodies: IntArray
     marks: IntArray
     problem: BundleProblem
     p0: Array
     run: BundleResult | None
+    reweighted: bool = False  # whether the run's weights differ from the problem's
 
 
 def farthest_joint_m(skel: Skeleton) -> float:
@@ -572,6 +584,47 @@ def with_offsets(skel: Skeleton, o: Array, j: Array) -> Skeleton:
     )
     out = dataclasses.replace(skel, bodies=bodies, joints=tuple(joints), markers=markers)
     return dataclasses.replace(out, bones=_bones(out))
+
+
+def bundle_weights(skel: Skeleton, X: Array, poses: Poses) -> Array:
+    """(M,) each marker's weight in the bundle adjustment: ``(s / s_m)^2`` for a marker
+    whose RMS residual ``s_m`` under ``poses`` is above the median ``s`` of all markers,
+    at least :data:`BUNDLE_WEIGHT_FLOOR`; 1 for the others (residuals floored at 1 mm).
+
+    Why: the bundle minimises the markers' squared residuals, so a soft marker that
+    wobbles 8 mm pulls on the joints as much as a bony one that sits within 1-2 mm, and
+    on real-skin takes it pulls a hinge's centre off its axis (elbows 25-30 mm off,
+    mostly across the axis rather than along it, with every marker seen). Weighting by
+    the inverse variance is the maximum-likelihood choice; the IK that follows weights
+    its markers by their ``sd`` likewise. Only down, and by at most a factor of four: the
+    residual also holds what the fit got wrong (a marker far off because its joint is),
+    which full inverse-variance weights would lock in.
+
+    Measured 2026-12-24 over a 75-fit sweep (real-skin seeds 0-45, human 0-4, sparse
+    0-3, two per limb 0-2, chain, occluded, two subjects, small performers), against
+    every marker at weight 1: real-skin exact fits 43 -> 44 of 46 (seed 13 whole again),
+    mean of their median joint errors 6.01 -> 5.64 mm, all their joints' median 5.80 ->
+    5.50 mm, elbows' 90th percentile 28.3 -> 22.3 mm (seed 3's right elbow 30 -> 5.5 mm,
+    seed 19's left 64 -> 14 mm, seed 23's left 33 -> 13 mm); joints reported identifiable
+    yet over 25 mm off 18 -> 17. Worse: seed 11's right arm (shoulder 6 -> 44 mm, elbow
+    5 -> 39 mm: the first pass changed, and with it the second), seed 13's right elbow
+    13 -> 80 mm, two-per-limb seed 0's right knee 3.7 -> 16 mm. The human's medians
+    2.14/2.33/2.62/3.71/3.05 -> 2.09/1.97/2.67/3.86/3.11 mm (no marker there is down to
+    the floor). A floor of 0.5 gained less (42 exact, 5.75 mm); one of 0.1 spread the
+    results further (seed 9's right elbow 7 -> 69 mm, seed 25's left 13 -> 61 mm), and
+    so did weights also up to 4 for the stiffest markers. The real takes keep their
+    bodies and trees, but for one shank marker of numediart's rolling take (LL_SK3 joins
+    LL_SK1 on the knee-line LL_FLE's body; 5 of 6 named clusters whole, as before);
+    their reference distances move both ways (Plug-in Gait's right knee 72 -> 42 mm,
+    right ankle 63 -> 91 mm; numediart's within 4 mm but the right ankle, 65 -> 51 mm).
+    """
+    sd, n = _marker_residuals(skel, X, poses)
+    ok = n >= BUNDLE_WEIGHT_MIN_FRAMES
+    if not ok.any():
+        return np.ones(sd.size)
+    sd = np.maximum(sd, 1e-3)
+    typical = float(np.median(sd[ok]))
+    return np.where(ok, np.clip((typical / sd) ** 2, BUNDLE_WEIGHT_FLOOR, 1.0), 1.0)
 
 
 def _marker_residuals(skel: Skeleton, X: Array, poses: Poses) -> tuple[Array, NDArray[np.intp]]:

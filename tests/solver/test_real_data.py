@@ -152,7 +152,8 @@ def test_numediart_clusters_follow_segment_names(numediart) -> None:
     thigh cluster, which step 1 splits into two pairs while the performer rolls on the
     floor (it deforms 10-20 mm), is one body since four markers of short bodies held
     between two joints are tested as one bone by themselves (``solver.reassign``); before
-    that, 4 of 6. ``LL_SK1`` still rides with the knee-line ``LL_FLE``. (The right thigh,
+    that, 4 of 6. ``LL_SK1`` still rides with the knee-line ``LL_FLE``, and ``LL_SK3``
+    too since the bundle adjustment weighs markers by how well they fit. (The right thigh,
     split by two labels swapped after a gap, is whole since those runs are dropped.)"""
     take, skel, _ = numediart
     # markers of one named cluster (e.g. LL_TH1..4) must share one body

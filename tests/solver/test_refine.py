@@ -176,3 +176,26 @@ def test_bundle_adjustment_gets_further_than_the_alternation(human) -> None:  # 
     e0 = _joint_errors(alone, synth, X)
     e1 = _joint_errors(both, synth, X)
     assert np.median(e1) < np.median(e0), (np.round(e0 * 1e3, 1), np.round(e1 * 1e3, 1))
+
+
+def test_markers_that_fit_far_worse_weigh_less_in_the_bundle(human) -> None:  # type: ignore[no-untyped-def]
+    """A marker wobbling 8 mm on skin among markers that sit within the 1 mm noise weighs
+    the floor (a quarter) in the bundle adjustment; the others keep weight 1, and a
+    marker seen on too few frames to say how it fits keeps weight 1 whatever it did."""
+    from solver.refine import BUNDLE_WEIGHT_FLOOR, bundle_weights
+
+    _, truth, X = human
+    X = X[::10].copy()
+    t = np.arange(len(X)) / 12.0
+    wobble = 0.008 * np.stack([np.sin(2.1 * t), np.cos(1.3 * t), np.sin(0.7 * t + 1)], -1)
+    soft, brief = 5, 17
+    X[:, soft] += wobble
+    X[:, brief] += wobble
+    X[15:, brief] = np.nan  # seen on 15 frames only
+    poses = PoseSolver(truth).solve_take(X)
+    w = bundle_weights(truth, X, poses)
+    assert w[soft] == pytest.approx(BUNDLE_WEIGHT_FLOOR)
+    assert w[brief] == 1.0
+    rest = np.delete(w, [soft, brief])
+    assert np.all((rest >= BUNDLE_WEIGHT_FLOOR) & (rest <= 1.0))
+    assert np.mean(rest == 1.0) >= 0.5  # at or below the median: full weight
