@@ -121,7 +121,9 @@ fewer iterations (4, was 7); at 3 the real-skin case's reassignment, which works
 the first pass's skeleton, left an upper-arm marker alone."""
 BUNDLE_WEIGHT_FLOOR = 0.25
 """The lowest weight :func:`bundle_weights` gives a marker in the bundle adjustment."""
-BUNDLE_WEIGHT_MIN_FRAMES = 20  # a marker usable on fewer frames keeps its full weight
+RESIDUAL_MIN_FRAMES = 20
+"""A marker usable on fewer frames has no residual worth the name: it keeps its ``sd``
+(:func:`_with_marker_sd`) and its full weight in the bundle (:func:`bundle_weights`)."""
 BUNDLE_MAX_NEAREST_M = 0.12
 """A joint the bundle adjustment leaves further than this from every marker of its two
 bodies (and further than it was) is held (see :func:`_bundle`). Real joint centres sit
@@ -619,7 +621,7 @@ def bundle_weights(skel: Skeleton, X: Array, poses: Poses) -> Array:
     right ankle 63 -> 91 mm; numediart's within 4 mm but the right ankle, 65 -> 51 mm).
     """
     sd, n = _marker_residuals(skel, X, poses)
-    ok = n >= BUNDLE_WEIGHT_MIN_FRAMES
+    ok = n >= RESIDUAL_MIN_FRAMES
     if not ok.any():
         return np.ones(sd.size)
     sd = np.maximum(sd, 1e-3)
@@ -642,7 +644,12 @@ def _with_marker_sd(skel: Skeleton, X: Array, poses: Poses) -> Skeleton:
     """Each marker's ``sd`` from its residual under the refined skeleton's poses."""
     sd, n = _marker_residuals(skel, X, poses)  # RMS distance, as step 4 measures it
     markers = tuple(
-        (lab, dataclasses.replace(m, sd=float(max(sd[k], 5e-4))) if n[k] >= 20 else m)
+        (
+            lab,
+            dataclasses.replace(m, sd=float(max(sd[k], 5e-4)))
+            if n[k] >= RESIDUAL_MIN_FRAMES
+            else m,
+        )
         for k, (lab, m) in enumerate(skel.markers)
     )
     return dataclasses.replace(skel, markers=markers)
