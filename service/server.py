@@ -131,6 +131,10 @@ class _OscIn(asyncio.DatagramProtocol):
             self.server.enqueue(m, now)
 
 
+SHELL_COUNTERS = ("queue_dropped", "osc_ignored", "mqtt_dropped", "internal_errors")
+"""Counters the asyncio shell adds to the session's (``Session.count``)."""
+
+
 class Server:
     """Bind/connect everything in :meth:`start`, run until ``stop`` in :meth:`run`.
 
@@ -141,6 +145,10 @@ class Server:
     def __init__(self, config: ServeConfig, session: Session | None = None) -> None:
         self.config = config
         self.session = session or Session(config.session_settings())
+        # the shell's own counters are in every status from the first one, at 0: a reader
+        # of status.counters must not meet a key that appears only once something failed
+        for name in SHELL_COUNTERS:
+            self.session.counters.setdefault(name, 0)
         self.endpoints: dict[str, Any] = {}
         self._ctx = zmq.asyncio.Context()
         self._sockets: list[zmq.asyncio.Socket] = []

@@ -211,6 +211,25 @@ async def status_once(c: Client, ready: Any, tries: int = 50) -> P.Reply:
     return r
 
 
+def test_the_first_status_carries_every_counter_at_zero() -> None:
+    """A consumer reads ``counters["queue_dropped"]`` before anything was ever dropped:
+    the shell's counters must be there from the first status, not appear on the first
+    failure (an independent PROTOCOL.md client met a KeyError)."""
+
+    async def main() -> None:
+        async with running(config()) as server:
+            c = Client(server)
+            try:
+                st = await c.next("status")
+                assert isinstance(st, P.Status)
+                for name in ("received", "dropped", "malformed", "queue_dropped", "osc_ignored"):
+                    assert st.counters.get(name) == 0, (name, dict(st.counters))
+            finally:
+                c.close()
+
+    asyncio.run(main())
+
+
 def test_malformed_input_is_counted_not_fatal() -> None:
     async def main() -> None:
         async with running(config()) as server, pushing(server) as (push, c):
