@@ -995,6 +995,12 @@ class Session:
         skel = self.skeleton if self.state is State.TRACKING else self._fit
         if skel is None:
             raise CommandError("no fit yet, nothing to save; watch status.progress and retry")
+        if self.state is not State.TRACKING:
+            # A snapshot of the running calibration: the id a lock would publish, and version
+            # 0, which no published skeleton has (they count from 1). Saved as the solver
+            # made it ("skeleton", 1), it shared a version with the different skeleton the
+            # later lock published as v1.
+            skel = skel.with_version(0, self.settings.skeleton_id or self.settings.stage)
         path = self._path_arg(args, required=False)
         if path.exists() and not path.is_file():
             raise CommandError(f"cannot save the skeleton to {path}: not a regular file")

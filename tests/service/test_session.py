@@ -324,6 +324,12 @@ def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # t
     assert not s.receive_command(cmd("lock")).ok  # no fit yet
     s.refit_done(skeleton, req)  # a real fit of this subject stands in for the worker's
     assert s.state is State.CALIBRATING  # not converged: keep calibrating
+    # a snapshot saved while calibrating carries the id the lock will publish and version
+    # 0, so it is never taken for the published v1
+    snap = s.receive_command(cmd("save", path=str(tmp_path / "snapshot.json")))
+    assert snap.ok and (snap.result["skel"], snap.result["sver"]) == ("default", 0)
+    saved = Skeleton.load(tmp_path / "snapshot.json")
+    assert (saved.id, saved.skeleton_version, saved.bodies) == ("default", 0, skeleton.bodies)
     r = s.receive_command(cmd("lock"))
     assert r.ok, r.error
     assert s.state is State.TRACKING
