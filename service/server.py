@@ -21,6 +21,14 @@ Queues and drop policies (all bounded)
       less than none. The limit is a time, not a count,
       so it means the same at 120 Hz and at 1000 Hz. Skipped frames still count as
       ``received``. Below that, each socket has ZeroMQ's own RCVHWM.
+      A PULL input is the exception while not tracking: when the deque is full its reader
+      stops reading, so ZeroMQ's own flow control holds the pusher back (PUSH blocks at
+      its high-water mark) and a calibration take pushed faster than the core takes it
+      (``bonestream replay --fast``) loses no frame. Dropping there had cost 5,149 of
+      7,200 frames, and the calibrator, which counts time in frames, had seen the take
+      run 3.5 times too fast. A SUB input cannot hold its publisher back (PUB drops at
+      its own mark), so it is read as before; while tracking a PULL is too, freshness
+      being what counts there.
     * ZeroMQ out: XPUB with ``SNDHWM`` per subscriber; a subscriber that stops reading
       loses messages once its queue is full (PUB semantics: never blocks), so it cannot
       stall ingest or other subscribers.
@@ -155,10 +163,12 @@ class Server:
         self._pub: zmq.asyncio.Socket | None = None
         self._inputs: list[zmq.asyncio.Socket] = []
         self._cmd: zmq.asyncio.Socket | None = None
+        self._pull: zmq.asyncio.Socket | None = None
         self._queue: collections.deque[tuple[P.Markers | bytes, int]] = collections.deque(
             maxlen=config.ingest_queue
         )
         self._wake = asyncio.Event()
+        self._room = asyncio.Event()  # set whenever the core takes frames off the deque
         self._seq = P.Sequencer()  # the ZeroMQ publisher's (PUB and REP)
         # MQTT is a publisher of its own: PROTOCOL.md's seq is per publisher and kind, and
         # not every message goes out on both (late-joiner repeats are ZeroMQ only, poses
@@ -216,7 +226,7 @@ class Server:
             cmd = self._cmd = self._socket(zmq.REP)
             self.endpoints["zmq_cmd"] = self._bind(cmd, cfg.zmq_cmd, "zmq_cmd")
             if cfg.zmq_pull:
-                pull = self._socket(zmq.PULL)
+                pull = self._pull = self._socket(zmq.PULL)
                 pull.setsockopt(zmq.RCVHWM, cfg.ingest_queue)
                 self.endpoints["zmq_pull"] = self._bind(pull, cfg.zmq_pull, "zmq_pull")
                 self._inputs.append(pull)
@@ -328,7 +338,12 @@ class Server:
         self._wake.set()
 
     async def _reader(self, sock: zmq.asyncio.Socket) -> None:
+        q = self._queue
+        held_back = sock is self._pull  # flow control on PUSH/PULL (module docstring)
         while True:
+            while held_back and len(q) == q.maxlen and self.session.state is not State.TRACKING:
+                self._room.clear()
+                await self._room.wait()
             parts = await sock.recv_multipart()
             now = time.monotonic_ns()
             if len(parts) not in (1, 2):
@@ -375,6 +390,7 @@ class Server:
                     out = session.take_outgoing()
                 if session.counters["malformed"] != before:
                     self.bad_input(session.last_error)
+                self._room.set()
                 self.dispatch(out)
                 n += 1
                 if n % 8 == 0:

@@ -343,6 +343,43 @@ def test_live_replay_calibrates_then_publishes_poses(take) -> None:  # type: ign
     asyncio.run(main())
 
 
+@pytest.mark.timeout(300)
+def test_a_take_pushed_flat_out_while_calibrating_loses_no_frame(take) -> None:  # type: ignore[no-untyped-def]
+    """PUSH/PULL has flow control: while calibrating, a full ingest queue stops the PULL
+    reader and the pusher waits, so a replay pushed as fast as it goes (``--fast``) reaches
+    the calibrator whole. The queue is kept small so the core cannot keep up."""
+
+    async def main() -> None:
+        cfg = config(window=60.0, min_seconds=60.0, ingest_queue=32)  # no lock in 20 s
+        async with running(cfg) as server:
+            c = Client(server)
+            sender = ZmqPushSender(server.endpoints["zmq_pull"], linger_s=10)
+            done = threading.Event()
+
+            def push() -> None:
+                try:
+                    Replayer(take, sender, fast=True).run(threading.Event())
+                finally:
+                    sender.close()
+                    done.set()
+
+            t = threading.Thread(target=push, daemon=True)
+            t.start()
+            try:
+                n = take.markers.shape[0]
+                r = await status_once(c, lambda st: st["counters"]["received"] >= n, tries=4000)
+                counters = r.result["counters"]
+                assert r.result["state"] == "calibrating"
+                assert counters["accepted"] == n, counters
+                assert counters["dropped"] == 0 and counters["queue_dropped"] == 0, counters
+                assert done.wait(10)
+            finally:
+                await asyncio.to_thread(t.join, 10)
+                c.close()
+
+    asyncio.run(main())
+
+
 def _start_serve(state_dir: Path) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     proc = subprocess.Popen(
         [
