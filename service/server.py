@@ -73,6 +73,7 @@ _MQTT_BACKOFF_START_S = 0.5
 _MQTT_BACKOFF_CAP_S = 10.0
 _TICK_S = 0.2
 _MAX_BATCH = 64  # frames solved in one call when a backlog built up
+_READ_BURST = 8  # messages a reader takes before it lets the other tasks run
 
 
 def _lower_priority() -> None:
@@ -340,12 +341,19 @@ class Server:
     async def _reader(self, sock: zmq.asyncio.Socket) -> None:
         q = self._queue
         held_back = sock is self._pull  # flow control on PUSH/PULL (module docstring)
+        n = 0
         while True:
             while held_back and len(q) == q.maxlen and self.session.state is not State.TRACKING:
                 self._room.clear()
                 await self._room.wait()
             parts = await sock.recv_multipart()
             now = time.monotonic_ns()
+            n += 1
+            if n % _READ_BURST == 0:
+                # a recv that finds a message waiting returns without yielding to the loop:
+                # a publisher sending flat out would otherwise starve the core, commands
+                # and status for as long as it sends
+                await asyncio.sleep(0)
             if len(parts) not in (1, 2):
                 self.session.count_malformed(f"expected [topic, payload], got {len(parts)} parts")
                 self.bad_input(f"markers message with {len(parts)} parts (expected 2)")

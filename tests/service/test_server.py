@@ -22,6 +22,7 @@ import pytest
 import zmq
 import zmq.asyncio
 
+from replay_tools.c3d import write_c3d
 from replay_tools.replayer import Replayer, ZmqPushSender
 from replay_tools.synth import make_case
 from service import protocol as P
@@ -246,6 +247,47 @@ def test_malformed_input_is_counted_not_fatal() -> None:
             assert r.result["state"] == "calibrating" and r.result["counters"]["accepted"] == 1
 
     asyncio.run(main())
+
+
+@pytest.mark.timeout(120)
+def test_a_publisher_sending_flat_out_does_not_starve_commands(take, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A SUB input fed by ``bonestream replay --fast --zmq-pub`` in another process, which
+    sends faster than the service reads: a ZeroMQ recv that finds a message waiting
+    returns without yielding, so the reader must yield itself, or commands, status and
+    the core wait for as long as the flood lasts (the service answered no ``status`` for
+    290 s of such a replay)."""
+    rec = tmp_path / "take.c3d"
+    write_c3d(rec, take.markers, take.labels, take.rate)
+    with socket.socket() as probe:  # a free port for the replayer's PUB to bind
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    argv = ["replay", str(rec), "--zmq-pub", address, "--fast", "--loop"]
+    replay = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", *argv],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+
+    async def main() -> None:
+        async with running(config(zmq_sub=[address])) as server:
+            c = Client(server)
+            try:
+                r = await status_once(c, lambda st: st["counters"]["received"] > 5000, tries=400)
+                assert r.result["counters"]["received"] > 5000  # the flood is coming in
+                for _ in range(30):  # and every command is still answered (10 s each at most)
+                    assert (await c.command("status")).ok
+                    await asyncio.sleep(0.3)
+                assert replay.poll() is None  # still sending
+            finally:
+                c.close()
+
+    try:
+        asyncio.run(main())
+    finally:
+        replay.kill()
+        replay.wait(10)
 
 
 def test_legal_but_odd_input_keeps_the_service_up() -> None:
