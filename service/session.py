@@ -34,6 +34,15 @@ Ingest rules
   skeleton does not know are ignored.
 * A ``rate`` above ``MAX_RATE_HZ`` is not believed; frames faster than
   ``CALIBRATION_RATE_HZ`` are decimated for the calibration (the window is in memory).
+* The calibration's timeline follows the frame numbers: frames the source numbered but
+  that never arrived (UDP loss, a publisher's high-water mark) become rows of NaN, as
+  occlusion, up to ``stale_restart_s`` seconds' worth per gap. The fit measures time in
+  frames, so a stream that lost 26 % of its frames in gaps of 1-30 frames, closed up,
+  showed the markers jumping at every gap: 177,000 samples removed as excursions, nine
+  markers never seen for 0.5 s in a row, ARI 0.53-0.68; kept in place, the same frames
+  fit exactly (2.7 / 6.0 mm median on the human and the real-skin human). The numbering's
+  step is the smallest increment seen (a source may count in twos, or in milliseconds),
+  so only what is missing between frames is filled.
 
 Calibration data flow
 ---------------------
@@ -53,6 +62,7 @@ and takes well under a millisecond.
 from __future__ import annotations
 
 import collections
+import itertools
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -303,7 +313,8 @@ class Session:
         self._cal: IncrementalCalibrator | None = None
         self._cal_labels: dict[str, int] = {}  # label -> column; grows as sources name markers
         self._cal_step = 1  # calibrate on every _cal_step-th frame (very high frame rates)
-        self._cal_skip = 0
+        self._cal_frame: int | None = None  # number of the newest frame on its timeline
+        self._frame_stride: int | None = None  # the source's numbering step (smallest seen)
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
         self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
         self._flushed_since_refit = 0
@@ -604,6 +615,7 @@ class Session:
             )
             self._newest = frame
             self._stale_run = 0
+            self._cal_frame = self._frame_stride = None  # no gap to fill across a restart
             return True
         return False
 
@@ -614,7 +626,7 @@ class Session:
         # is held in memory (60 s of 100 markers at 10 kHz would be 1.4 GB) and the fit
         # samples frames anyway.
         self._cal_step = max(1, int(np.ceil(self._rate / CALIBRATION_RATE_HZ)))
-        self._cal_skip = 0
+        self._cal_frame = self._frame_stride = None
         self._cal_labels = {lab: i for i, lab in enumerate(msg.ids)}
         self._cal = IncrementalCalibrator(
             msg.ids,
@@ -666,10 +678,13 @@ class Session:
 
     def _calibrate(self, msg: P.Markers) -> None:
         assert self._cal is not None
-        self._cal_skip = (self._cal_skip + 1) % self._cal_step
-        if self._cal_skip:
-            return
-        self._pending.append(self._to_cal_order(msg))
+        missing = self._frames_missing(msg.frame)
+        if missing < 0:
+            return  # decimated out (a source faster than CALIBRATION_RATE_HZ)
+        row = self._to_cal_order(msg)
+        if missing:  # numbered but never received: not seen (module docstring)
+            self._pending.extend(itertools.repeat(np.full(row.shape, np.nan), missing))
+        self._pending.append(row)
         cap = max(1, int(self.settings.window_s * self._cal.rate))
         while len(self._pending) > cap:  # only while a very long refit runs
             self._pending.popleft()
@@ -677,6 +692,26 @@ class Session:
         if self._running is None and len(self._pending) >= self.settings.chunk_frames:
             self._flush()
             self._maybe_request_refit()
+
+    def _frames_missing(self, frame: int) -> int:
+        """Rows of the calibration's timeline between its newest frame and ``frame``
+        that no frame filled (module docstring), or -1 when ``frame`` is not to be
+        calibrated on: too close to the newest one at a decimated rate."""
+        last = self._cal_frame
+        if last is None or frame <= last:
+            self._cal_frame = frame
+            return 0
+        step = frame - last
+        stride = self._frame_stride = (
+            step if self._frame_stride is None else min(self._frame_stride, step)
+        )
+        rows = step // (stride * self._cal_step)
+        if rows < 1:
+            return -1
+        self._cal_frame = frame
+        gap = rows - 1
+        assert self._cal is not None
+        return gap if gap <= self.settings.stale_restart_s * self._cal.rate else 0
 
     def _flush(self) -> None:
         if not self._pending or self._cal is None:

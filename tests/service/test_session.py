@@ -236,6 +236,69 @@ def test_a_source_naming_only_what_it_sees_gets_every_marker_calibrated(take) ->
     assert len(set(body_of.values())) >= 3, body_of  # upper arm, forearm, hand
 
 
+def _lossy(n_frames: int, seed: int = 2) -> np.ndarray:
+    """Which frames survive a lossy link: gaps of 1-30 frames, one per 60 frames on
+    average (about a quarter lost)."""
+    rng = np.random.default_rng(seed)
+    keep = np.ones(n_frames, bool)
+    for start in rng.integers(0, n_frames, n_frames // 60):
+        keep[start : start + rng.integers(1, 31)] = False
+    return keep
+
+
+def _calibrate_lossy(xyz: np.ndarray, labels, rate: float, keep, stride: int = 1):  # type: ignore[no-untyped-def]
+    # a refit is asked for, never run: the frames wait in pending and are flushed below
+    s = Session(SessionSettings(window_s=60, min_seconds=40))
+    for k in np.flatnonzero(keep):
+        s.receive_frame(
+            P.Markers(
+                frame=int(k) * stride + 7,
+                t_src=round(k / rate * 1e9),
+                ids=labels,
+                xyz=xyz[k],
+                rate=rate,
+            ),
+            NOW,
+        )
+    s._flush()
+    assert s._cal is not None
+    return s._cal
+
+
+@pytest.mark.parametrize("stride", [1, 10])
+def test_frames_lost_on_the_way_are_gaps_on_the_calibration_timeline(take, stride: int) -> None:  # type: ignore[no-untyped-def]
+    """The fit counts time in frames: a frame the source numbered but that never arrived
+    is a row of NaN (not seen), not a jump. A source numbering in steps of 10 loses no
+    more than one that counts in ones."""
+    keep = _lossy(take.n_frames)
+    assert 0.15 < 1 - keep.mean() < 0.4
+    xyz = take.markers.astype(np.float32)
+    got = _calibrate_lossy(xyz, take.labels, take.rate, keep, stride).window_frames()
+    first, last = np.flatnonzero(keep)[[0, -1]]
+    span = keep[first : last + 1]
+    assert got.shape[0] == span.size  # every numbered frame has its row
+    assert np.isnan(got[~span]).all()
+    np.testing.assert_array_equal(got[span], xyz[first : last + 1][span].astype(np.float64))
+
+
+def test_a_lossy_stream_calibrates_as_well_as_a_whole_one() -> None:
+    """Measured against the truth: the human's 60 s take with 22 % of its frames lost in
+    gaps of 1-30 frames. Closed up, the markers jumped at every gap (ARI 0.56, two edges
+    missing); on the frame-numbered timeline the bodies and tree are exact, joints 2.7 mm
+    median."""
+    from tests.solver.truth_match import match
+
+    synth = make_case("human", seed=0)
+    take = synth.take
+    keep = _lossy(take.n_frames)
+    assert keep[0]  # the window starts at the take's first frame, where the truth does
+    cal = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep)
+    skel = cal.refit()
+    m = match(skel, synth)
+    assert m.ari == 1.0 and not m.missing_edges and not m.false_edges
+    assert np.median(list(m.joint_errors_mm.values())) < 5.0
+
+
 def test_a_frame_with_fewer_than_two_markers_does_not_start_calibrating(take) -> None:  # type: ignore[no-untyped-def]
     s = Session()
     m = next(frames(take))
