@@ -105,6 +105,10 @@ kept): optical systems reach a few kHz at reduced resolution."""
 CALIBRATION_RATE_HZ = 500.0
 """Frames arriving faster than this are decimated for the calibration (see
 ``_start_calibrator``)."""
+LOSSY_SHARE = 0.1
+"""Share of a calibration's numbered frames that never arrived above which a failed fit's
+message names the loss as the likely cause (a flat-out OSC replay lost 85 %, and every
+marker was then "never seen for 0.5 s in a row")."""
 MAX_MARKERS = 512
 """Labels a calibration takes on; later new ones are ignored (a source inventing a label
 per frame, as unlabelled-trajectory numbering can, must not grow the window forever)."""
@@ -293,6 +297,7 @@ class Session:
                 "refits",
                 "refit_failures",
                 "pending_dropped",
+                "missing_frames",
                 "commands",
                 "commands_failed",
             ),
@@ -315,6 +320,8 @@ class Session:
         self._cal_step = 1  # calibrate on every _cal_step-th frame (very high frame rates)
         self._cal_frame: int | None = None  # number of the newest frame on its timeline
         self._frame_stride: int | None = None  # the source's numbering step (smallest seen)
+        self._cal_rows = 0  # rows this calibration's timeline got, and how many were gaps
+        self._cal_gaps = 0
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
         self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
         self._flushed_since_refit = 0
@@ -627,6 +634,7 @@ class Session:
         # samples frames anyway.
         self._cal_step = max(1, int(np.ceil(self._rate / CALIBRATION_RATE_HZ)))
         self._cal_frame = self._frame_stride = None
+        self._cal_rows = self._cal_gaps = 0
         self._cal_labels = {lab: i for i, lab in enumerate(msg.ids)}
         self._cal = IncrementalCalibrator(
             msg.ids,
@@ -684,6 +692,9 @@ class Session:
         row = self._to_cal_order(msg)
         if missing:  # numbered but never received: not seen (module docstring)
             self._pending.extend(itertools.repeat(np.full(row.shape, np.nan), missing))
+            self.counters["missing_frames"] += missing
+            self._cal_gaps += missing
+        self._cal_rows += missing + 1
         self._pending.append(row)
         cap = max(1, int(self.settings.window_s * self._cal.rate))
         while len(self._pending) > cap:  # only while a very long refit runs
@@ -692,6 +703,18 @@ class Session:
         if self._running is None and len(self._pending) >= self.settings.chunk_frames:
             self._flush()
             self._maybe_request_refit()
+
+    def _loss_note(self) -> str:
+        """What to say when a fit fails on a stream that lost frames on the way: the fit's
+        own reason (markers never seen for long enough) names the symptom, not the cause."""
+        if self._cal_rows == 0 or self._cal_gaps < LOSSY_SHARE * self._cal_rows:
+            return ""
+        share = self._cal_gaps / self._cal_rows
+        return (
+            f" ({share:.0%} of the frames numbered since calibration began never arrived: "
+            "the link loses frames or the source sends faster than the service reads; send "
+            "at the capture rate, or push over ZeroMQ PUSH, which waits instead)"
+        )
 
     def _frames_missing(self, frame: int) -> int:
         """Rows of the calibration's timeline between its newest frame and ``frame``
@@ -755,7 +778,7 @@ class Session:
         if isinstance(result, BaseException):
             self.counters["refit_failures"] += 1
             why = str(result) if isinstance(result, SolverError) else repr(result)
-            self._message = f"fit not possible yet: {why}"
+            self._message = f"fit not possible yet: {why}{self._loss_note()}"
             self._outbox.append(self._event("fit_failed", self._message))
         else:
             self.counters["refits"] += 1

@@ -262,7 +262,7 @@ def _calibrate_lossy(xyz: np.ndarray, labels, rate: float, keep, stride: int = 1
         )
     s._flush()
     assert s._cal is not None
-    return s._cal
+    return s
 
 
 @pytest.mark.parametrize("stride", [1, 10])
@@ -273,10 +273,12 @@ def test_frames_lost_on_the_way_are_gaps_on_the_calibration_timeline(take, strid
     keep = _lossy(take.n_frames)
     assert 0.15 < 1 - keep.mean() < 0.4
     xyz = take.markers.astype(np.float32)
-    got = _calibrate_lossy(xyz, take.labels, take.rate, keep, stride).window_frames()
+    s = _calibrate_lossy(xyz, take.labels, take.rate, keep, stride)
+    got = s._cal.window_frames()
     first, last = np.flatnonzero(keep)[[0, -1]]
     span = keep[first : last + 1]
     assert got.shape[0] == span.size  # every numbered frame has its row
+    assert s.counters["missing_frames"] == (~span).sum()
     assert np.isnan(got[~span]).all()
     np.testing.assert_array_equal(got[span], xyz[first : last + 1][span].astype(np.float64))
 
@@ -292,11 +294,27 @@ def test_a_lossy_stream_calibrates_as_well_as_a_whole_one() -> None:
     take = synth.take
     keep = _lossy(take.n_frames)
     assert keep[0]  # the window starts at the take's first frame, where the truth does
-    cal = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep)
-    skel = cal.refit()
+    s = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep)
+    skel = s._cal.refit()
     m = match(skel, synth)
     assert m.ari == 1.0 and not m.missing_edges and not m.false_edges
     assert np.median(list(m.joint_errors_mm.values())) < 5.0
+
+
+def test_a_fit_failing_on_a_stream_that_lost_most_frames_says_so(take) -> None:  # type: ignore[no-untyped-def]
+    """Six frames in seven lost (a flat-out UDP replay): the fit's own reason (no marker
+    seen for 0.5 s in a row) names the symptom; the message adds the cause and the cure."""
+    keep = np.random.default_rng(3).random(take.n_frames) < 1 / 7
+    keep[0] = True
+    s = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep)
+    req = RefitRequest(99, s._cal)  # a refit of this calibration came back failed
+    out = s.refit_done(TooFewFramesError("fewer than two markers are seen long enough"), req)
+    (event,) = of(P.Event, out)
+    assert event.event == "fit_failed"
+    assert "never arrived" in event.message and "PUSH" in event.message, event.message
+    whole = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep | True)
+    out = whole.refit_done(TooFewFramesError("x"), RefitRequest(99, whole._cal))
+    assert "never arrived" not in of(P.Event, out)[0].message  # nothing lost, nothing said
 
 
 def test_a_frame_with_fewer_than_two_markers_does_not_start_calibrating(take) -> None:  # type: ignore[no-untyped-def]
