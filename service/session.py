@@ -38,7 +38,7 @@ Ingest rules
   that never arrived (UDP loss, a publisher's high-water mark) become rows of NaN, as
   occlusion, up to ``stale_restart_s`` seconds' worth per gap. The fit measures time in
   frames, so a stream that lost 26 % of its frames in gaps of 1-30 frames, closed up,
-  showed the markers jumping at every gap: 177,000 samples removed as excursions, nine
+  showed the markers jumping at every gap: 177,000 samples removed as excursions, 9-10
   markers never seen for 0.5 s in a row, ARI 0.53-0.68; kept in place, the same frames
   fit exactly (2.7 / 6.0 mm median on the human and the real-skin human). The numbering's
   step is the smallest increment seen (a source may count in twos, or in milliseconds),
