@@ -41,8 +41,10 @@ Ingest rules
   showed the markers jumping at every gap: 177,000 samples removed as excursions, 9-10
   markers never seen for 0.5 s in a row, ARI 0.53-0.68; kept in place, the same frames
   fit exactly (2.7 / 6.0 mm median on the human and the real-skin human). The numbering's
-  step is the smallest increment seen (a source may count in twos, or in milliseconds),
-  so only what is missing between frames is filled.
+  step is the smallest increment seen (a source may count in twos or tens), and gaps are
+  filled only while that step is also the commonest: a counter, even a lossy one, steps
+  by its stride most often, while a clock's jittery milliseconds (8, 9, once 1) are
+  taken as they come, as before.
 
 Calibration data flow
 ---------------------
@@ -109,6 +111,9 @@ LOSSY_SHARE = 0.1
 """Share of a calibration's numbered frames that never arrived above which a failed fit's
 message names the loss as the likely cause (a flat-out OSC replay lost 85 %, and every
 marker was then "never seen for 0.5 s in a row")."""
+MAX_STEP = 4096
+"""Largest frame-number step counted when judging whether a source's numbering counts
+frames (numbers that are nanosecond timestamps step by millions, every step new)."""
 MAX_MARKERS = 512
 """Labels a calibration takes on; later new ones are ignored (a source inventing a label
 per frame, as unlabelled-trajectory numbering can, must not grow the window forever)."""
@@ -320,6 +325,7 @@ class Session:
         self._cal_step = 1  # calibrate on every _cal_step-th frame (very high frame rates)
         self._cal_frame: int | None = None  # number of the newest frame on its timeline
         self._frame_stride: int | None = None  # the source's numbering step (smallest seen)
+        self._steps: collections.Counter[int] = collections.Counter()  # steps seen, <= MAX_STEP
         self._cal_rows = 0  # rows this calibration's timeline got, and how many were gaps
         self._cal_gaps = 0
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
@@ -623,6 +629,7 @@ class Session:
             self._newest = frame
             self._stale_run = 0
             self._cal_frame = self._frame_stride = None  # no gap to fill across a restart
+            self._steps.clear()
             return True
         return False
 
@@ -634,6 +641,7 @@ class Session:
         # samples frames anyway.
         self._cal_step = max(1, int(np.ceil(self._rate / CALIBRATION_RATE_HZ)))
         self._cal_frame = self._frame_stride = None
+        self._steps.clear()
         self._cal_rows = self._cal_gaps = 0
         self._cal_labels = {lab: i for i, lab in enumerate(msg.ids)}
         self._cal = IncrementalCalibrator(
@@ -732,6 +740,14 @@ class Session:
         if rows < 1:
             return -1
         self._cal_frame = frame
+        if step <= MAX_STEP:
+            self._steps[step] += 1
+        # Fill only a numbering that counts frames: its commonest step is its smallest (a
+        # lossy counter still steps by one most often). A source numbering by a jittery
+        # clock (milliseconds: 8, 9, and once 1) is taken as it comes, as before.
+        typical = self._steps.most_common(1)[0][0] if self._steps else None
+        if typical != stride:
+            return 0
         gap = rows - 1
         assert self._cal is not None
         return gap if gap <= self.settings.stale_restart_s * self._cal.rate else 0

@@ -283,6 +283,27 @@ def test_frames_lost_on_the_way_are_gaps_on_the_calibration_timeline(take, strid
     np.testing.assert_array_equal(got[span], xyz[first : last + 1][span].astype(np.float64))
 
 
+def test_a_source_numbering_by_a_jittery_clock_is_not_taken_for_a_lossy_one(take) -> None:  # type: ignore[no-untyped-def]
+    """Frame numbers that are milliseconds (8 or 9 apart at 120 Hz, and once only 1)
+    lose nothing: filling every step as if 7 frames were missing would leave no marker
+    seen for 0.5 s in a row."""
+    ms = np.round(np.arange(take.n_frames) * 1000 / take.rate).astype(int)
+    ms[100:] += 1  # a clock that stepped (now one step of 9 is 1 after the previous ms)
+    ms[101] = ms[100] + 1
+    ms[102:] += 1
+    s = Session(SessionSettings(window_s=60, min_seconds=40))
+    xyz = take.markers.astype(np.float32)
+    for k, number in enumerate(ms):
+        s.receive_frame(
+            P.Markers(frame=int(number), t_src=0, ids=take.labels, xyz=xyz[k], rate=take.rate),
+            NOW,
+        )
+    s._flush()
+    assert s._cal is not None
+    assert s._cal.window_frames().shape[0] == take.n_frames
+    assert s.counters["missing_frames"] == 0
+
+
 def test_a_lossy_stream_calibrates_as_well_as_a_whole_one() -> None:
     """Measured against the truth: the human's 60 s take with 22 % of its frames lost in
     gaps of 1-30 frames. Closed up, the markers jumped at every gap (ARI 0.56, two edges
