@@ -719,9 +719,9 @@ class Session:
             return ""
         share = self._cal_gaps / self._cal_rows
         return (
-            f" ({share:.0%} of the frames numbered since calibration began never arrived: "
-            "the link loses frames or the source sends faster than the service reads; send "
-            "at the capture rate, or push over ZeroMQ PUSH, which waits instead)"
+            f"{share:.0%} of the frames numbered since calibration began never arrived (the "
+            "link loses frames or the source sends faster than the service reads): send at "
+            "the capture rate, or push over ZeroMQ PUSH, which waits instead"
         )
 
     def _frames_missing(self, frame: int) -> int:
@@ -794,7 +794,9 @@ class Session:
         if isinstance(result, BaseException):
             self.counters["refit_failures"] += 1
             why = str(result) if isinstance(result, SolverError) else repr(result)
-            self._message = f"fit not possible yet: {why}{self._loss_note()}"
+            # the loss first: the fit's own reason can list every marker it set aside
+            loss = self._loss_note()
+            self._message = f"fit not possible yet: {loss}{'; the fit: ' if loss else ''}{why}"
             self._outbox.append(self._event("fit_failed", self._message))
         else:
             self.counters["refits"] += 1

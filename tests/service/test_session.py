@@ -333,6 +333,7 @@ def test_a_fit_failing_on_a_stream_that_lost_most_frames_says_so(take) -> None: 
     (event,) = of(P.Event, out)
     assert event.event == "fit_failed"
     assert "never arrived" in event.message and "PUSH" in event.message, event.message
+    assert event.message.index("never arrived") < event.message.index("seen long enough")
     whole = _calibrate_lossy(take.markers.astype(np.float32), take.labels, take.rate, keep | True)
     out = whole.refit_done(TooFewFramesError("x"), RefitRequest(99, whole._cal))
     assert "never arrived" not in of(P.Event, out)[0].message  # nothing lost, nothing said
