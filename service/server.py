@@ -73,7 +73,7 @@ _MQTT_BACKOFF_START_S = 0.5
 _MQTT_BACKOFF_CAP_S = 10.0
 _TICK_S = 0.2
 _MAX_BATCH = 64  # frames solved in one call when a backlog built up
-_READ_BURST = 8  # messages a reader takes before it lets the other tasks run
+_YIELD_EVERY = 8  # frames a reader or the ingest takes before it lets the other tasks run
 
 
 def _lower_priority() -> None:
@@ -349,7 +349,7 @@ class Server:
             parts = await sock.recv_multipart()
             now = time.monotonic_ns()
             n += 1
-            if n % _READ_BURST == 0:
+            if n % _YIELD_EVERY == 0:
                 # a recv that finds a message waiting returns without yielding to the loop:
                 # a publisher sending flat out would otherwise starve the core, commands
                 # and status for as long as it sends
@@ -401,7 +401,7 @@ class Server:
                 self._room.set()
                 self.dispatch(out)
                 n += 1
-                if n % 8 == 0:
+                if n % _YIELD_EVERY == 0:
                     await asyncio.sleep(0)  # let commands and status through under load
 
     # ------------------------------------------------------------------ outputs

@@ -628,8 +628,7 @@ class Session:
             )
             self._newest = frame
             self._stale_run = 0
-            self._cal_frame = self._frame_stride = None  # no gap to fill across a restart
-            self._steps.clear()
+            self._reset_numbering()  # no gap to fill across a restart
             return True
         return False
 
@@ -640,8 +639,7 @@ class Session:
         # is held in memory (60 s of 100 markers at 10 kHz would be 1.4 GB) and the fit
         # samples frames anyway.
         self._cal_step = max(1, int(np.ceil(self._rate / CALIBRATION_RATE_HZ)))
-        self._cal_frame = self._frame_stride = None
-        self._steps.clear()
+        self._reset_numbering()
         self._cal_rows = self._cal_gaps = 0
         self._cal_labels = {lab: i for i, lab in enumerate(msg.ids)}
         self._cal = IncrementalCalibrator(
@@ -723,6 +721,11 @@ class Session:
             "link loses frames or the source sends faster than the service reads): send at "
             "the capture rate, or push over ZeroMQ PUSH, which waits instead"
         )
+
+    def _reset_numbering(self) -> None:
+        """Forget the source's numbering (a new calibration, or the source restarted)."""
+        self._cal_frame = self._frame_stride = None
+        self._steps.clear()
 
     def _frames_missing(self, frame: int) -> int:
         """Rows of the calibration's timeline between its newest frame and ``frame``
