@@ -745,11 +745,12 @@ class Session:
         self._cal_frame = frame
         if step <= MAX_STEP:
             self._steps[step] += 1
-        # Fill only a numbering that counts frames: its commonest step is its smallest (a
-        # lossy counter still steps by one most often). A source numbering by a jittery
-        # clock (milliseconds: 8, 9, and once 1) is taken as it comes, as before.
+        # Fill only a numbering that counts frames: its commonest step between kept frames
+        # is its smallest times the decimation (a lossy counter still steps by one most
+        # often). A source numbering by a jittery clock (milliseconds: 8, 9, and once 1)
+        # is taken as it comes, as before.
         typical = self._steps.most_common(1)[0][0] if self._steps else None
-        if typical != stride:
+        if typical != stride * self._cal_step:
             return 0
         gap = rows - 1
         assert self._cal is not None

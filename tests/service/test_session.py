@@ -283,6 +283,21 @@ def test_frames_lost_on_the_way_are_gaps_on_the_calibration_timeline(take, strid
     np.testing.assert_array_equal(got[span], xyz[first : last + 1][span].astype(np.float64))
 
 
+def test_a_fast_decimated_source_keeps_its_gaps_too(take) -> None:  # type: ignore[no-untyped-def]
+    """A 2 kHz source is calibrated on every fourth frame; 40 frames lost (100-139) are
+    ten rows of the calibration's timeline, filled as for a source at the usual rate."""
+    m = next(frames(take))
+    s = Session()
+    for k in (k for k in range(400) if not 100 <= k < 140):
+        s.receive_frame(P.Markers(frame=k, t_src=k, ids=m.ids, xyz=m.xyz, rate=2000.0), NOW)
+    s._flush()
+    assert s._cal is not None and s._cal.rate == pytest.approx(500.0)
+    got = s._cal.window_frames()
+    assert got.shape[0] == 100  # 400 frames at every fourth
+    assert s.counters["missing_frames"] == 10
+    assert np.isnan(got[25:35]).all() and np.isfinite(got[:25]).any(axis=(1, 2)).all()
+
+
 def test_a_source_numbering_by_a_jittery_clock_is_not_taken_for_a_lossy_one(take) -> None:  # type: ignore[no-untyped-def]
     """Frame numbers that are milliseconds (8 or 9 apart at 120 Hz, and once only 1)
     lose nothing: filling every step as if 7 frames were missing would leave no marker
