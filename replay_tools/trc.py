@@ -608,7 +608,10 @@ def _sample_step(
 
 
 _RATE_TOLERANCE = 0.01  # header rate and Time column may differ by rounding, not more
-_PLAUSIBLE_RATE_HZ = (1.0, 20_000.0)  # a Time column implying a rate outside is not seconds
+# A Time column implying a rate outside this, under a header it disagrees with, is not in
+# seconds: no optical capture runs below 10 Hz, and a column holding the frame index
+# (0, 1, 2 ...) or centiseconds implies 1 or 1.2 Hz under a correct DataRate of 120.
+_PLAUSIBLE_RATE_HZ = (10.0, 20_000.0)
 _MAX_FILL_RATIO = 10  # absent rows filled only up to this many times the rows present
 _MIN_TIMES = 3  # Time cells needed to judge the header's rate by
 _MAX_TIME_DECIMALS = 9
@@ -686,7 +689,7 @@ def _rate_from_times(
     if per_frame is None:
         return rate, None, True
     if not _PLAUSIBLE_RATE_HZ[0] <= 1.0 / per_frame <= _PLAUSIBLE_RATE_HZ[1]:
-        # a Time column in other units (ms, frame numbers): the header stays
+        # a Time column in other units (ms, cs, frame numbers): the header stays
         return (
             rate,
             (

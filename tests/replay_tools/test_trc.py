@@ -505,8 +505,16 @@ def test_a_stale_header_rate_gives_way_to_the_time_column(tmp_path: Path, stated
     assert any(f"DataRate is {stated} Hz" in n and "120 Hz used" in n for n in take.notes)
 
 
-def test_a_time_column_in_milliseconds_does_not_set_the_rate(tmp_path: Path) -> None:
-    rows = "".join(f"{k + 1}\t{k * 1000 / 120:.4f}\t1\t2\t{3 + k}\t4\t5\t6\n" for k in range(10))
+@pytest.mark.parametrize("per_second", [1000, 100, 120], ids=["ms", "cs", "frame numbers"])
+def test_a_time_column_not_in_seconds_does_not_set_the_rate(
+    tmp_path: Path, per_second: int
+) -> None:
+    """A Time column in milliseconds, centiseconds or holding the frame index (0, 1, 2 ...)
+    under a correct DataRate: the header's 120 Hz, not 0.12, 1.2 or 1 Hz (a 20 s take
+    replayed as 40 minutes). Found with files written the way other tools do."""
+    rows = "".join(
+        f"{k + 1}\t{k * per_second / 120:.4f}\t1\t2\t{3 + k}\t4\t5\t6\n" for k in range(10)
+    )
     path = tmp_path / "ms.trc"
     path.write_text(HEADER.format(rate=120, frames=10, units="m") + rows)
     take = read_trc(path)
