@@ -369,6 +369,7 @@ class _RawHeader:
     # TRIAL:ACTUAL_START_FIELD/END_FIELD (Vicon, 1-based, 32 bits), when the file has them
     trial_start: int | None = None
     trial_end: int | None = None
+    rate: float | None = None  # the header's own frame rate (words 11-12), when readable
 
     @property
     def trial_range(self) -> tuple[int, int] | None:
@@ -402,6 +403,17 @@ def _float_is_negative(raw: bytes, processor: int) -> bool:
     if processor == 85:
         return bool(raw[1] & 0x80)
     return bool(raw[3] & 0x80)
+
+
+def _stored_float(raw: bytes, processor: int) -> float:
+    """A stored 4-byte float in the processor's format: IEEE for Intel (little-endian) and
+    MIPS (big-endian); DEC's VAX F is IEEE with its 16-bit words swapped and the exponent
+    biased by 2 more (a factor 4), exact for every normal number."""
+    if processor == 86:
+        return float(struct.unpack(">f", raw)[0])
+    if processor == 85:
+        return float(struct.unpack("<f", raw[2:4] + raw[0:2])[0]) / 4.0
+    return float(struct.unpack("<f", raw)[0])
 
 
 def _check_header(path: Path) -> _RawHeader:
@@ -448,6 +460,7 @@ def _check_header(path: Path) -> _RawHeader:
         last_frame=last,
         is_float=_float_is_negative(head[12:16], processor),
         data_start_block=data_start,
+        rate=_stored_float(head[20:24], processor),
     )
     if n_points == 0:
         raise ReaderError(f"{path}: the C3D holds no 3D points (header says 0 points)")
@@ -932,6 +945,14 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
     if not (np.isfinite(rate) and rate > 0):
         raise ReaderError(f"{p}: the C3D has no valid point rate (header and POINT:RATE)")
+    stated = header.rate
+    if stated is not None and np.isfinite(stated) and stated > 0 and abs(stated / rate - 1) > 1e-3:
+        # ezc3d reports POINT:RATE as the header's rate too; the header's own word is read
+        # here, so that a file edited in one place says so instead of replaying off speed
+        notes.append(
+            f"rate: the header says {stated:g} Hz but POINT:RATE {rate:g} Hz: {rate:g} Hz "
+            "used (the parameter, as C3D readers take it); check the take's frame rate"
+        )
     first, frame_notes = _first_frame(header)
     notes += frame_notes
     steps = np.arange(n_frames, dtype=np.int64)

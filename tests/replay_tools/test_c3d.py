@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import re
 import shutil
+import struct
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -357,6 +358,21 @@ def test_write_read_round_trip(tmp_path: Path) -> None:
     for name, xyz in extras.items():
         np.testing.assert_allclose(take.extra_points[name], xyz, atol=1e-6, rtol=0)
     assert [p.name for p in tmp_path.iterdir()] == ["take.c3d"]  # no temporary left behind
+
+
+def test_a_header_rate_that_disagrees_with_point_rate_is_noted(tmp_path: Path) -> None:
+    """A file edited in one place: header 120 Hz, POINT:RATE 100 Hz. ezc3d reports the
+    parameter for both, so the take would replay 17 % slow without a word. The parameter
+    is used, and the note says both."""
+    path = tmp_path / "take.c3d"
+    write_c3d(path, _walk(50, 3, seed=1), ["A", "B", "C"], 100.0)
+    assert read_c3d(path).rate == 100.0 and not any("rate" in n for n in read_c3d(path).notes)
+    raw = bytearray(path.read_bytes())
+    raw[20:24] = struct.pack("<f", 120.0)  # header words 11-12 (an Intel file)
+    path.write_bytes(bytes(raw))
+    take = read_c3d(path)
+    assert take.rate == 100.0
+    assert any("header says 120 Hz but POINT:RATE 100 Hz" in n for n in take.notes), take.notes
 
 
 @settings(max_examples=25, deadline=None)
