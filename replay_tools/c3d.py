@@ -24,7 +24,9 @@ What real files do, and what the reader does about it (each is recorded in ``Tak
 * Points never seen are dropped; a trajectory identical to an earlier one wherever both are
   seen is merged into the earlier one; repeated labels get a ``#2`` suffix.
 * ``POINT:Y_SCREEN`` of ``+Y``/``-Y`` (a Y-up file) is rotated to Z up. Other values are kept
-  as stored and noted: Qualisys writes ``-Z`` on files whose data are plainly Z up.
+  as stored and noted: Qualisys writes ``-Z`` on files whose data are plainly Z up. Without
+  a usable ``POINT:Y_SCREEN`` the up axis comes from the motion where it shows one
+  (:mod:`replay_tools.up_axis`: the floor, or the tallest axis of a static trial).
 
 ezc3d silently reads a truncated file as a shorter take and may crash on garbage, so the
 header is checked by hand before ezc3d sees the file.
@@ -47,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
+from replay_tools.up_axis import infer_up
 
 __all__ = [
     "length_unit_factor",
@@ -926,7 +929,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     if not unit_notes and factor != 1.0:
         notes.append(f"units: POINT:UNITS {units!r}, scaled by {factor:g} to metres")
 
-    rotation, axis_notes = _up_rotation(params)
+    rotation, axis_notes = _up_rotation(params, markers * factor)
     notes += axis_notes
     world_from_file = factor * (rotation if rotation is not None else np.eye(3))
     markers = markers @ world_from_file.T
@@ -1040,11 +1043,14 @@ def classify_points(labels: Sequence[str], params: Mapping[str, Any]) -> NDArray
     return kinds
 
 
-def _up_rotation(params: Mapping[str, Any]) -> tuple[NDArray[np.float64] | None, list[str]]:
-    """world_from_file rotation for a Y-up file (from ``POINT:Y_SCREEN``), and notes."""
+def _up_rotation(
+    params: Mapping[str, Any], markers: NDArray[np.float64]
+) -> tuple[NDArray[np.float64] | None, list[str]]:
+    """world_from_file rotation for a Y-up file (from ``POINT:Y_SCREEN``), and notes; from
+    the motion (:func:`replay_tools.up_axis.infer_up`) when the file says nothing usable."""
     y_screen = _string_param(params, "POINT", "Y_SCREEN")
     if not y_screen:
-        return None, []
+        return infer_up(markers)
     key = y_screen.upper().replace(" ", "")
     key = key if key[:1] in "+-" else "+" + key
     if key == "+Z":
@@ -1054,10 +1060,11 @@ def _up_rotation(params: Mapping[str, Any]) -> tuple[NDArray[np.float64] | None,
             f"axes: POINT:Y_SCREEN is {y_screen!r} (Y up); rotated {'+' if key == '+Y' else '-'}"
             "90 deg about X to right-handed Z up"
         ]
-    return None, [
-        f"axes: POINT:Y_SCREEN is {y_screen!r}; it describes a viewer's screen, not gravity, "
-        "so the axes are kept as stored (Z taken as up)"
-    ]
+    screen = f"axes: POINT:Y_SCREEN is {y_screen!r}; it describes a viewer's screen, not gravity"
+    rotation, notes = infer_up(markers)
+    if rotation is not None or notes:
+        return rotation, [screen, *notes]
+    return None, [f"{screen}, so the axes are kept as stored (the motion shows Z up)"]
 
 
 def _merge_duplicates(
@@ -1175,6 +1182,9 @@ def write_c3d(
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(names + extra_names)
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    # Z up, said in the file: readers need not infer it from the motion (up_axis)
+    c.add_parameter("POINT", "X_SCREEN", ["+X"])
+    c.add_parameter("POINT", "Y_SCREEN", ["+Z"])
     if extra_names:
         c.add_parameter("POINT", "MODELED", extra_names)
     c["data"]["points"] = pts

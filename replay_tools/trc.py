@@ -27,7 +27,9 @@ powers (``LKneeAngles``) are left out. Each of these is in ``Take.notes``. Anyth
 with too many values, a cell that is not a number, a missing or cut header line) is a
 :class:`ReaderError` naming the line.
 
-TRC has no up-axis metadata: the axes are kept as stored (OpenSim's files are often Y up).
+TRC has no up-axis metadata (Motive's and OpenSim's files are Y up): the up axis comes from
+the motion where it shows one (:mod:`replay_tools.up_axis`), with a note; else the axes are
+kept as stored.
 
 The data block is parsed without a Python loop over rows: the bytes are normalised with a few
 regular expressions (empty cells become ``nan``, short rows are padded) and handed to numpy's
@@ -51,6 +53,7 @@ from replay_tools.atomic import atomic_write_bytes
 from replay_tools.c3d import classify_points, listing, resolve_length_scale, unique_labels
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
+from replay_tools.up_axis import infer_up
 
 __all__ = ["read_trc", "write_trc"]
 
@@ -501,7 +504,15 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     notes += unit_notes
     if not unit_notes and factor != 1.0:
         notes.append(f"units: Units {units!r}, scaled by {factor:g} to metres")
-    extra = {s: np.ascontiguousarray(xyz[:, j] * factor) for j, s in enumerate(labels) if model[j]}
+    # TRC has no axis metadata: Motive and OpenSim write Y up (replay_tools.up_axis)
+    rotation, axis_notes = infer_up(xyz[:, ~model] * factor)
+    notes += axis_notes
+    world_from_file = factor * (rotation if rotation is not None else np.eye(3))
+    extra = {
+        s: np.ascontiguousarray(xyz[:, j] @ world_from_file.T)
+        for j, s in enumerate(labels)
+        if model[j]
+    }
     if extra:
         names = listing(list(extra))
         notes.append(
@@ -509,7 +520,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
             f"extra_points: {names}"
         )
     return Take(
-        markers=np.ascontiguousarray(xyz[:, ~model] * factor, dtype=np.float64),
+        markers=np.ascontiguousarray(xyz[:, ~model] @ world_from_file.T, dtype=np.float64),
         labels=tuple(s for s, m in zip(labels, model, strict=True) if not m),
         rate=rate,
         frames=frames,
