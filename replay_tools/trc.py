@@ -426,7 +426,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         )
     frames = frames_f.astype(np.int64)
     declared_frames = fields.get("NumFrames", "")
-    if declared_frames and declared_frames != str(len(frames)):
+    if declared_frames and _optional_number(declared_frames) != len(frames):  # "2400.000000"
         notes.append(
             f"frames: header says NumFrames={declared_frames}, file has {len(frames)} rows"
         )
@@ -736,7 +736,18 @@ def _fill_missing_rows(
         return frames, times, xyz, None
     span = int(frames[-1] - frames[0]) // step + 1
     if span > _MAX_FILL_RATIO * frames.size:
-        return frames, times, xyz, None
+        # not a few skipped rows: a counter that jumped (two takes joined, a reset)
+        big = int(np.argmax(d))
+        return (
+            frames,
+            times,
+            xyz,
+            (
+                f"frames: Frame# jumps by {int(d[big])} after row {big + 1} ({span - frames.size} "
+                f"numbers without a row, more than {_MAX_FILL_RATIO} times the rows present): not "
+                "filled, the rows are taken as they come; check the take was not two joined"
+            ),
+        )
     full = frames[0] + step * np.arange(span, dtype=np.int64)
     at = (frames - frames[0]) // step
     out = np.full((span, *xyz.shape[1:]), np.nan)

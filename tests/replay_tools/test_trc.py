@@ -538,6 +538,27 @@ def test_rows_missing_from_the_file_come_back_as_frames_not_seen(tmp_path: Path)
     assert any("2 frame numbers have no row" in n for n in take.notes)
 
 
+def test_a_frame_number_jump_too_long_to_fill_is_noted(tmp_path: Path) -> None:
+    """Frame# 1-5 then 100001-100005 (two takes joined, a counter reset): far more numbers
+    than rows, so not filled with 100,000 empty frames, but said, not passed over."""
+    frames = [1, 2, 3, 4, 5, 100_001, 100_002, 100_003, 100_004, 100_005]
+    rows = "".join(f"{f}\t{k / 50:.4f}\t{k}\t2\t3\t4\t5\t6\n" for k, f in enumerate(frames))
+    path = tmp_path / "j.trc"
+    path.write_text(HEADER.format(rate=50, frames=10, units="m") + rows)
+    take = read_trc(path)
+    assert take.n_frames == 10
+    assert any("Frame# jumps by 99996 after row 5" in n for n in take.notes), take.notes
+
+
+def test_a_frame_count_printed_as_a_float_is_no_mismatch(tmp_path: Path) -> None:
+    """NumFrames written "3.000000" by a tool that prints every number as a float."""
+    rows = "".join(f"{k + 1}\t{k / 100:.4f}\t1\t2\t3\t4\t5\t6\n" for k in range(3))
+    path = tmp_path / "f.trc"
+    path.write_text(HEADER.format(rate=100, frames="3.000000", units="m") + rows)
+    take = read_trc(path)
+    assert take.n_frames == 3 and not any("NumFrames" in n for n in take.notes), take.notes
+
+
 # --------------------------------------------------------------------------------------------
 # Reader fuzzing: frame rate, last rows, model outputs, header variants, frame numbering
 # --------------------------------------------------------------------------------------------
