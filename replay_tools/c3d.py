@@ -831,7 +831,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     """
     p = Path(path)
     if not p.is_file():
-        raise ReaderError(f"{p}: no such file")
+        raise ReaderError(f"{p}: {'a directory, not a take' if p.is_dir() else 'no such file'}")
     header = _check_header(p)
     c3d = _load_ezc3d(p)
     params = c3d["parameters"]

@@ -90,6 +90,8 @@ def load_take(path: str | os.PathLike[str]) -> Take:
     p = Path(path)
     if not p.exists():
         raise ReaderError(f"{p}: no such file")
+    if p.is_dir():
+        raise ReaderError(f"{p}: a directory, not a take (give a .c3d, .trc or .mcap file)")
     ext = p.suffix.lower()
     if ext == ".c3d":
         from replay_tools.c3d import read_c3d

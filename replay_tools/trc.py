@@ -365,7 +365,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     """
     p = Path(path)
     if not p.is_file():
-        raise ReaderError(f"{p}: no such file")
+        raise ReaderError(f"{p}: {'a directory, not a take' if p.is_dir() else 'no such file'}")
     raw = p.read_bytes()
     if not raw.strip():
         raise ReaderError(f"{p}: empty file; expected a TRC file")

@@ -461,6 +461,18 @@ def test_missing_file(tmp_path: Path) -> None:
         read_c3d(tmp_path / "absent.c3d")
 
 
+def test_a_directory_is_named_as_one(tmp_path: Path) -> None:
+    """A folder named like a take (an export folder, a mistyped path) is said to be one,
+    not "no such file" about something the user can see."""
+    (tmp_path / "take.c3d").mkdir()
+    (tmp_path / "take.trc").mkdir()
+    for reader in (read_c3d, load_take):
+        with pytest.raises(ReaderError, match="a directory, not a take"):
+            reader(tmp_path / "take.c3d")
+    with pytest.raises(ReaderError, match="a directory, not a take"):
+        load_take(tmp_path / "take.trc")
+
+
 def test_text_file_named_c3d(tmp_path: Path) -> None:
     path = tmp_path / "notes.c3d"
     path.write_text("Frame,X,Y,Z\n1,2,3,4\n")
