@@ -389,6 +389,9 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     if [c.strip().lower() for c in label_cells[:2]] != ["frame#", "time"]:
         raise ReaderError(f"{p}: line 4 should start with 'Frame#<tab>Time', got {head[3][:40]!r}")
     labels = [c.strip() for c in label_cells[2:] if c.strip()]
+    empty_note = None
+    if len(labels) != n_markers and "\t" in head[3]:
+        labels, empty_note = _positional_labels(label_cells[2:], n_markers, labels)
     if len(labels) != n_markers:
         raise ReaderError(
             f"{p}: line 4 names {len(labels)} markers but line 3 says NumMarkers={n_markers}"
@@ -415,7 +418,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     block, spaced = _normalised(block)
     block, cut_note = _drop_cut_row(block, width, first_line)
     data, line_no = _parse_rows(p, block, width, first_line, spaced)
-    notes = [n for n in (encoding_note, label_note, coord_note, cut_note) if n]
+    notes = [n for n in (encoding_note, label_note, empty_note, coord_note, cut_note) if n]
     frames_f, times, xyz = data[:, 0], data[:, 1], data[:, 2:].reshape(-1, n_markers, 3)
 
     bad_frame = ~np.isfinite(frames_f) | (frames_f != np.round(frames_f))
@@ -528,6 +531,29 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         extra_points=extra,
         notes=tuple(notes),
         source=str(p),
+    )
+
+
+def _positional_labels(
+    cells: list[str], n_markers: int, named: list[str]
+) -> tuple[list[str], str | None]:
+    """Labels by position (every third cell: each marker's label heads its X Y Z columns)
+    when some are empty, as a hand-edited or a partly labelled export leaves them; the
+    empty ones are named ``*<index>`` as the C3D reader names an empty C3D label (Vicon's
+    name for unlabelled trajectories). ``named`` is returned unchanged where the cells do
+    not line up that way (labels shifted by a missing tab: refused by the caller)."""
+    cells = [c.strip() for c in cells]
+    span = cells[: 3 * n_markers]
+    at = span[::3]
+    between = [c for k, c in enumerate(span) if k % 3]
+    beyond = cells[3 * n_markers :]
+    if len(at) != n_markers or any(between) or any(beyond) or [c for c in at if c] != named:
+        return named, None
+    empty = [k for k, c in enumerate(at) if not c]
+    labels = [c or f"*{k}" for k, c in enumerate(at)]
+    return labels, (
+        f"labels: {len(empty)} markers have no label (marker {empty[0] + 1}"
+        f"{' ...' if len(empty) > 1 else ''}): named *<index>, as unlabelled trajectories"
     )
 
 

@@ -300,7 +300,9 @@ def test_no_data_rows(tmp_path: Path) -> None:
 
 def test_label_count_disagrees_with_num_markers(tmp_path: Path) -> None:
     path = tmp_path / "m.trc"
-    path.write_text(HEADER.format(rate=1, frames=1, units="mm").replace("RASI\t\t\n", "\n"))
+    # the label line stops after the first marker's columns (an empty second label, whose
+    # cell is there, names that marker *1: test_an_empty_label_names_its_marker_as_unlabelled)
+    path.write_text(HEADER.format(rate=1, frames=1, units="mm").replace("\tRASI\t\t\n", "\n"))
     with pytest.raises(ReaderError, match=r"line 4 names 1 markers but line 3 says NumMarkers=2"):
         read_trc(path)
 
@@ -548,6 +550,24 @@ def test_a_frame_number_jump_too_long_to_fill_is_noted(tmp_path: Path) -> None:
     take = read_trc(path)
     assert take.n_frames == 10
     assert any("Frame# jumps by 99996 after row 5" in n for n in take.notes), take.notes
+
+
+def test_an_empty_label_names_its_marker_as_unlabelled(tmp_path: Path) -> None:
+    """A label cell left empty (a hand-edited or partly labelled export): the marker is
+    ``*1`` as in a C3D with an empty label, not a refusal of the whole file; a label that
+    heads no marker's columns is still refused."""
+    head = HEADER.format(rate=100, frames=3, units="m")
+    rows = "".join(f"{k + 1}\t{k / 100:.4f}\t1\t2\t3\t4\t5\t6\n" for k in range(3))
+    path = tmp_path / "e.trc"
+    path.write_text(head.replace("RASI", "") + rows)
+    take = read_trc(path)
+    assert take.labels == ("LASI", "*1")
+    np.testing.assert_allclose(take.markers[:, 1], [[4, 5, 6]] * 3)
+    assert any("1 markers have no label (marker 2)" in n for n in take.notes), take.notes
+    # one label for two markers, not heading the second's columns: still refused
+    path.write_text(head.replace("RASI", "").replace("LASI\t", "\tLASI") + rows)
+    with pytest.raises(ReaderError, match="names 1 markers"):
+        read_trc(path)
 
 
 def test_a_frame_count_printed_as_a_float_is_no_mismatch(tmp_path: Path) -> None:
