@@ -403,6 +403,9 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         block = head[4].encode("utf-8") + b"\n" + block
         first_line = _HEADER_LINES
         coord_note = "header: no X1 Y1 Z1 line; line 5 is a row of data and read as the first"
+    elif not head[4].strip():
+        # no X1 Y1 Z1 line, but the blank line that follows it kept: the data come next
+        coord_note = "header: line 5 is blank (no X1 Y1 Z1 line); the data follow it"
     else:
         coord_cells = _cells(head[4])
         # tab-separated files leave the Frame#/Time cells empty; whitespace splitting drops them

@@ -570,6 +570,18 @@ def test_an_empty_label_names_its_marker_as_unlabelled(tmp_path: Path) -> None:
         read_trc(path)
 
 
+def test_a_blank_line_in_place_of_the_coordinate_line(tmp_path: Path) -> None:
+    """A writer that leaves out the X1 Y1 Z1 line but keeps the blank line after it."""
+    rows = "".join(f"{k + 1}\t{k / 100:.4f}\t1\t2\t{3 + k}\t4\t5\t6\n" for k in range(3))
+    head = HEADER.format(rate=100, frames=3, units="m").replace("\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n", "")
+    path = tmp_path / "b.trc"
+    path.write_text(head + rows)
+    take = read_trc(path)
+    assert take.n_frames == 3
+    np.testing.assert_allclose(take.markers[:, 0, 2], [3, 4, 5])
+    assert any("line 5 is blank" in n for n in take.notes), take.notes
+
+
 def test_a_frame_count_printed_as_a_float_is_no_mismatch(tmp_path: Path) -> None:
     """NumFrames written "3.000000" by a tool that prints every number as a float."""
     rows = "".join(f"{k + 1}\t{k / 100:.4f}\t1\t2\t3\t4\t5\t6\n" for k in range(3))
