@@ -30,10 +30,12 @@ down only when both say so.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["infer_up"]
+__all__ = ["UpVerdict", "infer_up", "judge_up"]
 
 FLOOR_RATIO = 0.25  # the floor edge's spread over the steadiest other axis' edge, at most
 MIN_EDGE_MOTION_M = 0.05  # the other axes' edges must move this much for a floor to show
@@ -60,19 +62,33 @@ def _to_z_up(axis: int, sign: int) -> NDArray[np.float64]:
     return np.array([[0, 0, -sign], [0, 1.0, 0], [sign, 0, 0]], dtype=np.float64)  # about Y
 
 
-def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, list[str]]:
-    """``(world_from_file, notes)`` for a take whose file declares no up axis.
+@dataclass(frozen=True)
+class UpVerdict:
+    """What the motion says about up: ``kind`` is ``"z"`` (Z up, or too little to judge),
+    ``"none"`` (no vertical shows), ``"which_way"`` (a vertical, but not which way it
+    points) or ``"turn"`` (``sign``·``axis`` is up, ``why`` says by what)."""
 
-    ``markers``: (T, M, 3), NaN where not seen, in metres. The rotation is None where the
-    take is Z up already or shows no up axis; the notes say what was found either way,
-    except for a take that is plainly Z up."""
+    kind: str
+    axis: int = 2
+    sign: int = 1
+    why: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"{'+' if self.sign > 0 else '-'}{_AXES[self.axis]}"
+
+
+def judge_up(markers: NDArray[np.float64]) -> UpVerdict:
+    """Which way is up in ``markers`` (T, M, 3), NaN where not seen, in metres (see the
+    module docstring). Shared by the readers (:func:`infer_up`) and the live service,
+    which warns when a stream is not Z up."""
     T = markers.shape[0]
-    if T == 0 or markers.shape[1] < MIN_MARKERS:
-        return None, []
+    if T == 0 or markers.ndim != 3 or markers.shape[1] < MIN_MARKERS:
+        return UpVerdict("z")
     Y = markers[np.unique(np.linspace(0, T - 1, min(T, MAX_FRAMES)).astype(np.intp))]
     Y = Y[np.isfinite(Y).all(axis=2).sum(axis=1) >= MIN_MARKERS]
     if Y.shape[0] < MIN_FRAMES:
-        return None, []
+        return UpVerdict("z")
     low, mid, high = np.nanpercentile(Y, [5, 50, 95], axis=1)  # (F, 3) each
     spread = np.median(high - low, axis=0)  # (3,)
     q = np.percentile(np.stack([low, high]), [75, 25], axis=1)  # (2, 2, 3)
@@ -94,10 +110,7 @@ def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, 
         tallest = float(spread[order[0]])
         human = HUMAN_SPREAD_M[0] <= tallest <= HUMAN_SPREAD_M[1]
         if not human or tallest < HEIGHT_RATIO * spread[order[1]]:
-            return None, [
-                "axes: the file declares no up axis and the motion shows none (no steady "
-                "floor edge, no axis clearly the tallest): kept as stored, Z taken as up"
-            ]
+            return UpVerdict("none")
         axis = int(order[0])
         why = (
             f"height (no floor edge shows; the markers spread {spread[axis]:.2f} m along "
@@ -105,17 +118,35 @@ def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, 
         )
     floor, top = _which_way(edge[:, axis], low[:, axis], mid[:, axis], high[:, axis])
     if axis == 2 and not floor == top == -1:
-        return None, []  # Z up, or not clearly upside down: a flip needs both cues
+        return UpVerdict("z")  # Z up, or not clearly upside down: a flip needs both cues
     sign = 0 if floor * top < 0 else floor or top or 1  # both silent: +, as writers point
     if sign == 0:
+        return UpVerdict("which_way", axis, 1, why)
+    return UpVerdict("turn", axis, sign, why)
+
+
+def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, list[str]]:
+    """``(world_from_file, notes)`` for a take whose file declares no up axis.
+
+    ``markers``: (T, M, 3), NaN where not seen, in metres. The rotation is None where the
+    take is Z up already or shows no up axis; the notes say what was found either way,
+    except for a take that is plainly Z up."""
+    v = judge_up(markers)
+    if v.kind == "z":
+        return None, []
+    if v.kind == "none":
         return None, [
-            f"axes: the file declares no up axis; {_AXES[axis]} is the vertical by {why}, "
+            "axes: the file declares no up axis and the motion shows none (no steady "
+            "floor edge, no axis clearly the tallest): kept as stored, Z taken as up"
+        ]
+    if v.kind == "which_way":
+        return None, [
+            f"axes: the file declares no up axis; {_AXES[v.axis]} is the vertical by {v.why}, "
             "but the motion does not say which way is up: kept as stored, Z taken as up"
         ]
-    name = f"{'+' if sign > 0 else '-'}{_AXES[axis]}"
-    return _to_z_up(axis, sign), [
-        f"axes: the file declares no up axis; {name} is up by {why}: rotated to right-handed "
-        "Z up (the skeleton, --axes presets, VMC and BVH take Z as up)"
+    return _to_z_up(v.axis, v.sign), [
+        f"axes: the file declares no up axis; {v.name} is up by {v.why}: rotated to "
+        "right-handed Z up (the skeleton, --axes presets, VMC and BVH take Z as up)"
     ]
 
 

@@ -75,6 +75,7 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
+from replay_tools.up_axis import judge_up
 from service import protocol as P
 from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
@@ -163,6 +164,23 @@ class RefitOutcome:
     converged: bool
     report: Any
     status: CalibrationStatus
+    axes_warning: str | None = None
+
+
+def axes_warning(frames: NDArray[np.float64]) -> str | None:
+    """Why a stream does not look Z up, or None. PROTOCOL.md leaves the frame native, and
+    bonestream takes Z as up: a Y-up source (Motive streams Y up) fits well, but the
+    skeleton, the ``--axes`` presets and VMC then show the performer lying down. Judged
+    from the motion as for a file without axes (:mod:`replay_tools.up_axis`), in the
+    worker: percentiles over 2000 frames are no work for the event loop."""
+    v = judge_up(frames)
+    if v.kind != "turn":
+        return None
+    return (
+        f"the markers look {v.name} up (by {v.why}), but bonestream takes Z as up: the "
+        "skeleton, --axes presets and VMC will show the performer lying down; send Z-up "
+        "positions (the capture system's streaming axes)"
+    )
 
 
 def refit_job(calibrator: IncrementalCalibrator) -> RefitOutcome:
@@ -173,7 +191,13 @@ def refit_job(calibrator: IncrementalCalibrator) -> RefitOutcome:
     In a process ``calibrator`` is a pickled copy; :meth:`RefitRequest.apply` writes the
     results back into the session's calibrator."""
     skel = calibrator.refit()
-    return RefitOutcome(skel, bool(calibrator.converged_), calibrator.report_, calibrator.status())
+    return RefitOutcome(
+        skel,
+        bool(calibrator.converged_),
+        calibrator.report_,
+        calibrator.status(),
+        axes_warning(calibrator.window_frames()),
+    )
 
 
 @dataclass(eq=False)
@@ -188,6 +212,7 @@ class RefitRequest:
     token: int
     calibrator: IncrementalCalibrator
     status: CalibrationStatus | None = None
+    axes_warning: str | None = None
 
     def run(self) -> Skeleton:
         """Refit in this process (blocking: seconds)."""
@@ -201,6 +226,7 @@ class RefitRequest:
         cal.converged_ = outcome.converged
         cal.report_ = outcome.report
         self.status = outcome.status
+        self.axes_warning = outcome.axes_warning
         return outcome.skeleton
 
 
@@ -335,6 +361,8 @@ class Session:
         self._running: RefitRequest | None = None
         self._fit: Skeleton | None = None
         self._cal_status: CalibrationStatus | None = None
+        # why the calibrating stream does not look Z up (axes_warning), kept while tracking
+        self._axes_warning: str | None = None
         self._message = "waiting for markers frames"
         # tracking
         self.skeleton: Skeleton | None = None
@@ -466,6 +494,8 @@ class Session:
             extra["loop_lag_ms"] = dict(self.loop_lag_ms)
         if self.last_error:
             extra["last_error"] = self.last_error
+        if self._axes_warning:
+            extra["axes_warning"] = self._axes_warning
         return P.Status(
             stage=self.settings.stage,
             state=self.state.value,
@@ -655,6 +685,7 @@ class Session:
         self._flushed_since_refit = 0
         self._fit = None
         self._cal_status = None
+        self._axes_warning = None
 
     def _to_cal_order(self, msg: P.Markers) -> NDArray[np.float64]:
         """The frame in the calibration's column order. A label never named before gets a
@@ -806,6 +837,7 @@ class Session:
             self.counters["refits"] += 1
             self._fit = result
             self._cal_status = request.status or request.calibrator.status()
+            self._axes_warning = request.axes_warning
             self._message = self._cal_status.message
             self._outbox.append(
                 self._event(

@@ -3,6 +3,7 @@ and a synthetic take fed frame by frame until it tracks."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -434,6 +435,24 @@ def test_refit_is_requested_once_and_failure_keeps_calibrating(take) -> None:  #
     # frames held back during the refit were flushed, and the next one is requested at once
     assert len(of(RefitRequest, out)) == 1
     assert s.status_message().extra["refit_running"] is True
+
+
+def test_a_stream_that_is_not_z_up_is_warned_about(take) -> None:  # type: ignore[no-untyped-def]
+    """A Y-up source (Motive streams Y up) fits well, but the skeleton, the --axes presets
+    and VMC take Z as up: the status says so from the first fit, in words an integrator
+    can act on, and a Z-up stream gets no such warning. The refits are real, in process."""
+    y_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # (x, y, z) -> (x, z, -y)
+    turned = dataclasses.replace(take, markers=take.markers @ y_up.T)
+    for source, warned in ((turned, True), (take, False)):
+        s = Session(SessionSettings(min_seconds=8.0))
+        req = feed_until_refit(s, source, 8 * 120)
+        s.refit_done(req.run(), req)
+        warning = s.status_message().extra.get("axes_warning")
+        if warned:
+            assert warning is not None and "look +Y up (by the floor" in warning, warning
+            assert "send Z-up positions" in warning
+        else:
+            assert warning is None, warning
 
 
 def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
