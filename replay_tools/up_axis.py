@@ -13,14 +13,13 @@ the extremes: one stray marker 8 m away would decide):
   is the steadiest edge of the marker cloud: over synthetic and real takes (walking, range of
   motion, rolling on the floor, two subjects) its interquartile range over the take is
   17-84 mm, against 97 mm (a straight walk's side) to 1.4 m for the steadiest edge along
-  the other axes. It is taken when it is at
-  most a quarter of the steadiest other axis' edge, and that edge moves at least 5 cm (a
-  static trial moves no edge and shows no floor).
+  the other axes. It is taken when it is at most a quarter of the steadiest other axis'
+  edge, and that edge moves at least 5 cm (a static trial moves no edge and shows no floor).
 * **Height**, for takes without a floor cue (a static trial): the axis along which the
   markers spread most, when it spreads 1.4 times as far as any other and as far as a
-  standing performer's markers do (0.8-2.5 m). Only used when there is
-  no floor cue: two subjects side by side spread furthest across the room, and a performer
-  rolling on the floor spreads along it.
+  standing performer's markers do (0.8-2.5 m). Only used when there is no floor cue: two
+  subjects side by side spread furthest across the room, and a performer rolling on the
+  floor spreads along it.
 
 Neither decisive (a single arm, a mechanical rod): the axes are kept as stored. Which way
 the vertical points comes from the floor edge and from the markers crowding towards the top
