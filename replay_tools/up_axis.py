@@ -88,7 +88,7 @@ def judge_up(markers: NDArray[np.float64]) -> UpVerdict:
     Y = Y[np.isfinite(Y).all(axis=2).sum(axis=1) >= MIN_MARKERS]
     if Y.shape[0] < MIN_FRAMES:
         return UpVerdict("z")
-    low, mid, high = np.nanpercentile(Y, [5, 50, 95], axis=1)  # (F, 3) each
+    low, mid, high = _frame_percentiles(Y, (5.0, 50.0, 95.0))  # (F, 3) each
     spread = np.median(high - low, axis=0)  # (3,)
     q = np.percentile(np.stack([low, high]), [75, 25], axis=1)  # (2, 2, 3)
     edge = q[0] - q[1]  # (2, 3): interquartile range of each edge, [low, high] x axis
@@ -122,6 +122,26 @@ def judge_up(markers: NDArray[np.float64]) -> UpVerdict:
     if sign == 0:
         return UpVerdict("which_way", axis, 1, why)
     return UpVerdict("turn", axis, sign, why)
+
+
+def _frame_percentiles(
+    Y: NDArray[np.float64], qs: tuple[float, ...]
+) -> tuple[NDArray[np.float64], ...]:
+    """Each frame's percentiles over its seen markers, per axis: ``(F, 3)`` per ``q``, as
+    ``np.nanpercentile(Y, q, axis=1)`` (linear) gives them, from one sort (NaN sorts last)
+    instead of its slice-by-slice loop: the whole judgement of 2000 frames of 53 markers
+    took 270 ms with it, 10 ms with this."""
+    S = np.sort(Y, axis=1)  # (F, M, 3)
+    n = np.isfinite(Y).sum(axis=1)  # (F, 3), at least MIN_MARKERS here
+    out = []
+    for q in qs:
+        pos = (n - 1) * (q / 100.0)
+        lo = np.floor(pos).astype(np.intp)
+        hi = np.minimum(lo + 1, n - 1)
+        a = np.take_along_axis(S, lo[:, None, :], axis=1)[:, 0]
+        b = np.take_along_axis(S, hi[:, None, :], axis=1)[:, 0]
+        out.append(a + (b - a) * (pos - lo))
+    return tuple(out)
 
 
 def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, list[str]]:
