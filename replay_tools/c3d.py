@@ -1064,7 +1064,9 @@ def _up_rotation(
     rotation, notes = infer_up(markers)
     if rotation is not None or notes:
         return rotation, [screen, *notes]
-    return None, [f"{screen}, so the axes are kept as stored (the motion shows Z up)"]
+    return None, [
+        f"{screen}, so the axes are kept as stored (Z up; the motion does not say otherwise)"
+    ]
 
 
 def _merge_duplicates(
