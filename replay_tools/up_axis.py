@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["UpVerdict", "infer_up", "judge_up"]
+__all__ = ["UpVerdict", "infer_up", "judge_up", "to_z_up"]
 
 FLOOR_RATIO = 0.25  # the floor edge's spread over the steadiest other axis' edge, at most
 MIN_EDGE_MOTION_M = 0.05  # the other axes' edges must move this much for a floor to show
@@ -52,7 +52,7 @@ CROWD_RATIO = 1.2  # median marker's distance from the low edge over that from t
 _AXES = "XYZ"
 
 
-def _to_z_up(axis: int, sign: int) -> NDArray[np.float64]:
+def to_z_up(axis: int, sign: int) -> NDArray[np.float64]:
     """The proper rotation taking the file's ``sign``·``axis`` to +Z (world_from_file)."""
     if axis == 2:
         return np.eye(3) if sign > 0 else np.diag([1.0, -1.0, -1.0])  # 180 deg about X
@@ -163,7 +163,7 @@ def infer_up(markers: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, 
             f"axes: the file declares no up axis; {_AXES[v.axis]} is the vertical by {v.why}, "
             "but the motion does not say which way is up: kept as stored, Z taken as up"
         ]
-    return _to_z_up(v.axis, v.sign), [
+    return to_z_up(v.axis, v.sign), [
         f"axes: the file declares no up axis; {v.name} is up by {v.why}: rotated to "
         "right-handed Z up (the skeleton, --axes presets, VMC and BVH take Z as up)"
     ]

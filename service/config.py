@@ -74,6 +74,7 @@ class ServeConfig:
     max_backlog_ms: float = 100.0
     sndhwm: int = 1000
     axes: str = "native"
+    input_up: str = "z"  # the incoming positions' up axis (a Y-up source: "y")
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def session_settings(self) -> SessionSettings:
@@ -86,6 +87,7 @@ class ServeConfig:
             status_interval_s=self.status_interval,
             state_dir=self.state_dir,
             axes=self.axes,
+            input_up=self.input_up,
         )
 
 
@@ -155,6 +157,12 @@ def _coerce(key: str, v: Any) -> Any:
 
         if v not in PRESETS:
             raise ConfigError(f"axes must be one of {', '.join(sorted(PRESETS))}, got {v!r}")
+        return str(v)
+    if key == "input_up":
+        from service.session import INPUT_UP
+
+        if v not in INPUT_UP:
+            raise ConfigError(f"input_up must be one of {', '.join(INPUT_UP)}, got {v!r}")
         return str(v)
     if key == "stage":
         try:

@@ -75,12 +75,12 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-from replay_tools.up_axis import judge_up
+from replay_tools.up_axis import judge_up, to_z_up
 from service import protocol as P
 from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
-from solver.errors import SkeletonFileError, SolverError
+from solver.errors import BadInputError, SkeletonFileError, SolverError
 from solver.humanoid import HumanoidMap, NotHumanoidError, map_humanoid
 from solver.pose import PoseFrame
 from solver.preprocess import UNLABELLED
@@ -179,7 +179,8 @@ def axes_warning(frames: NDArray[np.float64]) -> str | None:
     return (
         f"the markers look {v.name} up (by {v.why}), but bonestream takes Z as up: the "
         "skeleton, --axes presets and VMC will show the performer lying down; send Z-up "
-        "positions (the capture system's streaming axes)"
+        "positions (the capture system's streaming axes) or start the service with "
+        f"--input-up {v.name.lstrip('+').lower()}"
     )
 
 
@@ -261,6 +262,10 @@ class SessionSettings:
     fit_settings: FitSettings | None = None
     tolerance_m: float = 0.004
     axes: str = "native"  # preset of poses and skeleton sent (solver.axes); "native" = as fitted
+    # which axis of the incoming positions is up (z, y, -y, x, -x, -z): a Y-up source
+    # (Motive streams Y up) is turned Z up as frames arrive, so the fit, the skeleton and
+    # every --axes preset see the performer standing
+    input_up: str = "z"
 
 
 @dataclass
@@ -312,6 +317,7 @@ class Session:
         self.settings = settings or SessionSettings()
         P.topic(self.settings.stage, "status")  # validate the stage name now
         self._axes = get_preset(self.settings.axes)  # and the preset (BadInputError)
+        self._input_rot = input_rotation(self.settings.input_up)  # None for Z up
         self._clock = clock
         self._solver_factory = solver_factory
         self.state = State.WAITING
@@ -707,7 +713,7 @@ class Session:
                 where[lab] == k for k, lab in enumerate(msg.ids)
             )
             lm = self._label_maps[msg.ids] = _LabelMap(src, dst, identity)
-        xyz = seen_xyz(msg)
+        xyz = self._seen(msg)
         if lm.identity:
             return xyz.astype(np.float64)
         out = np.full((len(where), 3), np.nan)
@@ -930,10 +936,19 @@ class Session:
 
         return reorder
 
+    def _seen(self, msg: P.Markers) -> NDArray[np.float32]:
+        """The frame's positions as the core works on them: not-seen markers NaN
+        (:func:`seen_xyz`), turned Z up for a source whose up axis is another
+        (``input_up``: one 3x3 product on a frame's few dozen markers)."""
+        xyz = seen_xyz(msg)
+        if self._input_rot is None:
+            return xyz
+        return (xyz @ self._input_rot.T).astype(np.float32)
+
     def _track(self, msg: P.Markers, now_ns: int) -> None:
         assert self._solver is not None and self.skeleton is not None
         try:
-            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(seen_xyz(msg)))
+            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(self._seen(msg)))
         except SolverError as exc:
             self.counters["solve_errors"] += 1
             self.last_error = f"frame {msg.frame}: {exc}"
@@ -956,7 +971,7 @@ class Session:
             return
         assert self._solver is not None
         try:
-            X = np.stack([self._reorder_for(m.ids)(seen_xyz(m)) for m, _ in batch])
+            X = np.stack([self._reorder_for(m.ids)(self._seen(m)) for m, _ in batch])
             poses = self._solver.solve_take(X)
         except (SolverError, ValueError):
             for m, now in batch:  # isolate the bad frame: one at a time
@@ -1137,6 +1152,21 @@ class Session:
             raise CommandError(f"cannot load {path}: {exc}") from exc
         assert self.skeleton is not None
         return {"skel": self.skeleton.id, "sver": self.skeleton.skeleton_version}
+
+
+INPUT_UP = ("z", "y", "-y", "x", "-x", "-z")
+
+
+def input_rotation(up: str) -> NDArray[np.float32] | None:
+    """world_from_source for a source whose ``up`` axis (:data:`INPUT_UP`) is up: the
+    proper rotation taking it to +Z (as a reader turns a Y-up file,
+    :mod:`replay_tools.up_axis`), None for Z up."""
+    if up not in INPUT_UP:
+        raise BadInputError(f"input_up must be one of {', '.join(INPUT_UP)}, got {up!r}")
+    if up == "z":
+        return None
+    sign = -1 if up.startswith("-") else 1
+    return to_z_up("xyz".index(up[-1]), sign).astype(np.float32)
 
 
 def seen_xyz(msg: P.Markers) -> NDArray[np.float32]:

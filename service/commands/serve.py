@@ -34,6 +34,7 @@ _FLAGS = (
     "min_seconds",
     "rate",
     "axes",
+    "input_up",
 )
 
 
@@ -115,6 +116,14 @@ def register(subparsers: Any) -> None:
         choices=["native", "yup", "unity", "unreal"],
         help="axis preset of the poses and skeleton sent (default native: right-handed, "
         "Z up, metres; yup; unity: left-handed Y up; unreal: left-handed Z up, cm)",
+    )
+    a(
+        "--input-up",
+        choices=["z", "y", "-y", "x", "-x", "-z"],
+        help="the incoming markers' up axis (default z); y for a Y-up source such as "
+        "Motive's stream: its frames are turned Z up as they arrive, so the fit, the "
+        "skeleton and every --axes preset see the performer standing (not for files sent "
+        "by bonestream replay: its readers already turn a Y-up take Z up)",
     )
     a(
         "--window",

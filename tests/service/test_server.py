@@ -594,6 +594,10 @@ def test_config_file_then_flags_and_loopback_defaults(tmp_path: Path) -> None:
     assert load_config(f, {"axes": "yup"}).axes == "yup"
     with pytest.raises(ConfigError, match="axes must be one of"):
         load_config(None, {"axes": "z-up-ish"})
+    f.write_text('input_up = "y"\n')
+    assert load_config(f).session_settings().input_up == "y"
+    with pytest.raises(ConfigError, match="input_up must be one of"):
+        load_config(None, {"input_up": "up"})
     f.write_text("max_backlog_ms = 250\n")  # every setting has its TOML twin
     assert load_config(f).max_backlog_ms == 250.0
     with pytest.raises(ConfigError, match="max_backlog_ms must be > 0"):

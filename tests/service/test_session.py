@@ -450,9 +450,24 @@ def test_a_stream_that_is_not_z_up_is_warned_about(take) -> None:  # type: ignor
         warning = s.status_message().extra.get("axes_warning")
         if warned:
             assert warning is not None and "look +Y up (by the floor" in warning, warning
-            assert "send Z-up positions" in warning
+            assert "send Z-up positions" in warning and "--input-up y" in warning
         else:
             assert warning is None, warning
+
+
+def test_a_y_up_source_turned_by_input_up_calibrates_z_up(take) -> None:  # type: ignore[no-untyped-def]
+    """``input_up="y"`` (serve --input-up y) turns a Y-up source's frames Z up as they
+    arrive: the calibration holds the Z-up positions, and no axes warning is given."""
+    y_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    turned = dataclasses.replace(take, markers=take.markers @ y_up.T)
+    s = Session(SessionSettings(min_seconds=8.0, input_up="y"))
+    req = feed_until_refit(s, turned, 8 * 120)
+    held = req.calibrator.window_frames()
+    np.testing.assert_allclose(held, take.markers[: len(held)], atol=1e-5)  # float32 frames
+    s.refit_done(req.run(), req)
+    assert "axes_warning" not in s.status_message().extra
+    with pytest.raises(ValueError, match="input_up must be one of"):
+        Session(SessionSettings(input_up="up"))
 
 
 def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
