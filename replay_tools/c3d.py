@@ -34,6 +34,7 @@ header is checked by hand before ezc3d sees the file.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import struct
@@ -395,19 +396,6 @@ class _RawHeader:
         return (4 * self.n_points + self.n_analog_words) * word
 
 
-def _float_is_negative(raw: bytes, processor: int) -> bool:
-    """Sign of a stored 4-byte float, whatever the processor's float format.
-
-    The C3D header's scale factor is only needed for its sign (negative = float data), and
-    the sign bit sits in a different byte for Intel, DEC (VAX F: word-swapped) and MIPS.
-    """
-    if processor == 86:
-        return bool(raw[0] & 0x80)
-    if processor == 85:
-        return bool(raw[1] & 0x80)
-    return bool(raw[3] & 0x80)
-
-
 def _stored_float(raw: bytes, processor: int) -> float:
     """A stored 4-byte float in the processor's format: IEEE for Intel (little-endian) and
     MIPS (big-endian); DEC's VAX F is IEEE with its 16-bit words swapped and the exponent
@@ -417,6 +405,13 @@ def _stored_float(raw: bytes, processor: int) -> float:
     if processor == 85:
         return float(struct.unpack("<f", raw[2:4] + raw[0:2])[0]) / 4.0
     return float(struct.unpack("<f", raw)[0])
+
+
+def _float_is_negative(raw: bytes, processor: int) -> bool:
+    """Sign of a stored 4-byte float, whatever the processor's float format (the C3D
+    header's scale factor is only needed for its sign: negative = float data). The sign
+    bit, of -0.0 too, as :func:`_stored_float` decodes it."""
+    return math.copysign(1.0, _stored_float(raw, processor)) < 0
 
 
 def _check_header(path: Path) -> _RawHeader:

@@ -510,9 +510,12 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     notes += unit_notes
     if not unit_notes and factor != 1.0:
         notes.append(f"units: Units {units!r}, scaled by {factor:g} to metres")
+    markers = xyz[:, ~model] * factor
     # TRC has no axis metadata: Motive and OpenSim write Y up (replay_tools.up_axis)
-    rotation, axis_notes = infer_up(xyz[:, ~model] * factor)
+    rotation, axis_notes = infer_up(markers)
     notes += axis_notes
+    if rotation is not None:
+        markers = markers @ rotation.T
     world_from_file = factor * (rotation if rotation is not None else np.eye(3))
     extra = {
         s: np.ascontiguousarray(xyz[:, j] @ world_from_file.T)
@@ -526,7 +529,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
             f"extra_points: {names}"
         )
     return Take(
-        markers=np.ascontiguousarray(xyz[:, ~model] @ world_from_file.T, dtype=np.float64),
+        markers=np.ascontiguousarray(markers, dtype=np.float64),
         labels=tuple(s for s, m in zip(labels, model, strict=True) if not m),
         rate=rate,
         frames=frames,

@@ -943,7 +943,7 @@ class Session:
         xyz = seen_xyz(msg)
         if self._input_rot is None:
             return xyz
-        return (xyz @ self._input_rot.T).astype(np.float32)
+        return xyz @ self._input_rot.T  # float32 by float32
 
     def _track(self, msg: P.Markers, now_ns: int) -> None:
         assert self._solver is not None and self.skeleton is not None
