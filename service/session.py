@@ -84,6 +84,7 @@ from solver.errors import BadInputError, SkeletonFileError, SolverError
 from solver.humanoid import HumanoidMap, NotHumanoidError, map_humanoid
 from solver.pose import PoseFrame
 from solver.preprocess import UNLABELLED
+from solver.rotations import matrix_from_quat
 from solver.skeleton import Skeleton
 
 __all__ = [
@@ -93,11 +94,13 @@ __all__ = [
     "PoseSolverLike",
     "RefitOutcome",
     "RefitRequest",
+    "RestPose",
     "Session",
     "SessionSettings",
     "make_pose_solver",
     "readable_id",
     "refit_job",
+    "rest_pose",
 ]
 
 #: Name of the locked skeleton inside the state directory.
@@ -372,6 +375,7 @@ class Session:
         self._message = "waiting for markers frames"
         # tracking
         self.skeleton: Skeleton | None = None
+        self._rest: RestPose | None = None  # the skeleton's rest pose (what unposed bodies get)
         self._solver: PoseSolverLike | None = None
         self._reorder: dict[tuple[str, ...], Callable[[Any], NDArray[np.float64]]] = {}
         self._sver = 0
@@ -869,6 +873,7 @@ class Session:
     def _install(self, skel: Skeleton) -> None:
         self.skeleton = skel
         self._solver = self._solver_factory(skel)
+        self._rest = rest_pose(skel)
         self._reorder.clear()
 
     def _lock(self, fit: Skeleton, trigger: str, *, keep_version: bool = False) -> None:
@@ -999,7 +1004,8 @@ class Session:
         err: NDArray[np.float64],
     ) -> None:
         skel = self.skeleton
-        assert skel is not None
+        assert skel is not None and self._rest is not None
+        pos, rot, wrot, joints = self._rest.fill(pos, rot, wrot, joints)
         if self._axes.name != "native":  # a few 3x3 products on ~20 rows
             ax = self._axes
             pos, joints = convert_positions(pos, ax), convert_positions(joints, ax)
@@ -1100,6 +1106,7 @@ class Session:
         self._fit = None
         self._cal_status = None
         self.skeleton = None
+        self._rest = None
         self._solver = None
         self._reorder.clear()
         self._message = "recalibrating: waiting for markers frames"
@@ -1167,6 +1174,61 @@ def input_rotation(up: str) -> NDArray[np.float32] | None:
         return None
     sign = -1 if up.startswith("-") else 1
     return to_z_up("xyz".index(up[-1]), sign).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RestPose:
+    """A skeleton's rest pose as a pose's arrays (native axes): body origins ``pos``
+    (B, 3), local rotations ``rot`` (B, 4, identity: PROTOCOL.md's ``rot`` is relative to
+    the rest pose), world rotations ``wrot`` (B, 4) and joint positions ``joints`` (J, 3)."""
+
+    pos: NDArray[np.float64]
+    rot: NDArray[np.float64]
+    wrot: NDArray[np.float64]
+    joints: NDArray[np.float64]
+
+    def fill(
+        self,
+        pos: NDArray[np.float64],
+        rot: NDArray[np.float64],
+        wrot: NDArray[np.float64],
+        joints: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """A pose's arrays with every body no pose has reached yet (NaN: its performer
+        not seen since the skeleton was locked or loaded) at its rest pose.
+
+        Why: PROTOCOL.md allows NaN only in ``err`` (and in the input's ``xyz``); a
+        consumer that normalises ``rot`` or drives a rig with ``wrot`` would spread NaN
+        through it. ``err`` stays NaN there, which says no marker was seen."""
+        unposed = ~(
+            np.isfinite(pos).all(axis=1)
+            & np.isfinite(rot).all(axis=1)
+            & np.isfinite(wrot).all(axis=1)
+        )
+        lost = ~np.isfinite(joints).all(axis=1)
+        if not unposed.any() and not lost.any():
+            return pos, rot, wrot, joints
+        u, j = unposed[:, None], lost[:, None]
+        return (
+            np.where(u, self.pos, pos),
+            np.where(u, self.rot, rot),
+            np.where(u, self.wrot, wrot),
+            np.where(j, self.joints, joints),
+        )
+
+
+def rest_pose(skel: Skeleton) -> RestPose:
+    """The :class:`RestPose` of ``skel``: each joint where its parent's rest pose
+    carries its ``offset_in_parent``."""
+    pos = np.asarray(skel.rest_positions, np.float64)
+    wrot = np.asarray(skel.rest_rotations, np.float64)
+    rot = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (len(skel.bodies), 1))
+    bi = skel.body_index
+    par = np.array([bi[j.parent] for j in skel.joints], np.intp)
+    off = np.array([j.offset_in_parent for j in skel.joints], np.float64).reshape(-1, 3)
+    R = matrix_from_quat(wrot).reshape(-1, 3, 3)
+    joints = pos[par] + np.einsum("jab,jb->ja", R[par], off) if par.size else np.zeros((0, 3))
+    return RestPose(pos, rot, wrot, joints)
 
 
 def seen_xyz(msg: P.Markers) -> NDArray[np.float32]:

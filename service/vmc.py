@@ -79,7 +79,8 @@ class VmcEncoder:
         return pos, R
 
     def encode(self, pose: Pose, max_bytes: int = MAX_BUNDLE_BYTES) -> list[bytes]:
-        """The bundles of one pose; a pose whose hips were not seen yet (NaN) sends none."""
+        """The bundles of one pose; a pose whose hips are NaN (a pose made outside the
+        session, which sends unposed bodies at rest) sends none."""
         pos, R = self._native(pose)
         if not np.isfinite(R[self._hips]).all() or not np.isfinite(pos[self._hips]).all():
             return []

@@ -751,6 +751,37 @@ def test_a_frame_naming_no_known_marker_still_gets_a_pose(take, skeleton, tmp_pa
     assert np.isfinite(poses[-1].joints).all()
 
 
+def test_bodies_no_pose_has_reached_go_out_at_rest_not_nan(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """PROTOCOL.md allows NaN only in ``err``: right after a ``load``, a frame that shows
+    no marker has every body at the skeleton's rest pose (finite, unit quaternions,
+    local rotations identity), its joints where the rest pose puts them, ``err`` NaN;
+    the next frame that shows the markers is solved as usual."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    s.take_outgoing()
+    B, J = len(skeleton.bodies), len(skeleton.joints)
+    ids = tuple(skeleton.marker_labels)
+    blind = P.Markers(frame=1, t_src=1, ids=ids, xyz=np.full((len(ids), 3), np.nan, np.float32))
+    (pose,) = of(P.Pose, s.receive_frame(blind, NOW))
+    pos, rot = pose.pos.reshape(B, 3), pose.rot.reshape(B, 4)
+    wrot, joints = pose.wrot.reshape(B, 4), pose.joints.reshape(J, 3)
+    assert np.isnan(pose.err).all()
+    for a in (pos, rot, wrot, joints):
+        assert np.isfinite(a).all()
+    np.testing.assert_allclose(np.linalg.norm(wrot, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(rot, np.tile([0.0, 0.0, 0.0, 1.0], (B, 1)), atol=1e-7)
+    np.testing.assert_allclose(pos, skeleton.rest_positions, atol=1e-6)
+    # a joint is its child body's origin (PROTOCOL.md: each body's origin is its
+    # proximal joint), here as in every solved pose
+    child = [skeleton.body_index[j.child] for j in skeleton.joints]
+    np.testing.assert_allclose(joints, pos[child], atol=1e-6)
+    (seen,) = of(P.Pose, s.receive_frame(next(frames(take, start=600, n=1, first_number=2)), NOW))
+    assert np.isfinite(seen.err).any()
+    assert np.abs(seen.pos - pose.pos).max() > 0.01  # solved, not the rest pose again
+
+
 def test_a_failed_save_names_the_users_path(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     src = tmp_path / "fitted.json"
     skeleton.save(src)
