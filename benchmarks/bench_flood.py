@@ -4,7 +4,7 @@ Run: ``.venv/bin/python benchmarks/bench_flood.py [--seconds S] [--transports pu
 
 For each transport a real ``bonestream serve`` (calibrating, empty state directory) is fed
 by ``bonestream replay --fast --loop`` of the synthetic human take, and this process polls
-``status`` on the REP socket every 0.5 s for ``--seconds``. Printed per transport: frames
+``status`` on the command socket every 0.5 s for ``--seconds``. Printed per transport: frames
 accepted per second, frames the service dropped (``dropped``, ``queue_dropped``), rows the
 calibration filled for frames that never arrived (``missing_frames``: UDP loss, PUB's
 high-water mark), refits done and failed, and the ``status`` round trip (median / max).

@@ -17,7 +17,7 @@ ports, a temporary state directory holding the ground-truth skeleton of the synt
    (missing poses) and by the service (``queue_dropped``, ``dropped`` counters).
 3. **Event-loop lag during refits.** ``recalibrate``, then the human take is fed at 120 Hz so
    the service refits (in its worker process). Lag is measured from outside too:
-   ``status`` commands on the REP socket at 20 Hz, reply round-trip time recorded,
+   ``status`` commands on the command socket at 20 Hz, reply round-trip time recorded,
    compared with the same measurement while idle tracking at 120 Hz. The server's own
    ``loop_lag_ms`` from status (the overshoot of its 0.2 s ticker sleep) is printed too.
 
@@ -739,7 +739,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         method = (
             "no loop-lag metric in status: measured from outside as the round-trip time of "
-            "'status' commands on the REP socket at 20 Hz, while markers stream at 120 Hz"
+            "'status' commands on the command socket at 20 Hz, while markers stream at 120 Hz"
         )
     print(f"   method: {method}")
     print(

@@ -5,7 +5,7 @@ The shell only reads, decodes, calls the core, encodes and writes; every decisio
 
 Inputs
     ZeroMQ SUB (connect, topic ``mocap/v1/{stage}/markers``), ZeroMQ PULL (bind), OSC UDP
-    (``asyncio.DatagramProtocol`` + :mod:`service.osc_codec`), ZeroMQ REP commands, MQTT
+    (``asyncio.DatagramProtocol`` + :mod:`service.osc_codec`), ZeroMQ ROUTER commands, MQTT
     commands.
 Outputs
     One ZeroMQ XPUB (bind) for ``pose``/``skeleton``/``status``/``event``; OSC datagrams to
@@ -170,7 +170,7 @@ class Server:
         )
         self._wake = asyncio.Event()
         self._room = asyncio.Event()  # set whenever the core takes frames off the deque
-        self._seq = P.Sequencer()  # the ZeroMQ publisher's (PUB and REP)
+        self._seq = P.Sequencer()  # the ZeroMQ publisher's (PUB and command replies)
         # MQTT is a publisher of its own: PROTOCOL.md's seq is per publisher and kind, and
         # not every message goes out on both (late-joiner repeats are ZeroMQ only, poses
         # are decimated on MQTT), so one shared counter would show gaps on each.
@@ -224,7 +224,7 @@ class Server:
             # triggers a fresh skeleton + status.
             pub.setsockopt(zmq.XPUB_VERBOSE, 1)
             self.endpoints["zmq_pub"] = self._bind(pub, cfg.zmq_pub, "zmq_pub")
-            cmd = self._cmd = self._socket(zmq.REP)
+            cmd = self._cmd = self._socket(zmq.ROUTER)
             self.endpoints["zmq_cmd"] = self._bind(cmd, cfg.zmq_cmd, "zmq_cmd")
             if cfg.zmq_pull:
                 pull = self._pull = self._socket(zmq.PULL)
@@ -579,26 +579,32 @@ class Server:
     async def _commands(self) -> None:
         assert self._cmd is not None
         while True:
-            # PROTOCOL.md frames ZeroMQ messages as [topic, payload]; a bare payload is
-            # accepted too. The payload is the last frame and the reply mirrors the
-            # request's framing. REP must answer every request, so nothing raised while
-            # handling one may end this loop (it would stop the service).
-            frames = await self._cmd.recv_multipart()
+            # A ROUTER, so that every client PROTOCOL.md's "REP (or ROUTER)" allows is
+            # answered: REQ, and DEALER with or without the empty delimiter frame. A REP
+            # socket drops a DEALER's message that lacks the delimiter after its poller
+            # has reported it, and the read then raised zmq.Again out of this loop, which
+            # stopped the service (found by an independent client written from
+            # PROTOCOL.md). Nothing raised while handling one request may end this loop.
             try:
-                reply = self.session.receive_command(frames[-1])
+                frames = await self._cmd.recv_multipart()
+            except zmq.Again:  # nothing to read after all: wait for the next request
+                continue
+            head, body = split_request(frames)
+            payload_in = body[-1] if body else b""
+            try:
+                reply = self.session.receive_command(payload_in)
             except Exception as exc:  # a bug must cost one reply, never the service
                 log.exception("command handling failed")
                 reply = P.Reply(
                     stage=self.config.stage,
-                    id=readable_id(frames[-1]),
+                    id=readable_id(payload_in),
                     ok=False,
                     error=f"internal error: {exc}",
                 )
             payload = P.encode(reply, seq=self._seq.next("reply"), t_pub=time.time_ns())
-            if len(frames) > 1:
-                await self._cmd.send_multipart([P.topic_bytes(self.config.stage, "reply"), payload])
-            else:
-                await self._cmd.send(payload)
+            topic = P.topic_bytes(self.config.stage, "reply")
+            # the peer may have gone: a ROUTER drops what it cannot route, never blocks
+            await self._cmd.send_multipart([*head, *reply_body(body, topic, payload)])
             self.dispatch(self.session.take_outgoing())
 
     # ------------------------------------------------------------------ MQTT
@@ -781,3 +787,22 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:  # another host name
         return False
+
+
+def split_request(frames: list[bytes]) -> tuple[list[bytes], list[bytes]]:
+    """A request read from the ROUTER command socket as (routing head, body).
+
+    The head is the peer's identity, and the empty delimiter frame when the peer sent one
+    (REQ always does; a DEALER may); the body is what the client sent after it: PROTOCOL.md's
+    ``[topic, payload]``, or a bare payload. A DEALER's bare empty payload reads as a
+    delimiter with no body, which :meth:`Session.receive_command` refuses like any
+    payload that does not decode."""
+    if len(frames) >= 2 and frames[1] == b"":
+        return frames[:2], frames[2:]
+    return frames[:1], frames[1:]
+
+
+def reply_body(request: list[bytes], topic: bytes, payload: bytes) -> list[bytes]:
+    """The reply's frames after the routing head: framed as the request was
+    (``[topic, payload]`` for a request of two frames or more, else the bare payload)."""
+    return [topic, payload] if len(request) > 1 else [payload]

@@ -79,7 +79,7 @@ def register(subparsers: Any) -> None:
     a(
         "--zmq-cmd",
         metavar="ADDR",
-        help="bind the REP command socket (default tcp://127.0.0.1:5561)",
+        help="bind the command socket (ROUTER: REQ and DEALER clients) (default tcp://127.0.0.1:5561)",
     )
     a(
         "--osc-out",

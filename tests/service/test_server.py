@@ -356,6 +356,60 @@ def test_commands_in_either_framing_and_bad_ones_keep_the_service_up() -> None:
     asyncio.run(main())
 
 
+def test_dealer_clients_with_or_without_the_delimiter_are_answered() -> None:
+    """PROTOCOL.md: commands on "a bound REP (or ROUTER) socket". A DEALER written for a
+    ROUTER endpoint sends no empty delimiter frame; on a REP socket one such message
+    stopped the whole service (zmq.Again out of the command loop). Each framing a DEALER
+    may use gets its reply, framed as it asked, pipelined requests too; a garbage frame
+    gets an error; and a REQ client is still answered afterwards."""
+
+    async def main() -> None:
+        async with running(config()) as server:
+            ctx = zmq.asyncio.Context()
+            dealer = ctx.socket(zmq.DEALER)
+            req = ctx.socket(zmq.REQ)
+            for sock in (dealer, req):
+                sock.setsockopt(zmq.LINGER, 0)
+                sock.connect(server.endpoints["zmq_cmd"])
+            topic = P.topic_bytes("default", "command")
+            reply_topic = P.topic_bytes("default", "reply")
+
+            def status(ident: str) -> bytes:
+                return P.encode(P.Command(cmd="status", args={}, id=ident))
+
+            try:
+                sent = [
+                    [status("bare")],
+                    [topic, status("framed")],
+                    [b"", status("delimited")],
+                    [b"", topic, status("delimited-framed")],
+                    [b"\x00garbage"],
+                ]
+                for frames in sent:  # pipelined: all sent before any reply is read
+                    await dealer.send_multipart(frames)
+                got = [await asyncio.wait_for(dealer.recv_multipart(), 10) for _ in sent]
+                assert [len(g) for g in got] == [1, 2, 2, 3, 1]
+                assert got[1][0] == reply_topic and got[2][0] == b"" and got[3][1] == reply_topic
+                replies = [P.decode_reply(g[-1]) for g in got]
+                assert [r.id for r in replies[:4]] == [
+                    "bare",
+                    "framed",
+                    "delimited",
+                    "delimited-framed",
+                ]
+                assert all(r.ok and r.result["state"] == "waiting" for r in replies[:4])
+                assert not replies[4].ok and replies[4].error
+                await req.send(status("req"))
+                r = P.decode_reply(await asyncio.wait_for(req.recv(), 10))
+                assert r.ok and r.id == "req"
+            finally:
+                dealer.close(0)
+                req.close(0)
+                ctx.term()
+
+    asyncio.run(main())
+
+
 @pytest.mark.timeout(500)
 def test_live_replay_calibrates_then_publishes_poses(take) -> None:  # type: ignore[no-untyped-def]
     """The whole service: a synthetic subject replayed at 4x calibrates and tracks."""
