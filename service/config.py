@@ -69,7 +69,7 @@ class ServeConfig:
     refit_every: float = 2.0
     min_seconds: float = 5.0
     rate: float = 120.0
-    status_interval: float = 0.8  # PROTOCOL.md: at least once a second (0.2 s ticker)
+    status_interval: float = 0.5  # PROTOCOL.md: at least once a second (0.2 s ticker, lag)
     ingest_queue: int = 2048
     max_backlog_ms: float = 100.0
     sndhwm: int = 1000

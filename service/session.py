@@ -255,9 +255,11 @@ class SessionSettings:
     refit_every_s: float = 2.0
     min_seconds: float = 5.0
     rate: float = 120.0
-    # under a second: the server ticks every 0.2 s and PROTOCOL.md asks for a status at
-    # least once a second, so the longest gap is 0.8 s plus one tick
-    status_interval_s: float = 0.8
+    # well under a second: PROTOCOL.md asks for a status at least once a second, and the
+    # longest gap is this plus one tick of the server (0.2 s) plus the loop's lag. At
+    # 0.8 s an independent client measured gaps of up to 0.987 s during refits and locks
+    # on this 2-core machine (loop lag up to 29 ms): 13 ms from the limit
+    status_interval_s: float = 0.5
     state_dir: Path | None = None
     skeleton_id: str | None = None
     chunk_frames: int = 24
