@@ -1088,10 +1088,7 @@ class Session:
         already = self.state is State.TRACKING  # locked by convergence or an earlier lock
         if not already:
             if self._fit is None:
-                raise CommandError(
-                    "no fit yet: the first refit needs "
-                    f"{self.settings.min_seconds:g} s of motion; watch status.progress and retry"
-                )
+                raise CommandError(self._no_fit_yet())
             self._lock(self._fit, "lock")
         assert self.skeleton is not None
         return {
@@ -1125,6 +1122,24 @@ class Session:
         if "\x00" in p:
             raise CommandError("args.path contains a NUL character: no file can have that name")
         return Path(p)
+
+    def _no_fit_yet(self) -> str:
+        """Why there is no fit to lock, and what to do: the first refit still running
+        (a lock then had been told the refit needed more motion, which it had), the last
+        one failed (its reason), or not enough motion yet."""
+        cal = self._cal
+        seen = (cal.frames_seen_ + len(self._pending)) / cal.rate if cal is not None else 0.0
+        if self._running is not None:
+            return (
+                f"no fit yet: the first refit is running on {seen:.0f} s of motion; "
+                "retry in a few seconds (status.refit_running says when it is done)"
+            )
+        if self.counters["refit_failures"] and self._message.startswith("fit not possible"):
+            return f"no fit yet: {self._message}"
+        return (
+            f"no fit yet: the first refit needs {self.settings.min_seconds:g} s of motion "
+            f"({seen:.1f} s so far); watch status.progress and retry"
+        )
 
     def _cmd_save(self, args: Mapping[str, Any]) -> Any:
         next_state(self.state, "save")

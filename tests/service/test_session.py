@@ -471,9 +471,15 @@ def test_a_y_up_source_turned_by_input_up_calibrates_z_up(take) -> None:  # type
 
 
 def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    early = Session(SessionSettings(min_seconds=1.0))
+    for m in frames(take, start=0, n=12):
+        early.receive_frame(m, NOW)
+    r = early.receive_command(cmd("lock"))  # no fit yet: says how much motion is missing
+    assert not r.ok and "needs 1 s of motion (0.1 s so far)" in r.error
     s = Session(SessionSettings(min_seconds=1.0, state_dir=tmp_path))
     req = feed_until_refit(s, take, 200)
-    assert not s.receive_command(cmd("lock")).ok  # no fit yet
+    r = s.receive_command(cmd("lock"))  # no fit yet: the first refit is running
+    assert not r.ok and "first refit is running" in r.error
     s.refit_done(skeleton, req)  # a real fit of this subject stands in for the worker's
     assert s.state is State.CALIBRATING  # not converged: keep calibrating
     # a snapshot saved while calibrating carries the id the lock will publish and version
