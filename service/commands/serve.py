@@ -79,7 +79,8 @@ def register(subparsers: Any) -> None:
     a(
         "--zmq-cmd",
         metavar="ADDR",
-        help="bind the command socket (ROUTER: REQ and DEALER clients) (default tcp://127.0.0.1:5561)",
+        help="bind the command socket, a ROUTER that answers REQ and DEALER clients "
+        "(default tcp://127.0.0.1:5561)",
     )
     a(
         "--osc-out",
