@@ -1217,12 +1217,15 @@ class RestPose:
         Why: PROTOCOL.md allows NaN only in ``err`` (and in the input's ``xyz``); a
         consumer that normalises ``rot`` or drives a rig with ``wrot`` would spread NaN
         through it. ``err`` stays NaN there, which says no marker was seen."""
-        unposed = ~(
-            np.isfinite(pos).all(axis=1)
-            & np.isfinite(rot).all(axis=1)
-            & np.isfinite(wrot).all(axis=1)
+        unposed = np.asarray(
+            ~(
+                np.isfinite(pos).all(axis=1)
+                & np.isfinite(rot).all(axis=1)
+                & np.isfinite(wrot).all(axis=1)
+            ),
+            bool,
         )
-        lost = ~np.isfinite(joints).all(axis=1)
+        lost = np.asarray(~np.isfinite(joints).all(axis=1), bool)
         if not unposed.any() and not lost.any():
             return pos, rot, wrot, joints
         u, j = unposed[:, None], lost[:, None]
