@@ -48,10 +48,16 @@ __all__ = [
     "OscSender",
     "ReplayStats",
     "Replayer",
+    "SendInterrupted",
     "Sender",
     "ZmqPubSender",
     "ZmqPushSender",
 ]
+
+
+class SendInterrupted(Exception):
+    """A send given up because the replay was told to stop while it waited for its peer;
+    :meth:`Replayer.run` ends there, as it does between frames."""
 
 
 class Sender(Protocol):
@@ -136,19 +142,65 @@ class ZmqPubSender(_ZmqSender):
 
 
 class ZmqPushSender(_ZmqSender):
-    """Connect a PUSH socket (to a bound PULL). Blocks instead of dropping when the peer
-    is slow, so ``--fast`` replays are lossless this way."""
+    """Connect a PUSH socket (to a bound PULL). Waits instead of dropping when the peer
+    is slow, so ``--fast`` replays are lossless this way.
+
+    Frames are queued only on a completed connection (``ZMQ_IMMEDIATE``), and a send
+    waits in steps of 0.1 s, checking ``stop`` between them: with nothing pulling at the
+    address the PUSH had queued 1000 frames for a peer that never came, then blocked
+    inside libzmq where neither Ctrl-C nor SIGTERM reached it, and a short take ended
+    "sent 500 frames" with none delivered. Until a first frame has gone through, a send
+    gives up after ``connect_timeout_s`` with an ``OSError`` naming the address; after
+    that it waits as long as the peer holds it back (the service holds a flat-out
+    calibration take back on purpose), and ``on_wait`` is told every 10 s of waiting.
+    """
 
     def __init__(
-        self, address: str, *, context: zmq.Context[Any] | None = None, linger_s: float = 5.0
+        self,
+        address: str,
+        *,
+        context: zmq.Context[Any] | None = None,
+        linger_s: float = 5.0,
+        stop: threading.Event | None = None,
+        connect_timeout_s: float = 10.0,
+        on_wait: Callable[[float], object] | None = None,
     ) -> None:
         super().__init__(zmq.PUSH, context, linger_s)
+        self.socket.setsockopt(zmq.IMMEDIATE, 1)
         try:
             self.socket.connect(address)
         except zmq.ZMQError as exc:
             self.socket.close(0)
             raise OSError(f"cannot connect {address}: {exc}") from exc
         self.endpoint = address
+        self._stop = stop
+        self._connect_timeout_s = connect_timeout_s
+        self._on_wait = on_wait
+        self._delivered = False
+
+    def send(self, m: P.Markers, t_pub: int) -> None:
+        frames = (P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub))
+        started = time.monotonic()
+        told = 0
+        while True:
+            try:
+                self.socket.send_multipart(frames, flags=zmq.NOBLOCK)
+                self._delivered = True
+                return
+            except zmq.Again:
+                pass
+            if self._stop is not None and self._stop.is_set():
+                raise SendInterrupted(f"stopped while waiting for {self.endpoint}")
+            waited = time.monotonic() - started
+            if not self._delivered and waited >= self._connect_timeout_s:
+                raise OSError(
+                    f"nothing is pulling at {self.endpoint}: no connection after "
+                    f"{waited:.0f} s (is a PULL bound there, e.g. bonestream serve --zmq-pull?)"
+                )
+            if self._on_wait is not None and waited >= 10.0 * (told + 1):
+                told += 1
+                self._on_wait(waited)
+            self.socket.poll(100, zmq.POLLOUT)
 
 
 class OscSender:
@@ -159,9 +211,16 @@ class OscSender:
     """
 
     def __init__(self, host: str, port: int) -> None:
+        if not 0 < port < 65536:
+            raise OSError(f"cannot send OSC to {host}:{port}: a UDP port is 1-65535")
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
-        self.socket.connect((host, port))
+        try:
+            self.socket.connect((host, port))
+        except OSError as exc:  # a host name that does not resolve, an unreachable net
+            self.socket.close()
+            why = exc.strerror or str(exc)
+            raise OSError(f"cannot send OSC to {host}:{port}: {why}") from exc
         self.endpoint = f"udp://{host}:{port}"
 
     def send(self, m: P.Markers, t_pub: int) -> None:
@@ -337,7 +396,10 @@ class Replayer:
                         break
                 while clock() < deadline:
                     pass
-            self._send(m, deadline, clock)
+            try:
+                self._send(m, deadline, clock)
+            except SendInterrupted:
+                break
         stats.wall_s = clock() - t0
         return stats
 

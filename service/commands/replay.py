@@ -58,6 +58,14 @@ def register(subparsers: Any) -> None:
         help="with --zmq-pub, wait up to S seconds for a subscriber before sending, "
         "so the first frames are not lost to the slow-joiner problem (default 2)",
     )
+    p.add_argument(
+        "--wait-receiver",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="with --zmq-push, give up when nothing has pulled the first frame after S "
+        "seconds (default 10); once frames flow, a receiver that holds them back is waited for",
+    )
     p.add_argument("--quiet", action="store_true", help="only errors")
     p.set_defaults(func=run)
 
@@ -68,6 +76,8 @@ def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or not host:
         raise CliError(f"--osc: expected HOST:PORT, got {text!r}")
+    if not 0 < int(port) < 65536:
+        raise CliError(f"--osc: port {port} is not a UDP port (1-65535)")
     return host, int(port)
 
 
@@ -82,20 +92,27 @@ def run(args: argparse.Namespace) -> int:
         P.topic(args.stage, "markers")
     except ValueError as exc:
         raise CliError(f"--stage: {exc}") from None
+    if not args.wait_receiver > 0:
+        raise CliError("--wait-receiver must be positive")
     take = load_take(args.file)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
+    stop = threading.Event()
     if args.zmq_pub:
         sender: Any = ZmqPubSender(args.zmq_pub)
     elif args.zmq_push:
-        sender = ZmqPushSender(args.zmq_push)
+        sender = ZmqPushSender(
+            args.zmq_push,
+            stop=stop,
+            connect_timeout_s=args.wait_receiver,
+            on_wait=lambda s: say(f"replay: {args.zmq_push} has taken no frame for {s:.0f} s"),
+        )
     else:
         sender = OscSender(*_host_port(args.osc))
-    stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     try:
         try:
             replayer = Replayer(
@@ -108,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
             f"replay: {args.file}: {replayer.n_frames} frames, {len(take.labels)} markers at "
             f"{take.rate:g} Hz -> {sender.endpoint}"
         )
+        for note in take.notes:  # what the reader inferred or fixed (an unfinished recording)
+            say(f"  {note if len(note) <= 160 else note[:157] + '...'}")
         if isinstance(sender, ZmqPubSender) and args.wait_subscribers > 0:
             if sender.wait_for_subscribers(args.wait_subscribers, stop=stop) == 0:
                 say(f"replay: no subscriber after {args.wait_subscribers:g} s; sending anyway")
