@@ -1191,12 +1191,14 @@ def write_c3d(
 
     if not p.parent.is_dir():
         raise FileNotFoundError(f"{p}: the directory {p.parent} does not exist")
+    if p.is_dir():
+        raise IsADirectoryError(f"{p} is a directory, not a file to write")
     # ezc3d appends ".c3d" to names without it, so the temporary name ends with it.
     tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex[:8]}.tmp.c3d")
     try:
         c.write(str(tmp))
         if not tmp.is_file():  # ezc3d reports a failed open by writing nothing
-            raise OSError(f"{p}: ezc3d could not write the temporary file {tmp}")
+            raise OSError(f"cannot write {p}: ezc3d could not create a file in {p.parent}")
         with tmp.open("rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, p)

@@ -277,13 +277,16 @@ def record_osc(
     buffer is enlarged to 4 MiB so a burst does not overflow it while the recorder writes.
     """
     rec = Recorder(writer, kinds=["markers"], osc_stage=stage, osc_rate=rate)
+    if not 0 <= port < 65536:
+        raise OSError(f"cannot listen for OSC on {host}:{port}: a UDP port is 0-65535")
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         sock.bind((host, port))
-    except OSError:
+    except OSError as exc:  # in use, or a host that is not this machine's
         sock.close()
-        raise
+        why = exc.strerror or str(exc)
+        raise OSError(f"cannot listen for OSC on {host}:{port}: {why}") from exc
     sock.setblocking(False)
     bound = sock.getsockname()
     loop = _Loop(rec, stop, duration_s, max_frames, progress)

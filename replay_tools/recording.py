@@ -108,21 +108,14 @@ class RecordingWriter:
         chunk_bytes: int = 256 * 1024,
         fsync: bool = False,
         compress: bool = True,
+        open_now: bool = True,
     ) -> None:
         self.path = Path(path)
-        self._f: IO[bytes] = open(self.path, "wb")
         self._chunk_seconds = chunk_seconds
         self._chunk_bytes = chunk_bytes
         self._fsync = fsync
-        # mcap's own size trigger only closes a chunk into a buffer; ours also writes it
-        # through, so give mcap a limit it will never reach first.
-        self._w = Writer(
-            self._f,
-            chunk_size=max(4 * chunk_bytes, 1 << 20),
-            compression=CompressionType.ZSTD if compress else CompressionType.NONE,
-        )
-        self._w.start(profile=PROFILE, library=f"bonestream ({LIBRARY_IDENTIFIER})")
-        meta: dict[str, str] = {
+        self._compress = compress
+        self._meta: dict[str, str] = {
             "format": FORMAT,
             "format_version": str(FORMAT_VERSION),
             "protocol": str(P.PROTOCOL_VERSION),
@@ -130,25 +123,59 @@ class RecordingWriter:
             "rate": "" if rate is None else repr(float(rate)),
             "labels": json.dumps(list(labels)),
             "stage": stage or "",
-            "started_ns": str(time.time_ns()),
         }
         for k, v in (metadata or {}).items():
-            meta[str(k)] = _jsonable(v)
-        self._w.add_metadata("bonestream", meta)
+            self._meta[str(k)] = _jsonable(v)
+        self._f: IO[bytes] | None = None
+        self._w: Writer | None = None
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
         self._pending = 0
         self._chunk_t0: float | None = None
         self._closed = False
+        if open_now:
+            self.open()
+
+    def open(self) -> None:
+        """Create the file (overwriting ``path``) and write the header and metadata; the
+        first :meth:`write` does it when nobody did.
+
+        Why not always in the constructor: ``bonestream record`` makes its writer before it
+        binds its input, and a bind that failed (address in use) had already emptied the
+        file ``--out`` named, a recording someone may have wanted. It opens the file once
+        the input is bound (``open_now=False``).
+        """
+        if self._w is not None:
+            return
+        if self._closed:
+            raise RecordingError(f"{self.path}: recording already closed")
+        try:
+            self._f = open(self.path, "wb")
+        except OSError as exc:  # a directory, or one we may not write in
+            raise OSError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+        # mcap's own size trigger only closes a chunk into a buffer; ours also writes it
+        # through, so give mcap a limit it will never reach first.
+        self._w = Writer(
+            self._f,
+            chunk_size=max(4 * self._chunk_bytes, 1 << 20),
+            compression=CompressionType.ZSTD if self._compress else CompressionType.NONE,
+        )
+        self._w.start(profile=PROFILE, library=f"bonestream ({LIBRARY_IDENTIFIER})")
+        self._w.add_metadata("bonestream", {**self._meta, "started_ns": str(time.time_ns())})
         self._sync()
+
+    def _writer(self) -> Writer:
+        self.open()
+        assert self._w is not None
+        return self._w
 
     # -------------------------------------------------------------- writing
     def _channel(self, topic: str) -> int:
         ch = self._channels.get(topic)
         if ch is None:
             stage, kind = P.parse_topic(topic)  # a recording holds only our topics
-            ch = self._w.register_channel(
+            ch = self._writer().register_channel(
                 topic=topic,
                 message_encoding=MESSAGE_ENCODING,
                 schema_id=0,
@@ -174,7 +201,7 @@ class RecordingWriter:
         self._seq[ch] = seq + 1
         log_time = max(0, log_time_ns)
         pub = log_time if publish_time_ns is None else max(0, publish_time_ns)
-        self._w.add_message(ch, log_time, bytes(payload), pub, seq & 0xFFFFFFFF)
+        self._writer().add_message(ch, log_time, bytes(payload), pub, seq & 0xFFFFFFFF)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._pending += len(payload) + 31
         if self._chunk_t0 is None:
@@ -201,7 +228,7 @@ class RecordingWriter:
 
     def flush(self) -> None:
         """Close the chunk in progress and write it through to the OS (and disk if fsync)."""
-        if self._chunk_t0 is None:
+        if self._chunk_t0 is None or self._w is None:
             return
         self._w.flush()
         self._pending = 0
@@ -209,6 +236,8 @@ class RecordingWriter:
         self._sync()
 
     def _sync(self) -> None:
+        if self._f is None:
+            return
         self._f.flush()
         if self._fsync:
             os.fsync(self._f.fileno())
@@ -226,21 +255,26 @@ class RecordingWriter:
         """Write the summary metadata, the MCAP summary and footer, and close the file."""
         if self._closed:
             return
+        w = self._writer()  # a recording of nothing is still a whole file
         self._closed = True
         try:
             meta = {"counts": json.dumps(self.counts), "finished_ns": str(time.time_ns())}
             for k, v in (summary or {}).items():
                 meta[str(k)] = _jsonable(v)
-            self._w.add_metadata("bonestream.summary", meta)
-            self._w.finish()
+            w.add_metadata("bonestream.summary", meta)
+            w.finish()
             self._sync()
         finally:
+            assert self._f is not None
             self._f.close()
 
     def __enter__(self) -> RecordingWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is not None and self._w is None:
+            self._closed = True  # failed before anything was written: ``path`` untouched
+            return
         self.close()
 
 
@@ -498,13 +532,15 @@ def write_take(
 
     Every frame carries all labels (NaN where not seen), the original frame numbers, and
     ``t_src = round(times * 1e9)``. Positions become float32, as on the wire (about 0.1 um
-    resolution at 1 m). ``log_time``/``publish_time`` are the frame times relative to the
-    earliest one, as nothing was received. ``extra_points`` are not carried.
+    resolution at 1 m). Nothing was sent or received, so ``t_pub``, ``log_time`` and
+    ``publish_time`` are the wall clock at writing plus each frame's time after the
+    earliest: PROTOCOL.md's ``t_pub`` is a wall-clock time, and MCAP viewers show the date
+    (the frame times alone had read as January 1970). ``extra_points`` are not carried.
     """
     xyz = np.ascontiguousarray(take.markers, dtype=np.float32)
     xyz.flags.writeable = False
     t_src = np.round(take.times * 1e9).astype(np.int64)
-    rel = t_src - (int(t_src.min()) if len(t_src) else 0)
+    rel = t_src - (int(t_src.min()) if len(t_src) else 0) + time.time_ns()
     labels = tuple(take.labels)
     topic = P.topic(stage, "markers")
     with RecordingWriter(

@@ -11,6 +11,7 @@ import argparse
 import signal
 import sys
 import threading
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -91,6 +92,12 @@ def run(args: argparse.Namespace) -> int:
             P.topic(args.stage, "markers")
         except ValueError as exc:
             raise CliError(f"--stage: {exc}") from None
+    out = Path(args.out)
+    if out.suffix.lower() != ".mcap":
+        raise CliError(f"--out {out}: a recording is an .mcap file (use convert for C3D/TRC)")
+    if out.is_dir() or not out.parent.is_dir():
+        where = "is a directory" if out.is_dir() else f"is in {out.parent}, which does not exist"
+        raise CliError(f"--out {out} {where}")
     if args.frames is not None and args.frames <= 0:
         raise CliError("--frames must be positive")
     if args.duration is not None and args.duration <= 0:
@@ -124,13 +131,19 @@ def run(args: argparse.Namespace) -> int:
         )
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
+    # the file is made only once the input is bound: a bind that fails (address in use)
+    # leaves whatever --out names as it was
+    writer = RecordingWriter(
+        args.out, source=source, rate=args.rate, stage=args.stage, fsync=args.fsync,
+        open_now=False,
+    )  # fmt: skip
+
     def ready(endpoint: str) -> None:
+        writer.open()
         print(f"record: listening on {endpoint}, writing {args.out}", file=sys.stderr, flush=True)
 
     try:
-        with RecordingWriter(
-            args.out, source=source, rate=args.rate, stage=args.stage, fsync=args.fsync
-        ) as writer:
+        with writer:
             common: dict[str, Any] = dict(
                 duration_s=args.duration, max_frames=args.frames, stop=stop,
                 progress=progress, on_ready=ready,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -91,10 +92,13 @@ def test_payloads_are_protocol_messages_and_log_times_are_kept(tmp_path) -> None
     msgs = list(R.read_messages(path))
     assert len(msgs) == take.n_frames
     topic, log0, payload = msgs[0]
-    assert topic == "mocap/v1/default/markers" and log0 == 0
     m = P.decode_markers(payload)
+    # nothing was sent: the log times and t_pub are the wall clock at writing plus each
+    # frame's time after the first (PROTOCOL.md's t_pub is a wall-clock time)
+    assert topic == "mocap/v1/default/markers" and abs(log0 - time.time_ns()) < 600e9
+    assert m.t_pub == log0
     assert m.frame == 1000 and m.t_src == round(take.times[0] * 1e9) and m.rate == 120.0
-    assert msgs[1][1] == round(take.times[1] * 1e9) - round(take.times[0] * 1e9)
+    assert msgs[1][1] - log0 == round(take.times[1] * 1e9) - round(take.times[0] * 1e9)
 
 
 def test_writer_channels_topics_filter_and_summary(tmp_path) -> None:

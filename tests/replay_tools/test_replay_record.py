@@ -410,6 +410,22 @@ def test_convert_between_c3d_and_trc_keeps_the_capture_frame_numbers(tmp_path) -
     back = tmp_path / "b.c3d"
     assert cli.main(["convert", str(trc), str(back)]) == 0
     assert read_c3d(back).frames[0] == 260
+    # through recordings too: each one keeps the numbering of the file it came from (a
+    # C3D -> .mcap -> .trc -> .c3d round trip had moved the take one frame earlier)
+    for _ in range(2):
+        rec, rec2, trc2 = tmp_path / "r.mcap", tmp_path / "r2.mcap", tmp_path / "r.trc"
+        assert cli.main(["convert", str(back), str(rec)]) == 0
+        assert cli.main(["convert", str(rec), str(rec2)]) == 0
+        assert cli.main(["convert", str(rec2), str(trc2)]) == 0
+        assert read_trc(trc2).frames[0] == 261
+        assert cli.main(["convert", str(trc2), str(back)]) == 0
+        assert read_c3d(back).frames[0] == 260
+        assert cli.main(["convert", str(trc2), str(rec)]) == 0
+        assert cli.main(["convert", str(rec), str(back)]) == 0
+        assert read_c3d(back).frames[0] == 260
+    # a recording's t_pub is a wall-clock time (PROTOCOL.md), not the frame's offset
+    first = next(iter(R.read_messages(rec)))
+    assert abs(P.decode_markers(first[2]).t_pub - time.time_ns()) < 600e9
 
 
 @pytest.mark.timeout(60)
@@ -424,3 +440,99 @@ def test_cli_refuses_bad_flags(tmp_path, capsys) -> None:
     )
     assert "unknown kind" in capsys.readouterr().err
     assert cli.main(["replay", str(src), "--zmq-pub", "tcp://127.0.0.1:*", "--start", "99999"]) == 2
+
+
+@pytest.mark.timeout(90)
+def test_replay_push_to_nobody_gives_up_and_a_signal_stops_it_while_it_waits(
+    tmp_path, capsys
+) -> None:
+    """``replay --zmq-push`` to an address where nothing pulls: it had queued 1000 frames,
+    then blocked inside libzmq where neither Ctrl-C nor SIGTERM reached it (and a short
+    take ended "sent 500 frames" with none delivered). Now the first frame is given up
+    after ``--wait-receiver`` seconds with an error naming the address, and a signal ends
+    the wait at once; a receiver that comes within the wait gets every frame."""
+    src = tmp_path / "take.mcap"
+    take = random_walk_take(1.0)
+    R.write_take(src, take)
+    nobody = f"tcp://127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    args = ["replay", str(src), "--zmq-push", nobody, "--fast", "--wait-receiver", "1"]
+    assert cli.main(args) == 1
+    assert f"nothing is pulling at {nobody}" in capsys.readouterr().err
+    assert time.monotonic() - t0 < 20
+    waiting = Proc("replay", str(src), "--zmq-push", nobody, "--fast", "--wait-receiver", "300")
+    try:
+        waiting.wait_for(r"replay: .* frames")
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        waiting.p.send_signal(signal.SIGTERM)
+        assert waiting.wait(20) == 0
+        assert time.monotonic() - t0 < 10
+    finally:
+        waiting.stop()
+    # a PULL bound after the replay started, within the wait: every frame arrives
+    port = free_port()
+    late = Proc("replay", str(src), "--zmq-push", f"tcp://127.0.0.1:{port}", "--fast")
+    ctx = zmq.Context()
+    pull = ctx.socket(zmq.PULL)
+    try:
+        time.sleep(1.0)
+        pull.bind(f"tcp://127.0.0.1:{port}")
+        got = []
+        while len(got) < take.n_frames and pull.poll(10_000):
+            got.append(P.decode_markers(pull.recv_multipart()[-1]).frame)
+        assert got == list(take.frames)
+        assert late.wait(30) == 0
+    finally:
+        late.stop()
+        pull.close(0)
+        ctx.term()
+
+
+def test_replay_and_convert_say_what_the_reader_noted(tmp_path, capsys) -> None:
+    """A recording cut short (the recorder killed) is read up to its last complete chunk;
+    replay and convert now say so, as fit did, instead of passing it off as whole."""
+    src = tmp_path / "take.mcap"
+    R.write_take(src, random_walk_take(20.0))
+    cut = tmp_path / "cut.mcap"
+    data = src.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    args = ["replay", str(cut), "--zmq-pub", "tcp://127.0.0.1:*", "--fast"]
+    assert cli.main([*args, "--wait-subscribers", "0.01"]) == 0
+    assert "not finished" in capsys.readouterr().err
+    assert cli.main(["convert", str(cut), str(tmp_path / "cut.trc")]) == 0
+    assert "not finished" in capsys.readouterr().err
+    assert cli.main(["replay", str(src), "--osc", "127.0.0.1:99999"]) == 2
+    assert "not a UDP port" in capsys.readouterr().err
+
+
+def test_a_record_that_cannot_start_leaves_its_out_file_alone(tmp_path, capsys) -> None:
+    """``record`` made its file before it bound its input: a PULL address or OSC port in
+    use emptied the recording ``--out`` named (730 kB -> 724 bytes). Now the file is made
+    once the input is bound, the error names the address, and an ``--out`` that is not
+    an .mcap is refused before anything happens."""
+    precious = tmp_path / "precious.mcap"
+    R.write_take(precious, random_walk_take(0.5))
+    before = precious.read_bytes()
+    ctx = zmq.Context()
+    busy = ctx.socket(zmq.PULL)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        busy.bind("tcp://127.0.0.1:*")
+        address = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+        args = ["record", "--zmq-pull", address, "--out", str(precious), "--frames", "1"]
+        assert cli.main(args) == 1
+        assert f"cannot bind {address}" in capsys.readouterr().err
+        udp.bind(("127.0.0.1", 0))
+        port = udp.getsockname()[1]
+        args = ["record", "--osc-in", str(port), "--out", str(precious), "--frames", "1"]
+        assert cli.main(args) == 1
+        assert f"cannot listen for OSC on 127.0.0.1:{port}" in capsys.readouterr().err
+        assert precious.read_bytes() == before
+        assert cli.main(["record", "--osc-in", "0", "--out", str(tmp_path / "r.txt")]) == 2
+        assert "is an .mcap file" in capsys.readouterr().err
+        assert not (tmp_path / "r.txt").exists()
+    finally:
+        busy.close(0)
+        udp.close()
+        ctx.term()
