@@ -6,6 +6,13 @@ import os
 import tempfile
 from pathlib import Path
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)  # read once, at import (single-threaded): os.umask can only be read by setting it
+FILE_MODE = 0o666 & ~_UMASK
+"""The mode a plain ``open(path, "w")`` would give: ``mkstemp`` makes its file 0600, and the
+renamed output had stayed unreadable to the other accounts (an animator, a service user)
+the umask lets read it."""
+
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file in the same directory + rename).
@@ -26,6 +33,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
+            os.fchmod(fh.fileno(), FILE_MODE)
             os.fsync(fh.fileno())
         os.replace(tmp, p)
     except BaseException:

@@ -376,14 +376,25 @@ class Skeleton:
         return cls.from_dict(doc)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write atomically (temp file in the same directory + rename)."""
+        """Write atomically (temp file in the same directory + rename), readable as a plain
+        ``open(path, "w")`` would make it (``mkstemp``'s 0600 widened to the umask's mode).
+        Errors name ``path``, not the temporary file."""
         path = Path(path)
         text = self.to_json()
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
+        where = path.parent if str(path.parent) else Path(".")
+        if not where.is_dir():
+            raise FileNotFoundError(f"cannot write {path}: the directory {where} does not exist")
+        if path.is_dir():
+            raise IsADirectoryError(f"cannot write {path}: it is a directory")
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=where)
+        except OSError as exc:  # a directory we may not write in
+            raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
                 fh.write(text)
                 fh.flush()
+                os.fchmod(fh.fileno(), _FILE_MODE)
                 os.fsync(fh.fileno())
             os.replace(tmp, path)
         except BaseException:
@@ -408,6 +419,11 @@ class Skeleton:
 
 
 # ---------------------------------------------------------------------- helpers
+_UMASK = os.umask(0)
+os.umask(_UMASK)  # read once, at import: os.umask can only be read by setting it
+_FILE_MODE = 0o666 & ~_UMASK  # what open(path, "w") gives; mkstemp's file is 0600
+
+
 def _ro(a: NDArray[np.float64]) -> NDArray[np.float64]:
     a.setflags(write=False)
     return a

@@ -11,11 +11,17 @@ putting all of them under a ``world`` root. ``--poses poses.npz`` reuses poses w
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.commands.progress import ProgressBar
 from service.commands.solve import load_inputs, solve_take_file
+
+if TYPE_CHECKING:
+    from replay_tools.take import Take
+    from solver.pose import Poses
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,6 +33,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".bvh":
         raise CliError(f"--out must end in .bvh, got {str(out)!r}")
+    if args.poses and Path(args.poses).suffix.lower() != ".npz":
+        raise CliError(
+            f"--poses takes the .npz bonestream solve writes, got {args.poses!r} "
+            "(its .csv is for other tools)"
+        )
     take, skel = load_inputs(args.recording, args.skeleton)
     t0 = time.perf_counter()
     if args.poses:
@@ -38,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
                 f"{args.poses} holds {poses.axes!r} poses; export-bvh needs native ones "
                 "(bonestream solve without --axes)"
             )
+        _check_poses_match(args.poses, poses, take)
     else:
         poses = solve_take_file(take, skel, progress=ProgressBar("frames").frames, notes=sys.stderr)
     write_bvh(
@@ -49,11 +61,35 @@ def run(args: argparse.Namespace) -> int:
         order=args.order,
         forest=args.forest,
     )
+    written = len(skel.bodies)
+    if args.forest == "first" and skel.roots:  # only the first performer's tree
+        trees = skel.tree_index
+        written = int((trees == trees[skel.body_index[skel.roots[0]]]).sum())
     print(
-        f"{poses.n_frames} frames of {len(skel.bodies)} bodies written to {out} "
+        f"{poses.n_frames} frames of {written} bodies written to {out} "
         f"(Y up, {args.units}, rotation order {args.order}) in {time.perf_counter() - t0:.2f} s"
     )
     return 0
+
+
+def _check_poses_match(path: str, poses: Poses, take: Take) -> None:
+    """Refuse poses solved from another take: the BVH's frame time is the recording's
+    rate, so poses of a 100 Hz take exported with a 120 Hz recording had played 1.2
+    times too fast, without a word."""
+    from service.cli import CliError
+
+    rate = poses.info.get("rate")
+    source = poses.info.get("source", "another take")
+    differs = []
+    if isinstance(rate, int | float) and not math.isclose(rate, take.rate, rel_tol=1e-6):
+        differs.append(f"{rate:g} Hz against the recording's {take.rate:g} Hz")
+    if poses.n_frames != take.n_frames:
+        differs.append(f"{poses.n_frames} frames against the recording's {take.n_frames}")
+    if differs:
+        raise CliError(
+            f"{path} was solved from {source} ({'; '.join(differs)}): pass the recording "
+            "the poses came from, or leave out --poses to solve this one"
+        )
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]

@@ -121,9 +121,30 @@ def _grouped(why_of: dict[str, str], show: int = 6) -> str:
     return ", ".join(parts)
 
 
+def check_output(path: str | Path, suffixes: tuple[str, ...], flag: str) -> Path:
+    """``path`` as an output to write, refused before any work when it cannot be: a
+    wrong extension, a directory, or a directory that does not exist. ``fit`` had spent
+    the whole fit before finding out, then named its temporary file in the error."""
+    from service.cli import CliError
+
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise CliError(f"{flag} must end in {' or '.join(suffixes)}, got {str(p)!r}")
+    if p.is_dir():
+        raise CliError(f"{flag} {p} is a directory")
+    if not (p.parent if str(p.parent) else Path(".")).is_dir():
+        raise CliError(f"{flag} {p}: the directory {p.parent} does not exist")
+    return p
+
+
 def run(args: argparse.Namespace) -> int:
     from replay_tools.take import load_take
 
+    out = check_output(args.out, (".json",), "--out")
+    if args.report:
+        check_output(args.report, (".json",), "--report")
+    if getattr(args, "solve", None):
+        check_output(args.solve, (".npz", ".csv"), "--solve")
     take = load_take(args.recording)
     bar = ProgressBar()
     bar.stage("reading", 0.0)
@@ -134,11 +155,13 @@ def run(args: argparse.Namespace) -> int:
     skel, report = fit_with_report(
         take.markers, take.rate, take.labels, settings=settings, progress=bar.stage
     )
-    out = Path(args.out)
     skel.save(out)
     doc: dict[str, Any] = report.to_dict()
     doc["source"] = str(args.recording)
     doc["reader_notes"] = list(take.notes)
+    if skel.rest_frame is not None and 0 <= skel.rest_frame < take.n_frames:
+        # the skeleton's rest_pose.frame is a row of the take; this is the take's number
+        doc["rest_capture_frame"] = int(take.frames[skel.rest_frame])
     doc["humanoid_roles"] = humanoid_roles(skel)  # body -> role; {} when not a humanoid
     if args.report:
         Path(args.report).write_text(json.dumps(doc, indent=1), encoding="utf-8")

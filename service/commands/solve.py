@@ -48,9 +48,12 @@ def solve_take_file(
     missing = [skel.marker_labels[i] for i in range(len(idx)) if idx[i] < 0]
     if missing and notes is not None:
         more = f" (+{len(missing) - 8} more)" if len(missing) > 8 else ""
+        # a few absent markers are a note; a quarter or more leave bodies to the prior
+        kind = "warning" if len(missing) >= 0.25 * len(idx) else "note"
         notes.write(
-            f"note: {len(missing)} of the skeleton's {len(idx)} markers are not in the "
-            f"recording and count as never seen: {', '.join(missing[:8])}{more}\n"
+            f"{kind}: {len(missing)} of the skeleton's {len(idx)} markers are not in the "
+            f"recording (or never seen in it: readers drop those) and count as not seen: "
+            f"{', '.join(missing[:8])}{more}\n"
         )
     solver = PoseSolver(skel)
     x = solver.order(take.labels)(take.markers)

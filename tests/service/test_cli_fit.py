@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
+import time
 
 import pytest
 
@@ -34,6 +37,55 @@ def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> 
     assert {"clustering", "topology", "joints", "rigid_skeleton"} <= set(rep["stage_seconds"])
     assert len(rep["joints"]) == 2 and all("identifiable" in j for j in rep["joints"])
     assert rep["humanoid_roles"] == {}  # three rods are not a person
+    # the rest frame as the take numbers it (C3D frames from 0: the row itself here)
+    assert rep["rest_capture_frame"] == doc["rest_pose"]["frame"]
+    # readable as open(path, "w") makes files (mkstemp's 0600 had stayed)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(skel_path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_fit_refuses_an_output_it_cannot_write_before_fitting(chain_c3d, tmp_path, capsys) -> None:
+    """``fit`` checked its outputs only after the whole fit, then named its temporary
+    file in the error; ``solve`` and ``export-bvh`` checked first. Now all do."""
+    cases = [
+        (["--out", str(tmp_path / "no" / "s.json")], "does not exist"),
+        (["--out", str(tmp_path)], "must end in .json"),
+        (["--out", str(tmp_path / "s.yaml")], "must end in .json"),
+        (["--out", str(tmp_path / "s.json"), "--report", str(tmp_path / "r.txt")], "--report"),
+        (["--out", str(tmp_path / "s.json"), "--solve", str(tmp_path / "p.txt")], "--solve"),
+    ]
+    for args, words in cases:
+        t0 = time.monotonic()
+        assert main(["fit", str(chain_c3d), *args]) == 2
+        err = capsys.readouterr().err
+        assert words in err and ".tmp" not in err, err
+        assert time.monotonic() - t0 < 5  # refused before the fit (which takes seconds)
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_export_bvh_refuses_poses_of_another_take(chain_c3d, tmp_path, capsys) -> None:
+    """The BVH's frame time is the recording's rate: poses solved from another take (a
+    100 Hz one exported with this 120 Hz recording) had played 1.2 times too fast with
+    no word. A CSV given as --poses is named as such."""
+    skel = tmp_path / "s.json"
+    assert main(["fit", str(chain_c3d), "--out", str(skel)]) == 0
+    other = tmp_path / "other.c3d"
+    assert main(["synth", "chain", "--out", str(other), "--duration", "5", "--rate", "100"]) == 0
+    poses = tmp_path / "p.npz"
+    assert main(["solve", str(other), "--skeleton", str(skel), "--out", str(poses)]) == 0
+    capsys.readouterr()
+    bvh = tmp_path / "x.bvh"
+    args = ["export-bvh", str(chain_c3d), "--skeleton", str(skel), "--out", str(bvh)]
+    assert main([*args, "--poses", str(poses)]) == 2
+    err = capsys.readouterr().err
+    assert "100 Hz against the recording's 120 Hz" in err and "500 frames" in err
+    assert not bvh.exists()
+    assert main([*args, "--poses", str(tmp_path / "p.csv")]) == 2
+    assert "takes the .npz" in capsys.readouterr().err
+    assert main(["export-bvh", str(other), "--skeleton", str(skel), "--out", str(bvh),
+                 "--poses", str(poses)]) == 0  # fmt: skip
+    assert "Frame Time: 0.01000000" in bvh.read_text()
 
 
 @pytest.mark.parametrize(
