@@ -426,6 +426,9 @@ class Replayer:
             # Yield to the loop every frame even when late, so a fast replay cannot
             # starve the tasks it is feeding.
             await asyncio.sleep(max(left, 0.0))
-            self._send(m, deadline, clock)
+            try:
+                self._send(m, deadline, clock)
+            except SendInterrupted:
+                break
         stats.wall_s = clock() - t0
         return stats

@@ -59,20 +59,22 @@ def _numbering_shift(src_ext: str, out_ext: str) -> int:
     return 0
 
 
-def _numbering_of(src: Path) -> str:
-    """Whose frame numbering a take read from ``src`` carries: its own file type's, or for
-    a recording that ``convert`` wrote from a C3D or TRC, that file's (its metadata names
-    it). Without this a C3D -> .mcap -> .trc -> .c3d round trip moved the take one frame
-    earlier each time (header frame 261 came back as 260): the recording kept the C3D's
-    count from 0 and was then written as a TRC's count from 1. A live recording's numbers
-    are what the stream sent, written as they are."""
+def _origin(src: Path) -> tuple[str, str]:
+    """Whose frame numbering a take read from ``src`` carries (a file type) and the source
+    a recording written from it names: ``src``'s own, or for a recording that ``convert``
+    wrote from a C3D or TRC, that file's (its metadata names it). Without this a C3D ->
+    .mcap -> .trc -> .c3d round trip moved the take one frame earlier each time (header
+    frame 261 came back as 260): the recording kept the C3D's count from 0 and was then
+    written as a TRC's count from 1. A live recording's numbers are what the stream sent,
+    written as they are."""
     ext = src.suffix.lower()
     if ext != ".mcap":
-        return ext
+        return ext, str(src)
     from replay_tools.recording import read_metadata
 
-    origin = Path(read_metadata(src).get("bonestream", {}).get("source", "")).suffix.lower()
-    return origin if origin in (".c3d", ".trc") else ext
+    named = read_metadata(src).get("bonestream", {}).get("source", "")
+    origin = Path(named).suffix.lower()
+    return (origin, named) if origin in (".c3d", ".trc") else (ext, str(src))
 
 
 def contiguous(take: Any) -> tuple[Any, int]:
@@ -142,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         take = read_take(src, stage=args.stage)
     else:
         take = load_take(src)
+    numbering, origin_source = _origin(src)
     if take.notes:  # what the reader inferred or fixed (units, an unfinished recording)
         print(f"convert: read {src}:", file=sys.stderr)
         for note in take.notes:
@@ -155,19 +158,14 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         # a recording made from a recording keeps the file its numbering came from
-        source = str(src)
-        if src.suffix.lower() == ".mcap" and _numbering_of(src) != ".mcap":
-            from replay_tools.recording import read_metadata
-
-            source = read_metadata(src)["bonestream"]["source"]
-        write_take(dst, take, stage=args.stage or P.DEFAULT_STAGE, source=source)
+        write_take(dst, take, stage=args.stage or P.DEFAULT_STAGE, source=origin_source)
         added = 0
     else:
         try:
             take, added = contiguous(take)
         except ValueError as exc:
             raise CliError(str(exc)) from None
-        first = int(take.frames[0]) + _numbering_shift(_numbering_of(src), out_ext)
+        first = int(take.frames[0]) + _numbering_shift(numbering, out_ext)
         if first < 0:  # a TRC counted from 0: C3D counts from 1
             print("convert: the TRC counts frames from 0, the C3D from 1", file=sys.stderr)
             first = 0

@@ -151,10 +151,10 @@ async def _demo(args: argparse.Namespace) -> int:
     req.connect(ep["zmq_cmd"])
     locked_by_us = False
     await asyncio.sleep(0.2)
-    sender = _TimedSender(ZmqPushSender(ep["zmq_pull"], linger_s=0))
+    rstop = threading.Event()  # also ends a send the service is holding back
+    sender = _TimedSender(ZmqPushSender(ep["zmq_pull"], linger_s=0, stop=rstop))
     replayer = Replayer(take, sender, speed=args.speed, loop=loop)
     wall_s = args.duration / args.speed if loop else replayer.duration_s
-    rstop = threading.Event()
     print(
         f"service: pub {ep['zmq_pub']}  cmd {ep['zmq_cmd']}  pull {ep['zmq_pull']}\n"
         f"replaying {take.n_frames} frames, {take.n_markers} markers at {take.rate:g} Hz, "
