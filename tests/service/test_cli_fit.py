@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import stat
-import time
 
 import pytest
 
@@ -56,11 +55,12 @@ def test_fit_refuses_an_output_it_cannot_write_before_fitting(chain_c3d, tmp_pat
         (["--out", str(tmp_path / "s.json"), "--solve", str(tmp_path / "p.txt")], "--solve"),
     ]
     for args, words in cases:
-        t0 = time.monotonic()
         assert main(["fit", str(chain_c3d), *args]) == 2
         err = capsys.readouterr().err
         assert words in err and ".tmp" not in err, err
-        assert time.monotonic() - t0 < 5  # refused before the fit (which takes seconds)
+        # checked before the recording is even read: a missing one is not what it says
+        assert main(["fit", str(tmp_path / "missing.c3d"), *args]) == 2
+        assert words in capsys.readouterr().err
     assert not (tmp_path / "s.json").exists()
 
 
