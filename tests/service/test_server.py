@@ -231,6 +231,19 @@ def test_the_first_status_carries_every_counter_at_zero() -> None:
     asyncio.run(main())
 
 
+def test_the_default_status_interval_leaves_room_under_a_second() -> None:
+    """PROTOCOL.md: a status at least once a second. The longest gap is the interval
+    plus one tick of the loop plus its lag; at 0.8 s an independent client measured
+    0.987 s during refits and locks. The config's and the core's defaults agree."""
+    from service import server as S
+    from service.config import ServeConfig
+    from service.session import SessionSettings
+
+    interval = ServeConfig().status_interval
+    assert SessionSettings().status_interval_s == interval
+    assert interval + S._TICK_S <= 0.75  # a quarter of a second left for the loop's lag
+
+
 def test_malformed_input_is_counted_not_fatal() -> None:
     async def main() -> None:
         async with running(config()) as server, pushing(server) as (push, c):
