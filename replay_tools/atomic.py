@@ -33,7 +33,8 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fchmod(fh.fileno(), FILE_MODE)
+            if hasattr(os, "fchmod"):  # POSIX; Windows files take no mode bits
+                os.fchmod(fh.fileno(), FILE_MODE)
             os.fsync(fh.fileno())
         os.replace(tmp, p)
     except BaseException:

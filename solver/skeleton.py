@@ -394,7 +394,8 @@ class Skeleton:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
                 fh.write(text)
                 fh.flush()
-                os.fchmod(fh.fileno(), _FILE_MODE)
+                if hasattr(os, "fchmod"):  # POSIX; Windows files take no mode bits
+                    os.fchmod(fh.fileno(), _FILE_MODE)
                 os.fsync(fh.fileno())
             os.replace(tmp, path)
         except BaseException:
