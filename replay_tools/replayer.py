@@ -80,7 +80,12 @@ class _ZmqSender:
         self.socket.setsockopt(zmq.LINGER, int(linger_s * 1000))
 
     def send(self, m: P.Markers, t_pub: int) -> None:
-        self.socket.send_multipart((P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub)))
+        self.socket.send_multipart(self._frames(m, t_pub))
+
+    @staticmethod
+    def _frames(m: P.Markers, t_pub: int) -> tuple[bytes, bytes]:
+        """PROTOCOL.md's ``[topic, payload]`` of one markers frame."""
+        return P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub)
 
     def close(self) -> None:
         self.socket.close()
@@ -179,7 +184,7 @@ class ZmqPushSender(_ZmqSender):
         self._delivered = False
 
     def send(self, m: P.Markers, t_pub: int) -> None:
-        frames = (P.topic_bytes(m.stage, "markers"), P.encode(m, t_pub=t_pub))
+        frames = self._frames(m, t_pub)
         started = time.monotonic()
         told = 0
         while True:

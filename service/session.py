@@ -474,7 +474,7 @@ class Session:
             "refit_running": self._running is not None,
         }
         if self.state is State.CALIBRATING and self._cal is not None:
-            seen = (self._cal.frames_seen_ + len(self._pending)) / self._cal.rate
+            seen = self._seconds_seen()
             extra["seconds_seen"] = float(seen)
             # before the first fit: time towards the first refit, capped at 20 %
             progress = 0.2 * min(1.0, seen / max(self.settings.min_seconds, 1e-9))
@@ -1123,12 +1123,16 @@ class Session:
             raise CommandError("args.path contains a NUL character: no file can have that name")
         return Path(p)
 
+    def _seconds_seen(self) -> float:
+        """Seconds of calibration motion received: in the calibrator and still pending."""
+        cal = self._cal
+        return (cal.frames_seen_ + len(self._pending)) / cal.rate if cal is not None else 0.0
+
     def _no_fit_yet(self) -> str:
         """Why there is no fit to lock, and what to do: the first refit still running
         (a lock then had been told the refit needed more motion, which it had), the last
         one failed (its reason), or not enough motion yet."""
-        cal = self._cal
-        seen = (cal.frames_seen_ + len(self._pending)) / cal.rate if cal is not None else 0.0
+        seen = self._seconds_seen()
         if self._running is not None:
             return (
                 f"no fit yet: the first refit is running on {seen:.0f} s of motion; "

@@ -128,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
     from replay_tools.recording import read_take, write_take
     from replay_tools.take import load_take
     from service.cli import CliError
+    from service.commands.files import say_notes
 
     src, dst = Path(args.input), Path(args.output)
     for path in (src, dst):
@@ -147,8 +148,7 @@ def run(args: argparse.Namespace) -> int:
     numbering, origin_source = _origin(src)
     if take.notes:  # what the reader inferred or fixed (units, an unfinished recording)
         print(f"convert: read {src}:", file=sys.stderr)
-        for note in take.notes:
-            print(f"  {note if len(note) <= 160 else note[:157] + '...'}", file=sys.stderr)
+        say_notes(take.notes, lambda line: print(line, file=sys.stderr))
     out_ext = dst.suffix.lower()
     if out_ext == ".mcap":
         if take.extra_points:

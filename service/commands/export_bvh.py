@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from service.commands.files import check_output
 from service.commands.progress import ProgressBar
 from service.commands.solve import load_inputs, solve_take_file
 
@@ -30,9 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from replay_tools.bvh import write_bvh
     from service.cli import CliError
 
-    out = Path(args.out)
-    if out.suffix.lower() != ".bvh":
-        raise CliError(f"--out must end in .bvh, got {str(out)!r}")
+    out = check_output(args.out, (".bvh",), "--out")
     if args.poses and Path(args.poses).suffix.lower() != ".npz":
         raise CliError(
             f"--poses takes the .npz bonestream solve writes, got {args.poses!r} "

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from service.commands.files import check_output, say_notes
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, FitSettings, fit_with_report
 from solver.humanoid import NotHumanoidError, map_humanoid
@@ -121,22 +122,6 @@ def _grouped(why_of: dict[str, str], show: int = 6) -> str:
     return ", ".join(parts)
 
 
-def check_output(path: str | Path, suffixes: tuple[str, ...], flag: str) -> Path:
-    """``path`` as an output to write, refused before any work when it cannot be: a
-    wrong extension, a directory, or a directory that does not exist. ``fit`` had spent
-    the whole fit before finding out, then named its temporary file in the error."""
-    from service.cli import CliError
-
-    p = Path(path)
-    if p.suffix.lower() not in suffixes:
-        raise CliError(f"{flag} must end in {' or '.join(suffixes)}, got {str(p)!r}")
-    if p.is_dir():
-        raise CliError(f"{flag} {p} is a directory")
-    if not (p.parent if str(p.parent) else Path(".")).is_dir():
-        raise CliError(f"{flag} {p}: the directory {p.parent} does not exist")
-    return p
-
-
 def run(args: argparse.Namespace) -> int:
     from replay_tools.take import load_take
 
@@ -167,8 +152,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.report).write_text(json.dumps(doc, indent=1), encoding="utf-8")
     if take.notes:  # what the reader inferred or fixed (units, gaps, model outputs...)
         print(f"read {args.recording}:")
-        for note in take.notes:
-            print(f"  {note if len(note) <= 160 else note[:157] + '...'}")
+        say_notes(take.notes, print)
     print(summary(skel, report))
     print(f"skeleton written to {out}")
     if getattr(args, "solve", None):

@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from replay_tools.replayer import OscSender, Replayer, ZmqPubSender, ZmqPushSender
     from replay_tools.take import load_take
     from service.cli import CliError
+    from service.commands.files import say_notes
 
     if not args.fast and not args.speed > 0:
         raise CliError("--speed must be positive")
@@ -125,8 +126,7 @@ def run(args: argparse.Namespace) -> int:
             f"replay: {args.file}: {replayer.n_frames} frames, {len(take.labels)} markers at "
             f"{take.rate:g} Hz -> {sender.endpoint}"
         )
-        for note in take.notes:  # what the reader inferred or fixed (an unfinished recording)
-            say(f"  {note if len(note) <= 160 else note[:157] + '...'}")
+        say_notes(take.notes, say)  # what the reader inferred or fixed (an unfinished recording)
         if isinstance(sender, ZmqPubSender) and args.wait_subscribers > 0:
             if sender.wait_for_subscribers(args.wait_subscribers, stop=stop) == 0:
                 say(f"replay: no subscriber after {args.wait_subscribers:g} s; sending anyway")

@@ -109,11 +109,9 @@ def summary(poses: Poses, seconds: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.suffix.lower() not in (".npz", ".csv"):
-        from service.cli import CliError
+    from service.commands.files import check_output
 
-        raise CliError(f"--out must end in .npz or .csv, got {str(out)!r}")
+    out = check_output(args.out, (".npz", ".csv"), "--out")
     take, skel = load_inputs(args.recording, args.skeleton)
     t0 = time.perf_counter()
     poses = solve_to_file(take, skel, out, axes=args.axes, progress=ProgressBar("frames").frames)
