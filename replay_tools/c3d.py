@@ -374,6 +374,7 @@ class _RawHeader:
     trial_start: int | None = None
     trial_end: int | None = None
     rate: float | None = None  # the header's own frame rate (words 11-12), when readable
+    processor: int = 84  # 84 Intel, 85 DEC, 86 MIPS: how the data section's words are stored
 
     @property
     def trial_range(self) -> tuple[int, int] | None:
@@ -459,6 +460,7 @@ def _check_header(path: Path) -> _RawHeader:
         is_float=_float_is_negative(head[12:16], processor),
         data_start_block=data_start,
         rate=_stored_float(head[20:24], processor),
+        processor=processor,
     )
     if n_points == 0:
         raise ReaderError(f"{path}: the C3D holds no 3D points (header says 0 points)")
@@ -760,28 +762,31 @@ def _duplicate_of(xyz: NDArray[np.float64]) -> NDArray[np.intp]:
     seen (and both are seen on at least one). Exact equality is the test because writers copy
     a trajectory bit for bit (e.g. a label assigned twice); measured markers never coincide.
 
-    Rather than comparing all pairs over all frames (T x M^2), every seen sample is sorted by
-    (frame, x, y, z): equal samples become neighbours, so counting equal pairs costs
-    O(TM log TM). Runs of three or more identical samples pair each member with the run's
-    first (lowest-index) trajectory only, which is what "keep the first" needs.
+    Rather than comparing all pairs over all frames (T x M^2), each frame's samples are
+    sorted by (x, y, z): equal samples become neighbours, so counting equal pairs costs
+    O(TM log M) (sorting all samples at once by frame too took 8 s on a 10-minute take).
+    Runs of three or more identical samples pair each member with the run's first
+    (lowest-index) trajectory only, which is what "keep the first" needs.
     """
     n_markers = xyz.shape[1]
     out = np.full(n_markers, -1, dtype=np.intp)
     seen: NDArray[np.bool_] = ~np.asarray(np.isnan(xyz).any(axis=2))
-    t_idx, m_idx = np.nonzero(seen)  # sorted by frame, then marker
-    if t_idx.size < 2:
+    if n_markers < 2 or not seen.any():
         return out
-    v = xyz[t_idx, m_idx]
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0], t_idx))  # stable: ties keep marker order
-    ts, ms, vs = t_idx[order], m_idx[order], v[order]
-    same = (ts[1:] == ts[:-1]) & (vs[1:] == vs[:-1]).all(axis=1)
+    v = np.where(seen[..., None], xyz, np.nan)
+    # Within each frame, sorted by (x, y, z); stable, so equal samples keep marker order.
+    order = np.lexsort((v[..., 2], v[..., 1], v[..., 0]), axis=-1)
+    vs = np.take_along_axis(v, order[..., None], axis=1)
+    same = (vs[:, 1:] == vs[:, :-1]).all(axis=2)  # NaN (not seen) equals nothing
     if not same.any():
         return out
-    run_start = np.r_[True, ~same]
-    run_head = ms[np.flatnonzero(run_start)][np.cumsum(run_start) - 1]
+    run_start = np.ones(order.shape, dtype=bool)
+    run_start[:, 1:] = ~same
+    at = np.where(run_start, np.arange(n_markers), 0)
+    heads = np.take_along_axis(order, np.maximum.accumulate(at, axis=1), axis=1)
     member = ~run_start
     equal = np.zeros((n_markers, n_markers), dtype=np.int64)
-    np.add.at(equal, (run_head[member], ms[member]), 1)
+    np.add.at(equal, (heads[member], order[member]), 1)
     s: NDArray[np.float64] = seen.astype(np.float64)
     both = np.rint(s.T @ s).astype(np.int64)  # frames where both are seen
     dup = (equal > 0) & (equal == both)
@@ -790,6 +795,87 @@ def _duplicate_of(xyz: NDArray[np.float64]) -> NDArray[np.intp]:
         if firsts.size:
             out[j] = firsts[0]
     return out
+
+
+def _long_take_frames(
+    path: Path, header: _RawHeader, params: Mapping[str, Any], held: int
+) -> tuple[int, str]:
+    """How many frames a take longer than the 16-bit header counter holds, and from where.
+
+    C3D.org's advice to writers is ``POINT:FRAMES`` as a float (or ``POINT:LONG_FRAMES``);
+    Vicon writes ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD``, ezc3d (and so
+    :func:`write_c3d` before it added the TRIAL words) none of them. Without a count the
+    whole frames in the data block are the take, less trailing all-zero frames that are only
+    the last block's padding.
+    """
+    declared: list[tuple[int, str]] = []
+    for name in ("FRAMES", "LONG_FRAMES"):
+        values = _param(params, "POINT", name) or []
+        if values and np.isfinite(float(values[0])) and int(values[0]) > _MAX_HEADER_FRAME:
+            declared.append((int(values[0]), f"POINT:{name}"))
+    first, last = header.trial_start, header.trial_end
+    if first is not None and last is not None and last - first + 1 > _MAX_HEADER_FRAME:
+        declared.append((last - first + 1, "TRIAL:ACTUAL_START_FIELD/ACTUAL_END_FIELD"))
+    for count, source in declared:
+        if count > held:
+            raise ReaderError(
+                f"{path}: truncated C3D: {source} declares {count} frames but the data "
+                f"block holds only {held} whole frames"
+            )
+        return count, f"{source} says {count}"
+    return held, "no parameter gives the count: the whole frames the data block holds"
+
+
+def _point_scale(params: Mapping[str, Any]) -> float:
+    """``POINT:SCALE``'s size: what an integer-format coordinate is multiplied by."""
+    values = _param(params, "POINT", "SCALE") or []
+    scale = abs(float(values[0])) if values else 0.0
+    return scale if np.isfinite(scale) and scale > 0 else 1.0
+
+
+def _read_point_block(
+    path: Path, header: _RawHeader, count: int, scale: float, *, trim_padding: bool = False
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The first ``count`` frames of points straight from the data block, laid out as ezc3d
+    gives them: points ``(4, n_points, count)`` in file units and residuals ``(1, n_points,
+    count)``, -1 where the sample is flagged invalid and 0 elsewhere (the reader only needs
+    the flag, and ezc3d's residual sizes do not follow the standard on every file).
+
+    Each frame is ``4 * n_points`` words (x, y, z and a residual word, negative for an
+    invalid sample, whose coordinates become NaN as ezc3d makes them) followed by the
+    frame's analog samples, skipped. Float words are already in file units; integer words
+    are multiplied by ``scale``. With ``trim_padding`` (a frame count taken from the file's
+    size) trailing all-zero frames that fit in the last 512-byte block are dropped: they are
+    that block's padding.
+    """
+    per_frame = 4 * header.n_points + header.n_analog_words
+    offset = (header.data_start_block - 1) * _BLOCK
+    endian = ">" if header.processor == 86 else "<"
+    n_words = count * per_frame
+    if not header.is_float:
+        words: NDArray[Any] = np.fromfile(path, dtype=endian + "i2", count=n_words, offset=offset)
+    elif header.processor == 85:  # DEC (VAX F): words swapped, exponent biased by 2 more
+        halves = np.fromfile(path, dtype="<u2", count=2 * n_words, offset=offset)
+        words = halves.reshape(-1, 2)[:, ::-1].copy().view("<f4").ravel() / np.float32(4.0)
+    else:
+        words = np.fromfile(path, dtype=endian + "f4", count=n_words, offset=offset)
+    if words.size < n_words:
+        raise ReaderError(
+            f"{path}: truncated C3D: {count} frames expected, the data block ends after "
+            f"{words.size // max(per_frame, 1)}"
+        )
+    frames = words.reshape(count, per_frame)
+    if trim_padding and count > 1 and not frames[-1].any():
+        last = int(np.flatnonzero(frames.any(axis=1))[-1]) + 1 if frames.any() else 1
+        count = max(last, count - _BLOCK // max(header.frame_bytes, 1) - 1)
+        frames = frames[:count]
+    pts = frames[:, : 4 * header.n_points].reshape(count, header.n_points, 4)
+    xyz = pts[..., :3].astype(np.float64) * (1.0 if header.is_float else scale)
+    invalid = pts[..., 3] < 0  # float files store the word as a float
+    xyz[invalid] = np.nan
+    residual = np.where(invalid, -1.0, 0.0)
+    points = np.concatenate([xyz, residual[..., None]], axis=2).transpose(2, 1, 0)
+    return np.ascontiguousarray(points), np.ascontiguousarray(residual.T[None])
 
 
 def _load_ezc3d(path: Path) -> Any:
@@ -841,26 +927,31 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         declared_frames = max(
             int(v) for v in (_param(params, "POINT", "FRAMES") or [0]) + [declared_frames]
         )
-    # A take longer than the 16-bit header frame counter (65535 frames: 9 min at 120 Hz)
-    # whose parameters do not say so is read short by ezc3d; the data block then holds
-    # more whole frames than were read (beyond the last block's padding).
+    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    notes: list[str] = []
+    # A take longer than the 16-bit header frame counter (65535 frames: 9 min at 120 Hz,
+    # 4.5 min at 240 Hz) is read short by ezc3d, which stops at that counter: the data
+    # block then holds more whole frames than were read (beyond the last block's padding).
+    # Those frames are read here, straight from the data block.
     held = max(0, p.stat().st_size - (header.data_start_block - 1) * _BLOCK) // max(
         header.frame_bytes, 1
     )
-    long_take = header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
+    if header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
         header.frame_bytes, 1
-    )
-    if n_frames < declared_frames and not long_take:
+    ):
+        count, how = _long_take_frames(p, header, params, held)
+        points, residuals = _read_point_block(
+            p, header, count, _point_scale(params), trim_padding=how.startswith("no parameter")
+        )
+        n_frames = points.shape[2]
+        notes.append(
+            f"frames: {n_frames} frames, more than the 16-bit header counts ({how}); "
+            "read from the data block directly"
+        )
+    elif n_frames < declared_frames:
         raise ReaderError(
             f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
         )
-    if long_take:  # e.g. POINT:FRAMES wrapped past 65535 by its writer
-        raise ReaderError(
-            f"{p}: the file holds about {held} frames but only {n_frames} could be read "
-            "(its header counts frames in 16 bits and its parameters give no larger count); "
-            "export the take as TRC or in parts of under 65535 frames"
-        )
-    notes: list[str] = []
 
     labels, label_notes = _unique_labels(_param(params, "POINT", "LABELS") or [], n_points)
     notes += label_notes
@@ -870,7 +961,6 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     nan: NDArray[np.bool_] = np.asarray(np.isnan(xyz).any(axis=2))
     inf: NDArray[np.bool_] = np.asarray(np.isinf(xyz).any(axis=2))
     zero: NDArray[np.bool_] = np.asarray((xyz == 0.0).all(axis=2))
-    residuals = c3d["data"].get("meta_points", {}).get("residuals")
     negative = np.zeros_like(nan)
     if residuals is not None and np.shape(residuals) == (1, n_points, n_frames):
         negative = np.asarray(residuals)[0].T < 0
@@ -1122,7 +1212,9 @@ def write_c3d(
     labels : M unique marker labels.
     rate : frame rate, Hz.
     first_frame : first frame number as ezc3d and :func:`read_c3d` number it (0-65534; the
-        header stores it as a 16-bit word, plus one).
+        header stores it as a 16-bit word, plus one). A take of more than 65535 frames also
+        gets ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD``, the 32-bit frame range
+        Vicon writes, as the header and ezc3d's ``POINT:FRAMES`` stop at 65535.
     extra_points : label -> (T, 3) metres, positional model outputs. They are written after
         the markers and listed in ``POINT:MODELED`` so that :func:`read_c3d` returns them in
         ``extra_points`` again.
@@ -1188,6 +1280,15 @@ def write_c3d(
     c["data"]["meta_points"]["residuals"] = np.where(missing, -1.0, 0.0).T[None]
     c["data"]["meta_points"]["camera_masks"] = np.zeros((7, n_all, n_frames), dtype=bool)
     c["header"]["points"]["first_frame"] = int(first_frame)
+    if n_frames > _MAX_HEADER_FRAME:
+        # The header and ezc3d's POINT:FRAMES are 16-bit and stop at 65535: Vicon's TRIAL
+        # words (1-based, two unsigned 16-bit words, low first) carry the whole take.
+        for name, frame in (
+            ("ACTUAL_START_FIELD", int(first_frame) + 1),
+            ("ACTUAL_END_FIELD", int(first_frame) + n_frames),
+        ):
+            c.add_parameter("TRIAL", name, [frame & 0xFFFF, frame >> 16])
+            c["parameters"]["TRIAL"][name]["type"] = 2  # int16 words, as Vicon writes them
 
     if not p.parent.is_dir():
         raise FileNotFoundError(f"{p}: the directory {p.parent} does not exist")

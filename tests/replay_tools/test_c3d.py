@@ -578,33 +578,110 @@ def test_labels_that_are_not_utf8_are_read_as_windows_1252() -> None:
     assert _decoded_label("H\u00fcfte") == "H\u00fcfte"  # real UTF-8 labels are untouched
 
 
-def test_take_longer_than_the_header_frame_counter_is_refused_not_cut(tmp_path: Path) -> None:
-    """ezc3d writes 70000 frames but reads back 65535 (16-bit header counter, no larger
-    count in the parameters): a clear error, not 4465 frames silently lost."""
+def _ezc3d_long(tmp_path: Path, T: int = 70000) -> tuple[Path, np.ndarray]:
+    """A take ezc3d writes whole but reads back only 65535 frames of (16-bit header
+    counter, no larger count in the parameters); marker B is flagged invalid in frames
+    100-199 (residual -1). Returns the file and its (T, 2, 3) coordinates in mm."""
     import ezc3d
 
-    T = 70000
-    c = ezc3d.c3d()
     x = np.ones((4, 2, T))
     x[:3] = np.array([[100.0], [200.0]])[None] + np.arange(T)[None, None] * 0.001
+    c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [200.0]
     c["parameters"]["POINT"]["LABELS"]["value"] = ("A", "B")
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
     c["data"]["points"] = x
+    residuals = np.zeros((1, 2, T))
+    residuals[0, 1, 100:200] = -1.0
+    c["data"]["meta_points"]["residuals"] = residuals
     path = tmp_path / "long.c3d"
     c.write(str(path))
-    with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 65535"):
-        read_c3d(path)
-    # a writer that lets POINT:FRAMES wrap (70000 - 65536 = 4464): ezc3d reads 4464
-    # frames; the file is whole, so the message says so rather than "truncated"
+    return path, x[:3].transpose(2, 1, 0)
+
+
+def test_take_longer_than_the_header_frame_counter_is_read_whole(tmp_path: Path) -> None:
+    """ezc3d writes 70000 frames but reads back 65535: the rest is read from the data
+    block, not lost (before, a clear error refused the take; before that, 4465 frames were
+    silently cut). Also when a writer let POINT:FRAMES wrap (70000 - 65536 = 4464), where
+    ezc3d reads only 4464 frames."""
+    path, mm = _ezc3d_long(tmp_path)
     raw = bytearray(path.read_bytes())
     at = raw.find(b"FRAMES") + len(b"FRAMES") + 4  # past the offset word, type and dims
     assert raw[at - 2] == 2 and raw[at - 1] == 0  # int16 scalar
     raw[at : at + 2] = (70000 - 65536).to_bytes(2, "little")
     wrapped = tmp_path / "wrapped.c3d"
     wrapped.write_bytes(bytes(raw))
-    with pytest.raises(ReaderError, match=r"holds about 700\d\d frames but only 4464"):
-        read_c3d(wrapped)
+    for f in (path, wrapped):
+        take = read_c3d(f)
+        assert take.markers.shape == (70000, 2, 3)
+        seen = ~np.isnan(take.markers).any(axis=2)
+        assert not seen[100:200, 1].any() and seen[:100].all() and seen[200:].all()
+        np.testing.assert_allclose(take.markers[seen], mm[seen] / 1000.0, rtol=1e-6)
+        assert take.markers[-1, 0, 0] == pytest.approx(0.1 + 69.999e-3, rel=1e-6)
+        assert np.array_equal(take.frames, np.arange(70000)), take.frames[[0, -1]]
+        assert any("70000 frames, more than the 16-bit header counts" in n for n in take.notes)
+
+
+def test_long_take_written_here_says_its_length_and_reads_back(tmp_path: Path) -> None:
+    """write_c3d gives a take past 65535 frames Vicon's TRIAL frame range, which the reader
+    trusts over the file's size; a file cut short of that range is called truncated."""
+    T = 66000
+    x = np.zeros((T, 2, 3))
+    x[:, 0, 0] = np.arange(T) * 1e-5
+    x[:, 1] = [0.3, 0.2, 1.0]
+    x[-3:, 0] = np.nan
+    path = tmp_path / "w.c3d"
+    write_c3d(path, x, ["A", "B"], 240.0, first_frame=5)
+    take = read_c3d(path)
+    assert take.markers.shape == (T, 2, 3)
+    assert np.array_equal(np.isnan(take.markers), np.isnan(x))
+    np.testing.assert_allclose(take.markers, x, atol=1e-7, equal_nan=True)
+    assert take.frames[0] == 5 and take.frames[-1] == 5 + T - 1
+    assert any("TRIAL:ACTUAL_START_FIELD/ACTUAL_END_FIELD says 66000" in n for n in take.notes)
+    cut = tmp_path / "cut.c3d"
+    cut.write_bytes(path.read_bytes()[: -200 * 32])  # 200 frames of 2 float points
+    with pytest.raises(ReaderError, match=r"truncated C3D: TRIAL.* declares 66000 frames"):
+        read_c3d(cut)
+
+
+@pytest.mark.parametrize("kind", ["float", "integer"])
+def test_points_read_from_the_data_block_equal_ezc3d(tmp_path: Path, kind: str) -> None:
+    """The long-take path reads the data block itself; where ezc3d reads the frames too it
+    must agree with it: on a float file, and on the same take as an integer file
+    (coordinates stored as int16 words times POINT:SCALE, the older C3D form)."""
+    import ezc3d
+
+    from replay_tools.c3d import _check_header, _point_scale, _read_point_block
+
+    path, _ = _ezc3d_long(tmp_path, T=3000)
+    header = _check_header(path)
+    if kind == "integer":
+        scale = 0.01
+        raw = bytearray(path.read_bytes())
+        start = (header.data_start_block - 1) * 512
+        words = np.frombuffer(bytes(raw[start : start + 3000 * 8 * 4]), dtype="<f4")
+        words = words.reshape(3000, 2, 4).astype(np.float64)
+        words[..., :3] /= scale
+        ints = np.rint(words).astype("<i2").tobytes()
+        raw[12:16] = struct.pack("<f", scale)  # positive header scale: integer data
+        at = raw.find(b"SCALE", 512, start) + len(b"SCALE") + 2  # past the offset word
+        assert raw[at] == 4  # a float parameter
+        data_at = at + 2 + raw[at + 1]  # past type, dims count and dims
+        raw[data_at : data_at + 4] = struct.pack("<f", scale)
+        path = tmp_path / "int.c3d"
+        path.write_bytes(bytes(raw[:start]) + ints + bytes(-len(ints) % 512))
+        header = _check_header(path)
+        assert not header.is_float
+    c = ezc3d.c3d(str(path))
+    ours, res = _read_point_block(path, header, 3000, _point_scale(c["parameters"]))
+    theirs = c["data"]["points"]
+    assert ours.shape == theirs.shape == (4, 2, 3000)
+    np.testing.assert_array_equal(np.isnan(ours[:3]), np.isnan(theirs[:3]))
+    np.testing.assert_allclose(ours[:3], theirs[:3], rtol=1e-6, equal_nan=True)
+    assert np.isnan(ours[0, 1, 100:200]).all() and not np.isnan(ours[0, 1, 200:]).any()
+    assert np.array_equal(res < 0, c["data"]["meta_points"]["residuals"] < 0)
+    if kind == "integer":  # within half a count of the 0.01 mm grid of the float take
+        np.testing.assert_allclose(ours[0, 0, 200:], 100.0 + np.arange(200, 3000) * 1e-3, atol=6e-3)
 
 
 # --------------------------------------------------------------------------------------------
