@@ -34,13 +34,11 @@ header is checked by hand before ezc3d sees the file.
 
 from __future__ import annotations
 
-import math
 import os
 import re
-import struct
 import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +46,15 @@ import ezc3d
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from replay_tools.c3d_raw import (
+    MAX_HEADER_FRAME,
+    RawHeader,
+    check_header,
+    ezc3d_like,
+    ezc3d_unsafe,
+    frame_count,
+    read_point_block,
+)
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 from replay_tools.up_axis import infer_up
@@ -350,285 +357,6 @@ def _infer_unit_from_spread(spread: float) -> tuple[str, float] | None:
 
 
 # --------------------------------------------------------------------------------------------
-# Header check (before ezc3d sees the file)
-# --------------------------------------------------------------------------------------------
-
-_BLOCK = 512
-_C3D_KEY = 0x50
-# Parameter-section processor byte: 84 Intel, 85 DEC (both little-endian words), 86 MIPS.
-_PROCESSOR_ENDIAN = {84: "<", 85: "<", 86: ">"}
-_MAX_HEADER_FRAME = 65535  # header frame numbers are uint16: longer takes saturate
-
-
-@dataclass(frozen=True)
-class _RawHeader:
-    """The few header words needed to validate a file before parsing it."""
-
-    n_points: int
-    n_analog_words: int  # analog samples per 3D frame (channels x subframes)
-    first_frame: int  # 1-based, as stored
-    last_frame: int
-    is_float: bool
-    data_start_block: int
-    # TRIAL:ACTUAL_START_FIELD/END_FIELD (Vicon, 1-based, 32 bits), when the file has them
-    trial_start: int | None = None
-    trial_end: int | None = None
-    rate: float | None = None  # the header's own frame rate (words 11-12), when readable
-    processor: int = 84  # 84 Intel, 85 DEC, 86 MIPS: how the data section's words are stored
-
-    @property
-    def trial_range(self) -> tuple[int, int] | None:
-        """The TRIAL range when the take starts past what the 16-bit header words can hold:
-        the header's frame range is then meaningless."""
-        first, last = self.trial_start, self.trial_end
-        if first is None or last is None or first <= _MAX_HEADER_FRAME or last < first:
-            return None
-        return first, last
-
-    @property
-    def n_frames(self) -> int:
-        if self.trial_range is not None:
-            return self.trial_range[1] - self.trial_range[0] + 1
-        return self.last_frame - self.first_frame + 1
-
-    @property
-    def frame_bytes(self) -> int:
-        word = 4 if self.is_float else 2
-        return (4 * self.n_points + self.n_analog_words) * word
-
-
-def _stored_float(raw: bytes, processor: int) -> float:
-    """A stored 4-byte float in the processor's format: IEEE for Intel (little-endian) and
-    MIPS (big-endian); DEC's VAX F is IEEE with its 16-bit words swapped and the exponent
-    biased by 2 more (a factor 4), exact for every normal number."""
-    if processor == 86:
-        return float(struct.unpack(">f", raw)[0])
-    if processor == 85:
-        return float(struct.unpack("<f", raw[2:4] + raw[0:2])[0]) / 4.0
-    return float(struct.unpack("<f", raw)[0])
-
-
-def _float_is_negative(raw: bytes, processor: int) -> bool:
-    """Sign of a stored 4-byte float, whatever the processor's float format (the C3D
-    header's scale factor is only needed for its sign: negative = float data). The sign
-    bit, of -0.0 too, as :func:`_stored_float` decodes it."""
-    return math.copysign(1.0, _stored_float(raw, processor)) < 0
-
-
-def _check_header(path: Path) -> _RawHeader:
-    """Validate the header against the file, raising :class:`ReaderError` with the reason."""
-    size = path.stat().st_size
-    if size == 0:
-        raise ReaderError(f"{path}: empty file (0 bytes); expected a C3D file")
-    with path.open("rb") as f:
-        head = f.read(_BLOCK)
-        if len(head) < 2 or head[1] != _C3D_KEY:
-            text = head[:64].decode("ascii", errors="replace")
-            looks_text = bool(head) and all(b in b"\t\r\n" or 32 <= b < 127 for b in head[:64])
-            hint = f" (it looks like text: {text.splitlines()[0][:40]!r})" if looks_text else ""
-            raise ReaderError(
-                f"{path}: not a C3D file: byte 2 is "
-                f"{f'0x{head[1]:02x}' if len(head) > 1 else 'missing'}, a C3D has 0x50{hint}"
-            )
-        if len(head) < _BLOCK:
-            raise ReaderError(
-                f"{path}: truncated C3D: {size} bytes, shorter than the 512-byte header"
-            )
-        param_block = head[0]
-        if param_block < 2 or size < param_block * _BLOCK:
-            raise ReaderError(
-                f"{path}: truncated or corrupt C3D: the parameter section should start at "
-                f"block {param_block} but the file has {size} bytes"
-            )
-        f.seek((param_block - 1) * _BLOCK)
-        # The section's block count is one byte, so it never exceeds 255 blocks.
-        section = f.read(255 * _BLOCK)
-    processor = section[3] if len(section) >= 4 else -1
-    endian = _PROCESSOR_ENDIAN.get(processor)
-    if endian is None:
-        raise ReaderError(
-            f"{path}: corrupt C3D: unknown processor type {processor} in the parameter section "
-            "(expected 84 Intel, 85 DEC or 86 MIPS)"
-        )
-    n_points, n_analog, first, last = struct.unpack(endian + "4H", head[2:10])
-    data_start = struct.unpack(endian + "H", head[16:18])[0]
-    hdr = _RawHeader(
-        n_points=n_points,
-        n_analog_words=n_analog,
-        first_frame=first,
-        last_frame=last,
-        is_float=_float_is_negative(head[12:16], processor),
-        data_start_block=data_start,
-        rate=_stored_float(head[20:24], processor),
-        processor=processor,
-    )
-    if n_points == 0:
-        raise ReaderError(f"{path}: the C3D holds no 3D points (header says 0 points)")
-    if data_start <= param_block:
-        raise ReaderError(
-            f"{path}: corrupt C3D: data section at block {data_start} does not follow the "
-            f"parameter section at block {param_block}"
-        )
-    section = section[: (data_start - param_block) * _BLOCK]
-    params = _parameter_records(path, section, endian)
-    hdr = replace(
-        hdr,
-        trial_start=_trial_frame(params, "ACTUAL_START_FIELD"),
-        trial_end=_trial_frame(params, "ACTUAL_END_FIELD"),
-    )
-    if hdr.n_frames <= 0:
-        raise ReaderError(
-            f"{path}: the C3D holds no frames (header frames {first}..{last}); "
-            "expected at least one"
-        )
-    used = params.get(("POINT", "USED"))
-    if used is not None and used.kind == 2 and used.first_int != n_points:
-        raise ReaderError(
-            f"{path}: corrupt C3D: the header says {n_points} points, "
-            f"POINT:USED says {used.first_int}"
-        )
-    rot_used, rot_start = params.get(("ROTATION", "USED")), params.get(("ROTATION", "DATA_START"))
-    if rot_used and rot_used.first_int and rot_start and rot_start.first_int is not None:
-        if not 0 < (rot_start.first_int - 1) * _BLOCK < size:
-            raise ReaderError(
-                f"{path}: corrupt C3D: ROTATION:DATA_START block {rot_start.first_int} lies "
-                f"outside the file ({size} bytes)"
-            )
-    need = (data_start - 1) * _BLOCK + hdr.n_frames * hdr.frame_bytes
-    if size < need:
-        held = max(0, size - (data_start - 1) * _BLOCK) // hdr.frame_bytes
-        raise ReaderError(
-            f"{path}: truncated C3D: the header declares {hdr.n_frames} frames of "
-            f"{n_points} points ({need} bytes) but the file has {size} bytes "
-            f"(about {held} whole frames)"
-        )
-    return hdr
-
-
-def _trial_frame(params: Mapping[tuple[str, str], _ParamRecord], name: str) -> int | None:
-    """A ``TRIAL`` frame number (Vicon): up to two unsigned 16-bit words, the low one first."""
-    rec = params.get(("TRIAL", name))
-    if rec is None or not rec.words:
-        return None
-    return rec.words[0] + (rec.words[1] << 16 if len(rec.words) > 1 else 0)
-
-
-_PARAM_SIZES = {-1: 1, 1: 1, 2: 2, 4: 4}  # C3D parameter types: char, byte, int16, float
-_MAX_RECORDS = 50_000
-_MAX_DIMS = 7
-# Parameters ezc3d interprets, by the kind of value it expects: a text where it wants a number
-# (or the reverse) made it crash in fuzzing, so such files are refused first.
-_NUMERIC_PARAMS = {
-    "POINT": {"USED", "SCALE", "RATE", "FRAMES", "DATA_START"},
-    "ANALOG": {"USED", "RATE", "GEN_SCALE", "SCALE", "OFFSET", "BITS"},
-    "ROTATION": {"USED", "DATA_START", "RATE", "RATIO"},
-    "TRIAL": {"ACTUAL_START_FIELD", "ACTUAL_END_FIELD"},
-    "EVENT": {"USED", "TIMES"},
-}
-_TEXT_PARAMS = {
-    "POINT": {"LABELS", "DESCRIPTIONS", "UNITS"},
-    "ANALOG": {"LABELS", "DESCRIPTIONS", "UNITS", "FORMAT"},
-    "ROTATION": {"LABELS", "DESCRIPTIONS"},
-    "EVENT": {"LABELS", "CONTEXTS", "DESCRIPTIONS"},
-}
-_INDEX_PARAMS = {"USED", "DATA_START", "RATIO"}  # read as one integer: must hold one
-
-
-@dataclass(frozen=True)
-class _ParamRecord:
-    kind: int  # -1 char, 1 byte, 2 int16, 4 float
-    count: int
-    first_int: int | None  # the first value of an int16 parameter
-    words: tuple[int, ...] = ()  # its first two values as unsigned 16-bit words
-
-
-def _parameter_records(
-    path: Path, section: bytes, endian: str
-) -> dict[tuple[str, str], _ParamRecord]:
-    """Walk the parameter records, checking each lies inside the section: (group, name) -> record.
-
-    Why: on random bytes behind a plausible header, ezc3d follows whatever lengths and
-    dimensions it finds and tries to allocate gigabytes (``std::bad_alloc`` at best, a
-    swapping machine at worst), or crashes. Every record is checked to lie inside the
-    parameter section, and to end before the next one starts, before ezc3d may read it.
-    """
-    end = len(section)
-
-    def corrupt(pos: int, what: str) -> ReaderError:
-        return ReaderError(
-            f"{path}: corrupt C3D parameter section: {what} (record at byte {pos} of "
-            f"{end}); the file is damaged or not a C3D"
-        )
-
-    pos = 4  # after the section's own 4-byte header
-    groups: dict[int, str] = {}
-    params: list[tuple[int, str, _ParamRecord]] = []
-    for _ in range(_MAX_RECORDS):
-        if pos + 2 > end:
-            break
-        n_name = abs(struct.unpack("b", section[pos : pos + 1])[0])
-        if n_name == 0:
-            break
-        group_id = struct.unpack("b", section[pos + 1 : pos + 2])[0]
-        name_end = pos + 2 + n_name
-        if name_end + 3 > end:
-            raise corrupt(pos, "a record runs past the end of the section")
-        name = section[pos + 2 : name_end].decode("ascii", errors="replace").upper()
-        label = repr(name[:20])
-        (offset,) = struct.unpack(endian + "h", section[name_end : name_end + 2])
-        body = name_end + 2
-        if group_id < 0:
-            desc_end = body + 1 + section[body]
-            groups[-group_id] = name
-        else:
-            if body + 2 > end:
-                raise corrupt(pos, f"parameter {label} runs past the section's end")
-            kind = struct.unpack("b", section[body : body + 1])[0]
-            if kind not in _PARAM_SIZES:
-                raise corrupt(pos, f"parameter {label} has unknown data type {kind}")
-            n_dims = section[body + 1]
-            if n_dims > _MAX_DIMS:
-                raise corrupt(pos, f"parameter {label} has {n_dims} dimensions (at most 7)")
-            dims = section[body + 2 : body + 2 + n_dims]
-            data_at = body + 2 + n_dims
-            count = int(np.prod(list(dims))) if n_dims else 1
-            data_end = data_at + count * _PARAM_SIZES[kind]
-            if data_end + 1 > end or len(dims) != n_dims:
-                raise corrupt(pos, f"parameter {label} claims {count} values, past the end")
-            desc_end = data_end + 1 + section[data_end]
-            first = None
-            words: tuple[int, ...] = ()
-            if kind == 2 and count >= 1:
-                n_words = min(count, 2)
-                words = struct.unpack(
-                    f"{endian}{n_words}H", section[data_at : data_at + 2 * n_words]
-                )
-                first = words[0]
-            params.append((group_id, name, _ParamRecord(kind, count, first, words)))
-        if desc_end > end:
-            raise corrupt(pos, f"the description of {label} runs past the section's end")
-        if offset == 0:
-            break
-        nxt = name_end + offset
-        if offset < 0 or nxt < desc_end or nxt > end:
-            raise corrupt(pos, f"the offset after {label} does not point to the next record")
-        pos = nxt
-    out = {(groups.get(g, f"#{g}"), n): r for g, n, r in params}
-    for (group, name), rec in out.items():
-        wants_text = name in _TEXT_PARAMS.get(group, ())
-        wants_number = name in _NUMERIC_PARAMS.get(group, ())
-        if (wants_text and rec.kind != -1) or (wants_number and rec.kind == -1):
-            kind = "text" if wants_text else "a number"
-            raise ReaderError(
-                f"{path}: corrupt C3D: parameter {group}:{name} should be {kind}, "
-                f"has type {rec.kind}"
-            )
-        if wants_number and name in _INDEX_PARAMS and rec.count < 1:
-            raise ReaderError(f"{path}: corrupt C3D: parameter {group}:{name} has no value")
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
 
@@ -797,87 +525,6 @@ def _duplicate_of(xyz: NDArray[np.float64]) -> NDArray[np.intp]:
     return out
 
 
-def _long_take_frames(
-    path: Path, header: _RawHeader, params: Mapping[str, Any], held: int
-) -> tuple[int, str]:
-    """How many frames a take longer than the 16-bit header counter holds, and from where.
-
-    C3D.org's advice to writers is ``POINT:FRAMES`` as a float (or ``POINT:LONG_FRAMES``);
-    Vicon writes ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD``, ezc3d (and so
-    :func:`write_c3d` before it added the TRIAL words) none of them. Without a count the
-    whole frames in the data block are the take, less trailing all-zero frames that are only
-    the last block's padding.
-    """
-    declared: list[tuple[int, str]] = []
-    for name in ("FRAMES", "LONG_FRAMES"):
-        values = _param(params, "POINT", name) or []
-        if values and np.isfinite(float(values[0])) and int(values[0]) > _MAX_HEADER_FRAME:
-            declared.append((int(values[0]), f"POINT:{name}"))
-    first, last = header.trial_start, header.trial_end
-    if first is not None and last is not None and last - first + 1 > _MAX_HEADER_FRAME:
-        declared.append((last - first + 1, "TRIAL:ACTUAL_START_FIELD/ACTUAL_END_FIELD"))
-    for count, source in declared:
-        if count > held:
-            raise ReaderError(
-                f"{path}: truncated C3D: {source} declares {count} frames but the data "
-                f"block holds only {held} whole frames"
-            )
-        return count, f"{source} says {count}"
-    return held, "no parameter gives the count: the whole frames the data block holds"
-
-
-def _point_scale(params: Mapping[str, Any]) -> float:
-    """``POINT:SCALE``'s size: what an integer-format coordinate is multiplied by."""
-    values = _param(params, "POINT", "SCALE") or []
-    scale = abs(float(values[0])) if values else 0.0
-    return scale if np.isfinite(scale) and scale > 0 else 1.0
-
-
-def _read_point_block(
-    path: Path, header: _RawHeader, count: int, scale: float, *, trim_padding: bool = False
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The first ``count`` frames of points straight from the data block, laid out as ezc3d
-    gives them: points ``(4, n_points, count)`` in file units and residuals ``(1, n_points,
-    count)``, -1 where the sample is flagged invalid and 0 elsewhere (the reader only needs
-    the flag, and ezc3d's residual sizes do not follow the standard on every file).
-
-    Each frame is ``4 * n_points`` words (x, y, z and a residual word, negative for an
-    invalid sample, whose coordinates become NaN as ezc3d makes them) followed by the
-    frame's analog samples, skipped. Float words are already in file units; integer words
-    are multiplied by ``scale``. With ``trim_padding`` (a frame count taken from the file's
-    size) trailing all-zero frames that fit in the last 512-byte block are dropped: they are
-    that block's padding.
-    """
-    per_frame = 4 * header.n_points + header.n_analog_words
-    offset = (header.data_start_block - 1) * _BLOCK
-    endian = ">" if header.processor == 86 else "<"
-    n_words = count * per_frame
-    if not header.is_float:
-        words: NDArray[Any] = np.fromfile(path, dtype=endian + "i2", count=n_words, offset=offset)
-    elif header.processor == 85:  # DEC (VAX F): words swapped, exponent biased by 2 more
-        halves = np.fromfile(path, dtype="<u2", count=2 * n_words, offset=offset)
-        words = halves.reshape(-1, 2)[:, ::-1].copy().view("<f4").ravel() / np.float32(4.0)
-    else:
-        words = np.fromfile(path, dtype=endian + "f4", count=n_words, offset=offset)
-    if words.size < n_words:
-        raise ReaderError(
-            f"{path}: truncated C3D: {count} frames expected, the data block ends after "
-            f"{words.size // max(per_frame, 1)}"
-        )
-    frames = words.reshape(count, per_frame)
-    if trim_padding and count > 1 and not frames[-1].any():
-        last = int(np.flatnonzero(frames.any(axis=1))[-1]) + 1 if frames.any() else 1
-        count = max(last, count - _BLOCK // max(header.frame_bytes, 1) - 1)
-        frames = frames[:count]
-    pts = frames[:, : 4 * header.n_points].reshape(count, header.n_points, 4)
-    xyz = pts[..., :3].astype(np.float64) * (1.0 if header.is_float else scale)
-    invalid = pts[..., 3] < 0  # float files store the word as a float
-    xyz[invalid] = np.nan
-    residual = np.where(invalid, -1.0, 0.0)
-    points = np.concatenate([xyz, residual[..., None]], axis=2).transpose(2, 1, 0)
-    return np.ascontiguousarray(points), np.ascontiguousarray(residual.T[None])
-
-
 def _load_ezc3d(path: Path) -> Any:
     """ezc3d's reading of the file, its exceptions converted to :class:`ReaderError`."""
     try:
@@ -913,44 +560,39 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     p = Path(path)
     if not p.is_file():
         raise ReaderError(f"{p}: {'a directory, not a take' if p.is_dir() else 'no such file'}")
-    header = _check_header(p)
-    c3d = _load_ezc3d(p)
-    params = c3d["parameters"]
-    points = np.asarray(c3d["data"]["points"], dtype=np.float64)
-    if points.ndim != 3 or points.shape[0] < 3:
-        raise ReaderError(f"{p}: ezc3d returned points of shape {points.shape}")
+    header = check_header(p)
+    fc = frame_count(p, header)
+    notes: list[str] = []
+    unsafe = ezc3d_unsafe(header)
+    if unsafe is None:
+        c3d = _load_ezc3d(p)
+        params = c3d["parameters"]
+        points = np.asarray(c3d["data"]["points"], dtype=np.float64)
+        if points.ndim != 3 or points.shape[0] < 3:
+            raise ReaderError(f"{p}: ezc3d returned points of shape {points.shape}")
+        residuals = c3d["data"].get("meta_points", {}).get("residuals")
+        listed_rate = float(c3d["header"]["points"]["frame_rate"])  # POINT:RATE, per ezc3d
+        if fc.padded or points.shape[2] < fc.n:
+            # ezc3d stops at the 16-bit header counter (65535 frames: 9 min at 120 Hz,
+            # 4.5 min at 240 Hz), or reads the last block's padding as frames: the data
+            # block is read here instead, to the count frame_count found
+            points, residuals = read_point_block(p, header, fc.n, sure=fc.sure)
+        elif points.shape[2] > fc.n:  # the last block's padding, read as frames
+            points = points[:, :, : fc.n]
+            if residuals is not None and np.ndim(residuals) == 3:
+                residuals = np.asarray(residuals)[:, :, : fc.n]
+    else:
+        params = ezc3d_like(header)
+        points, residuals = read_point_block(p, header, fc.n, sure=fc.sure)
+        listed_rate = float((_param(params, "POINT", "RATE") or [header.rate or 0.0])[0])
+        notes.append(f"read without ezc3d, which {unsafe}: the header's frame layout was used")
     n_points, n_frames = points.shape[1], points.shape[2]
     if n_points == 0 or n_frames == 0:
         raise ReaderError(f"{p}: the C3D holds no data ({n_points} points, {n_frames} frames)")
-    declared_frames = header.n_frames
-    if header.last_frame >= _MAX_HEADER_FRAME:  # saturated header: the parameters know better
-        declared_frames = max(
-            int(v) for v in (_param(params, "POINT", "FRAMES") or [0]) + [declared_frames]
-        )
-    residuals = c3d["data"].get("meta_points", {}).get("residuals")
-    notes: list[str] = []
-    # A take longer than the 16-bit header frame counter (65535 frames: 9 min at 120 Hz,
-    # 4.5 min at 240 Hz) is read short by ezc3d, which stops at that counter: the data
-    # block then holds more whole frames than were read (beyond the last block's padding).
-    # Those frames are read here, straight from the data block.
-    held = max(0, p.stat().st_size - (header.data_start_block - 1) * _BLOCK) // max(
-        header.frame_bytes, 1
-    )
-    if header.last_frame >= _MAX_HEADER_FRAME and held > n_frames + _BLOCK // max(
-        header.frame_bytes, 1
-    ):
-        count, how = _long_take_frames(p, header, params, held)
-        points, residuals = _read_point_block(
-            p, header, count, _point_scale(params), trim_padding=how.startswith("no parameter")
-        )
-        n_frames = points.shape[2]
+    if fc.how is not None and n_frames > fc.listed:
         notes.append(
-            f"frames: {n_frames} frames, more than the 16-bit header counts ({how}); "
+            f"frames: {n_frames} frames, more than the 16-bit header counts ({fc.how}); "
             "read from the data block directly"
-        )
-    elif n_frames < declared_frames:
-        raise ReaderError(
-            f"{p}: truncated C3D: {declared_frames} frames declared, only {n_frames} read"
         )
 
     labels, label_notes = _unique_labels(_param(params, "POINT", "LABELS") or [], n_points)
@@ -1028,7 +670,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     markers, marker_labels, dup_notes = _merge_duplicates(markers, marker_labels)
     notes += dup_notes
 
-    rate = float(c3d["header"]["points"]["frame_rate"])
+    rate = listed_rate
     if not (np.isfinite(rate) and rate > 0):
         rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
     if not (np.isfinite(rate) and rate > 0):
@@ -1056,7 +698,7 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     )
 
 
-def _first_frame(header: _RawHeader) -> tuple[int, list[str]]:
+def _first_frame(header: RawHeader) -> tuple[int, list[str]]:
     """The take's first frame number counted from 0, as ezc3d numbers it, and notes.
 
     C3D counts frames from 1 (the header's first frame word), ezc3d and the take from 0, so a
@@ -1256,7 +898,7 @@ def write_c3d(
         raise ValueError("positions must be finite or NaN (missing); got infinities")
     if not (np.isfinite(rate) and rate > 0):
         raise ValueError(f"rate must be positive, got {rate}")
-    if int(first_frame) != first_frame or not 0 <= first_frame < _MAX_HEADER_FRAME:
+    if int(first_frame) != first_frame or not 0 <= first_frame < MAX_HEADER_FRAME:
         raise ValueError(f"first_frame must be an integer in 0..65534, got {first_frame}")
 
     missing: NDArray[np.bool_] = np.asarray(np.isnan(allxyz).any(axis=2))
@@ -1280,7 +922,7 @@ def write_c3d(
     c["data"]["meta_points"]["residuals"] = np.where(missing, -1.0, 0.0).T[None]
     c["data"]["meta_points"]["camera_masks"] = np.zeros((7, n_all, n_frames), dtype=bool)
     c["header"]["points"]["first_frame"] = int(first_frame)
-    if n_frames > _MAX_HEADER_FRAME:
+    if n_frames > MAX_HEADER_FRAME:
         # The header and ezc3d's POINT:FRAMES are 16-bit and stop at 65535: Vicon's TRIAL
         # words (1-based, two unsigned 16-bit words, low first) carry the whole take.
         for name, frame in (

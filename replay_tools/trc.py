@@ -407,10 +407,9 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
         # no X1 Y1 Z1 line, but the blank line that follows it kept: the data come next
         coord_note = "header: line 5 is blank (no X1 Y1 Z1 line); the data follow it"
     else:
-        coord_cells = _cells(head[4])
-        # tab-separated files leave the Frame#/Time cells empty; whitespace splitting drops them
-        coord_cells = coord_cells[2:] if "\t" in head[4] else coord_cells
-        n_coords = sum(1 for c in coord_cells if c.strip())
+        # Tab-separated files leave the Frame#/Time cells empty (some writers drop those
+        # cells, or one of them); whitespace splitting drops them too: the names count.
+        n_coords = sum(1 for c in _cells(head[4]) if c.strip())
         if n_coords != 3 * n_markers:
             raise ReaderError(
                 f"{p}: line 5 names {n_coords} coordinates (X1 Y1 Z1 ...), expected "

@@ -651,10 +651,10 @@ def test_points_read_from_the_data_block_equal_ezc3d(tmp_path: Path, kind: str) 
     (coordinates stored as int16 words times POINT:SCALE, the older C3D form)."""
     import ezc3d
 
-    from replay_tools.c3d import _check_header, _point_scale, _read_point_block
+    from replay_tools.c3d_raw import check_header, read_point_block
 
     path, _ = _ezc3d_long(tmp_path, T=3000)
-    header = _check_header(path)
+    header = check_header(path)
     if kind == "integer":
         scale = 0.01
         raw = bytearray(path.read_bytes())
@@ -670,10 +670,10 @@ def test_points_read_from_the_data_block_equal_ezc3d(tmp_path: Path, kind: str) 
         raw[data_at : data_at + 4] = struct.pack("<f", scale)
         path = tmp_path / "int.c3d"
         path.write_bytes(bytes(raw[:start]) + ints + bytes(-len(ints) % 512))
-        header = _check_header(path)
+        header = check_header(path)
         assert not header.is_float
     c = ezc3d.c3d(str(path))
-    ours, res = _read_point_block(path, header, 3000, _point_scale(c["parameters"]))
+    ours, res = read_point_block(path, header, 3000)
     theirs = c["data"]["points"]
     assert ours.shape == theirs.shape == (4, 2, 3000)
     np.testing.assert_array_equal(np.isnan(ours[:3]), np.isnan(theirs[:3]))

@@ -109,6 +109,21 @@ def test_written_file_is_standard_trc(tmp_path: Path) -> None:
     assert len(lines[6].split("\t")) == 8
 
 
+@pytest.mark.parametrize("lead", ["", "\t"])
+def test_coordinate_line_without_its_frame_and_time_cells(tmp_path: Path, lead: str) -> None:
+    """Line 5 as ``X1<tab>Y1 ...`` or ``<tab>X1 ...``, the Frame# and Time cells (or one of
+    them) left out while every other line is standard: its names are counted, not its
+    cells from the third on (it was refused: "names 157 coordinates, expected 159")."""
+    xyz = _walk(5, 3)
+    path = tmp_path / "c.trc"
+    write_trc(path, xyz, ["A", "B", "C"], 60.0)
+    lines = path.read_text().split("\n")
+    assert lines[4].startswith("\t\tX1")
+    lines[4] = lead + lines[4].lstrip("\t")
+    path.write_text("\n".join(lines))
+    np.testing.assert_allclose(read_trc(path).markers, xyz, atol=1e-6)
+
+
 def test_load_take_dispatches_trc(tmp_path: Path) -> None:
     path = tmp_path / "x.trc"
     write_trc(path, _walk(5, 2), ["A", "B"], 50.0)
