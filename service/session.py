@@ -118,6 +118,18 @@ marker was then "never seen for 0.5 s in a row")."""
 MAX_STEP = 4096
 """Largest frame-number step counted when judging whether a source's numbering counts
 frames (numbers that are nanosecond timestamps step by millions, every step new)."""
+MOTION_MIN_SEEN = 3
+"""Markers a frame must show to count as calibration motion. Frames with fewer (``n`` 0,
+every marker NaN, a frame numbered but never received) stay on the calibration's timeline
+as gaps, but are not seconds of motion and ask for no refit: an outside audit fed empty
+frames after 15 s of motion, and the refits of the same frames agreed with themselves and
+locked a skeleton no motion had confirmed (README: such refits prove nothing)."""
+FLUSH_PAIR_ROWS = 2_000_000
+"""Work one flush into the calibrator may do, in rows times markers squared (its pair
+statistics cost that much): a whole backlog at once, after a refit, had held the event
+loop for 12 s on 500-marker frames (an outside audit: no status for 12 s). 2e6 is the
+whole of a 53-marker backlog of 700 rows, or 7 rows of 500 markers (27 ms here); the rest
+waits for the next frames, and a source pushing over ZeroMQ is held back meanwhile."""
 MAX_MARKERS = 512
 """Labels a calibration takes on; later new ones are ignored (a source inventing a label
 per frame, as unlabelled-trajectory numbering can, must not grow the window forever)."""
@@ -345,6 +357,7 @@ class Session:
             ),
             0,
         )
+        self._last_error_ns = 0
         self.last_error = ""
         # set by the shell (it owns the event loop); reported in ``status``
         self.loop_lag_ms: dict[str, float] | None = None
@@ -367,6 +380,9 @@ class Session:
         self._cal_gaps = 0
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
         self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
+        # rows of motion (MOTION_MIN_SEEN): pending, in the calibrator, since the last refit
+        self._pending_motion = 0
+        self._motion_rows = 0
         self._flushed_since_refit = 0
         self._token = 0
         self._running: RefitRequest | None = None
@@ -506,6 +522,7 @@ class Session:
             extra["loop_lag_ms"] = dict(self.loop_lag_ms)
         if self.last_error:
             extra["last_error"] = self.last_error
+            extra["last_error_age_s"] = max(0.0, (self._clock() - self._last_error_ns) / 1e9)
         if self._axes_warning:
             extra["axes_warning"] = self._axes_warning
         return P.Status(
@@ -694,6 +711,7 @@ class Session:
         )
         self._label_maps.clear()
         self._pending.clear()
+        self._pending_motion = self._motion_rows = 0
         self._flushed_since_refit = 0
         self._fit = None
         self._cal_status = None
@@ -745,10 +763,12 @@ class Session:
             self._cal_gaps += missing
         self._cal_rows += missing + 1
         self._pending.append(row)
+        self._pending_motion += int(np.count_nonzero(~np.isnan(row[:, 0])) >= MOTION_MIN_SEEN)
         cap = max(1, int(self.settings.window_s * self._cal.rate))
         while len(self._pending) > cap:  # only while a very long refit runs
             self._pending.popleft()
             self.counters["pending_dropped"] += 1
+        self._pending_motion = min(self._pending_motion, len(self._pending))
         if self._running is None and len(self._pending) >= self.settings.chunk_frames:
             self._flush()
             self._maybe_request_refit()
@@ -800,6 +820,8 @@ class Session:
         return gap if gap <= self.settings.stale_restart_s * self._cal.rate else 0
 
     def _flush(self) -> None:
+        """Move the oldest pending rows into the calibrator, at most ``FLUSH_PAIR_ROWS``
+        worth of work (a backlog drains over the next frames)."""
         if not self._pending or self._cal is None:
             return
         width = len(self._cal_labels)
@@ -807,22 +829,28 @@ class Session:
         if width > known:  # markers named for the first time (never while a refit runs)
             order = sorted(self._cal_labels, key=self._cal_labels.__getitem__)
             self._cal.add_labels(order[known:])
-        if all(len(row) == width for row in self._pending):
-            chunk = np.stack(self._pending)
+        n = min(len(self._pending), max(1, FLUSH_PAIR_ROWS // max(width * width, 1)))
+        rows = [self._pending.popleft() for _ in range(n)]
+        if all(len(row) == width for row in rows):
+            chunk = np.stack(rows)
         else:  # rows from before a new label are narrower: pad them (rare, not per frame)
-            chunk = np.full((len(self._pending), width, 3), np.nan)
-            for k, row in enumerate(self._pending):
+            chunk = np.full((n, width, 3), np.nan)
+            for k, row in enumerate(rows):
                 chunk[k, : len(row)] = row
-        self._pending.clear()
+        moving = int(np.count_nonzero((~np.isnan(chunk[:, :, 0])).sum(axis=1) >= MOTION_MIN_SEEN))
         self._cal.partial_fit(chunk)
-        self._flushed_since_refit += chunk.shape[0]
+        self._flushed_since_refit += moving
+        self._motion_rows += moving
+        self._pending_motion = max(0, self._pending_motion - moving)
 
     def _maybe_request_refit(self) -> None:
         cal = self._cal
         if cal is None or self._running is not None:
             return
         s = self.settings
-        if cal.frames_seen_ < s.min_seconds * cal.rate:
+        if self._motion_rows < s.min_seconds * cal.rate:
+            return
+        if len(self._pending) >= s.chunk_frames:  # a backlog still draining: refit after it
             return
         if self._flushed_since_refit < s.refit_every_s * cal.rate and self._token > 0:
             return
@@ -871,6 +899,21 @@ class Session:
         self._queue_status()
         return self.take_outgoing()
 
+    @property
+    def last_error(self) -> str:
+        """The last problem met, for ``status``; empty when none (or none since the last
+        skeleton change or recalibration)."""
+        return self._last_error
+
+    @last_error.setter
+    def last_error(self, text: str) -> None:
+        # With the time it was met: status says how long ago (``last_error_age_s``), so
+        # that a problem going on (met again frame after frame) is told from one that is
+        # over. An outside audit read a "wrong skeleton for this source?" about a skeleton
+        # replaced 5 s before, with good poses flowing.
+        self._last_error = text
+        self._last_error_ns = self._clock()
+
     # ------------------------------------------------------------------ tracking
     def _install(self, skel: Skeleton) -> None:
         self.skeleton = skel
@@ -888,6 +931,7 @@ class Session:
             self._sver += 1
             skel = fit.with_version(self._sver, self.settings.skeleton_id or self.settings.stage)
         self._install(skel)  # may raise (solver refuses the skeleton): state unchanged
+        self.last_error = ""  # it was about the skeleton or calibration this one replaces
         self.state = new_state
         self._cal = None
         self._running = None
@@ -1108,6 +1152,7 @@ class Session:
         self._rest = None
         self._solver = None
         self._reorder.clear()
+        self.last_error = ""
         self._message = "recalibrating: waiting for markers frames"
         self._outbox.append(self._event("recalibrating", self._message))
         self._queue_status()
@@ -1124,9 +1169,12 @@ class Session:
         return Path(p)
 
     def _seconds_seen(self) -> float:
-        """Seconds of calibration motion received: in the calibrator and still pending."""
+        """Seconds of calibration motion received (frames showing ``MOTION_MIN_SEEN``
+        markers or more): in the calibrator and still pending."""
         cal = self._cal
-        return (cal.frames_seen_ + len(self._pending)) / cal.rate if cal is not None else 0.0
+        if cal is None:
+            return 0.0
+        return (self._motion_rows + self._pending_motion) / cal.rate
 
     def _no_fit_yet(self) -> str:
         """Why there is no fit to lock, and what to do: the first refit still running

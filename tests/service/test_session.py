@@ -437,6 +437,85 @@ def test_refit_is_requested_once_and_failure_keeps_calibrating(take) -> None:  #
     assert s.status_message().extra["refit_running"] is True
 
 
+def test_frames_that_show_nothing_are_not_motion_and_ask_for_no_refit(take) -> None:  # type: ignore[no-untyped-def]
+    """Frames with no marker seen (``n`` 0, or every marker NaN) in the middle of a
+    calibration: not seconds of motion, no refit. An outside audit sent them after 15 s of
+    motion; seconds_seen kept rising, the refits of the same frames agreed with each other
+    and a skeleton locked that no new motion had confirmed. Motion afterwards asks again."""
+    s = Session(SessionSettings(min_seconds=1.0, refit_every_s=0.5))
+    reqs = [feed_until_refit(s, take, 240)]
+    while reqs:  # the frames held back during a refit ask for the next one at once
+        reqs = of(RefitRequest, s.refit_done(TooFewFramesError("need more"), reqs[0]))
+    seen = s.status_message().extra["seconds_seen"]
+    assert seen == pytest.approx(2.0, abs=0.01)
+    nan = np.full((len(take.labels), 3), np.nan, np.float32)
+    asked = []
+    for k in range(2400):  # 10 s with nothing sent, then 10 s of NaN
+        number = 240 + k
+        empty = k < 1200
+        m = P.Markers(
+            frame=number,
+            t_src=round(number / take.rate * 1e9),
+            ids=() if empty else take.labels,
+            xyz=np.zeros((0, 3), np.float32) if empty else nan,
+            rate=take.rate,
+        )
+        asked += of(RefitRequest, s.receive_frame(m, NOW))
+    assert not asked, "a refit of the same motion was asked for"
+    assert s.status_message().extra["seconds_seen"] == pytest.approx(seen, abs=0.01)
+    assert s.state is State.CALIBRATING
+    for m in frames(take, start=240, n=120, first_number=2640):  # one more second of motion
+        asked += of(RefitRequest, s.receive_frame(m, NOW))
+    assert len(asked) == 1
+    assert s.status_message().extra["seconds_seen"] == pytest.approx(seen + 1.0, abs=0.01)
+
+
+def test_a_backlog_of_wide_frames_drains_in_bounded_steps(take) -> None:  # type: ignore[no-untyped-def]
+    """500-marker frames (the body and 447 labelled static extras) while a refit ran: the
+    whole backlog had gone into the calibrator at once when the refit came back, and held
+    the event loop 12 s (an outside audit). Each flush now does at most FLUSH_PAIR_ROWS of
+    work, the rest drains with the next frames, and the next refit waits for the drain
+    (else the backlog would wait for that refit too)."""
+    from service.session import FLUSH_PAIR_ROWS
+
+    s = Session(SessionSettings(min_seconds=1.0, refit_every_s=0.5))
+    req = feed_until_refit(s, take, 240)
+    extras = tuple(f"G{k:03d}" for k in range(447))
+    still = np.random.default_rng(0).uniform(-2, 2, (447, 3)).astype(np.float32)
+    xyz = take.markers.astype(np.float32)
+
+    def wide(number: int) -> P.Markers:
+        return P.Markers(
+            frame=number,
+            t_src=round(number / take.rate * 1e9),
+            ids=take.labels + extras,
+            xyz=np.concatenate([xyz[number % take.n_frames], still]),
+            rate=take.rate,
+        )
+
+    number = 240
+    for _ in range(360):  # 3 s of wide frames while the refit runs
+        assert not of(RefitRequest, s.receive_frame(wide(number), NOW))
+        number += 1
+    backlog = len(s._pending)
+    assert backlog >= 360
+    out = s.refit_done(TooFewFramesError("need more"), req)
+    step = max(1, FLUSH_PAIR_ROWS // len(s._cal_labels) ** 2)
+    assert len(s._cal_labels) == 500 and step < 24
+    assert backlog - len(s._pending) == step
+    assert not of(RefitRequest, out), "a refit was asked for before the backlog drained"
+    frames_to_drain = 0
+    asked: list[RefitRequest] = []
+    while not asked:
+        before = len(s._pending)
+        asked = of(RefitRequest, s.receive_frame(wide(number), NOW))
+        number += 1
+        frames_to_drain += 1
+        assert len(s._pending) >= before + 1 - step  # never more than one step a frame
+        assert frames_to_drain < 200
+    assert len(s._pending) < 24
+
+
 def test_a_stream_that_is_not_z_up_is_warned_about(take) -> None:  # type: ignore[no-untyped-def]
     """A Y-up source (Motive streams Y up) fits well, but the skeleton, the --axes presets
     and VMC take Z as up: the status says so from the first fit, in words an integrator
@@ -755,6 +834,35 @@ def test_a_frame_naming_no_known_marker_still_gets_a_pose(take, skeleton, tmp_pa
     assert s.counters["unknown_markers_only"] == 1
     assert "X1" in (s.last_error or "") and "wrong skeleton" in (s.last_error or "")
     assert np.isfinite(poses[-1].joints).all()
+
+
+def test_last_error_says_its_age_and_goes_with_the_skeleton_it_was_about(
+    take, skeleton, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    """An outside audit loaded a skeleton of other labels, then the right one: 5 s later,
+    good poses flowing, status still said "wrong skeleton for this source?". A new
+    skeleton (load, lock) or a recalibration clears it, and status says how old it is."""
+    clock = [10**12]
+    s = Session(clock=lambda: clock[0])
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    s.take_outgoing()
+    foreign = P.Markers(frame=1, t_src=1, ids=("X1", "X2"), xyz=np.ones((2, 3), np.float32))
+    s.receive_frame(foreign, NOW)
+    clock[0] += 3 * 10**9
+    extra = s.status_message().extra
+    assert "wrong skeleton" in extra["last_error"]
+    assert extra["last_error_age_s"] == pytest.approx(3.0)
+    assert s.receive_command(cmd("load", path=str(src))).ok  # the right one again
+    for m in frames(take, start=600, n=3, first_number=600):
+        s.receive_frame(m, NOW)
+    extra = s.status_message().extra
+    assert "last_error" not in extra and "last_error_age_s" not in extra, extra
+    s.receive_frame(foreign, NOW)
+    assert s.status_message().extra["last_error"]
+    assert s.receive_command(cmd("recalibrate")).ok
+    assert "last_error" not in s.status_message().extra
 
 
 def test_bodies_no_pose_has_reached_go_out_at_rest_not_nan(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
