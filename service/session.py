@@ -77,6 +77,7 @@ from numpy.typing import NDArray
 
 from replay_tools.up_axis import judge_up, to_z_up
 from service import protocol as P
+from service.fit_watch import FitWatch
 from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
@@ -359,6 +360,7 @@ class Session:
         )
         self._last_error_ns = 0
         self.last_error = ""
+        self._fit_watch = FitWatch(self.settings.rate)
         # set by the shell (it owns the event loop); reported in ``status``
         self.loop_lag_ms: dict[str, float] | None = None
         self._outbox: list[Outgoing] = []
@@ -496,6 +498,11 @@ class Session:
             progress = 0.2 * min(1.0, seen / max(self.settings.min_seconds, 1e-9))
         if self.state is State.TRACKING:
             progress = 1.0
+            residual = self._fit_watch.current
+            if residual is not None:
+                extra["tracking_err_m"] = residual
+            if self._fit_watch.warning:
+                extra["fit_warning"] = self._fit_watch.warning
         elif self.state is State.CALIBRATING and st is not None:
             progress = float(min(max(st.progress, 0.0), 1.0))
             missing = {
@@ -920,6 +927,7 @@ class Session:
         self._solver = self._solver_factory(skel)
         self._rest = rest_pose(skel)
         self._reorder.clear()
+        self._fit_watch.reset(self._rate)
 
     def _lock(self, fit: Skeleton, trigger: str, *, keep_version: bool = False) -> None:
         """Start tracking with ``fit``; the caller has checked ``trigger`` is legal."""
@@ -1059,6 +1067,8 @@ class Session:
         lat = self._clock() - now_ns
         self._latency.samples.append(lat)
         self.counters["poses"] += 1
+        if self._fit_watch.add(err):
+            self._outbox.append(self._event("poor_fit", self._fit_watch.warning))
         self._outbox.append(
             P.Pose(
                 stage=msg.stage,

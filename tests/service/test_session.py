@@ -865,6 +865,39 @@ def test_last_error_says_its_age_and_goes_with_the_skeleton_it_was_about(
     assert "last_error" not in s.status_message().extra
 
 
+def test_a_performer_who_no_longer_fits_the_skeleton_is_said_to(
+    take, skeleton, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    """Another performer in the same suit (1.55 m instead of 1.75 m) tracked with the
+    locked skeleton: poses keep coming, worse, and an outside audit saw nothing said.
+    Status now carries the recent median residual, and a ``fit_warning`` and one
+    ``poor_fit`` event once it stays well above what it was after the skeleton came in;
+    the right performer again clears it."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    s.take_outgoing()
+    events: list[str] = []
+    for m in frames(take, start=0, n=720, first_number=0):
+        events += [e.event for e in of(P.Event, s.receive_frame(m, NOW))]
+    extra = s.status_message().extra
+    good = extra["tracking_err_m"]
+    assert good < 0.006 and "fit_warning" not in extra and "poor_fit" not in events
+    other = make_case("human", seed=0, duration=6, height=1.55).take
+    assert other.labels == take.labels
+    for m in frames(other, n=720, first_number=720):
+        events += [e.event for e in of(P.Event, s.receive_frame(m, NOW))]
+    extra = s.status_message().extra
+    assert events.count("poor_fit") == 1, events
+    assert extra["tracking_err_m"] > 2.5 * good, (good, extra["tracking_err_m"])
+    assert "fit the skeleton poorly" in extra["fit_warning"]
+    for m in frames(take, start=720, n=720, first_number=1440):
+        s.receive_frame(m, NOW)
+    extra = s.status_message().extra
+    assert "fit_warning" not in extra and extra["tracking_err_m"] < 0.006
+
+
 def test_bodies_no_pose_has_reached_go_out_at_rest_not_nan(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """PROTOCOL.md allows NaN only in ``err``: right after a ``load``, a frame that shows
     no marker has every body at the skeleton's rest pose (finite, unit quaternions,
