@@ -58,6 +58,7 @@ from replay_tools.c3d_raw import (
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 from replay_tools.up_axis import infer_up
+from solver.preprocess import MAX_RATE_HZ
 
 __all__ = [
     "length_unit_factor",
@@ -222,7 +223,8 @@ def resolve_length_scale(
         why = (
             "no length unit declared"
             if no_unit
-            else f"declared units {declared!r} are not a length unit"
+            else f"declared units {declared!r} are not a unit this reader knows "
+            f"({', '.join(sorted({k for k in _UNIT_FACTORS if len(k) <= 2}))})"
         )
     if inferred is None:
         raise ReaderError(
@@ -602,11 +604,12 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     xyz = np.ascontiguousarray(points[:3].transpose(2, 1, 0))
     nan: NDArray[np.bool_] = np.asarray(np.isnan(xyz).any(axis=2))
     inf: NDArray[np.bool_] = np.asarray(np.isinf(xyz).any(axis=2))
+    far = far_samples(xyz)
     zero: NDArray[np.bool_] = np.asarray((xyz == 0.0).all(axis=2))
     negative = np.zeros_like(nan)
     if residuals is not None and np.shape(residuals) == (1, n_points, n_frames):
         negative = np.asarray(residuals)[0].T < 0
-    missing = nan | inf | zero | negative
+    missing = nan | inf | far | zero | negative
     xyz[missing] = np.nan
 
     kinds = classify_points(labels, params)
@@ -638,7 +641,14 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         "stored as exact (0,0,0)": int((zero[:, is_marker] & ~nan[:, is_marker]).sum()),
         "with residual < 0": int(negative[:, is_marker].sum()),
         "non-finite": int(inf[:, is_marker].sum()),
+        f"beyond {FARTHEST_FILE_UNITS:g} file units": int(far[:, is_marker].sum()),
     }
+    if far[:, ~kinetic].any():  # every such point, also those it leaves never seen
+        names = [labels[i] for i in np.flatnonzero(~kinetic & far.any(axis=0))]
+        notes.append(
+            f"positions: samples of {listing(names)} lie beyond {FARTHEST_FILE_UNITS:g} file "
+            "units from the origin, no place in a capture volume in any unit; not seen"
+        )
     if m_missing.any():
         how = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
         notes.append(
@@ -670,19 +680,8 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
     markers, marker_labels, dup_notes = _merge_duplicates(markers, marker_labels)
     notes += dup_notes
 
-    rate = listed_rate
-    if not (np.isfinite(rate) and rate > 0):
-        rate = float((_param(params, "POINT", "RATE") or [0.0])[0])
-    if not (np.isfinite(rate) and rate > 0):
-        raise ReaderError(f"{p}: the C3D has no valid point rate (header and POINT:RATE)")
-    stated = header.rate
-    if stated is not None and np.isfinite(stated) and stated > 0 and abs(stated / rate - 1) > 1e-3:
-        # ezc3d reports POINT:RATE as the header's rate too; the header's own word is read
-        # here, so that a file edited in one place says so instead of replaying off speed
-        notes.append(
-            f"rate: the header says {stated:g} Hz but POINT:RATE {rate:g} Hz: {rate:g} Hz "
-            "used (the parameter, as C3D readers take it); check the take's frame rate"
-        )
+    rate, rate_notes = _frame_rate(p, listed_rate, header.rate)
+    notes += rate_notes
     first, frame_notes = _first_frame(header)
     notes += frame_notes
     steps = np.arange(n_frames, dtype=np.int64)
@@ -695,6 +694,52 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         extra_points=extras,
         notes=tuple(notes),
         source=str(p),
+    )
+
+
+FARTHEST_FILE_UNITS = 1e8
+"""A coordinate past this, in the file's units, is no position (100 km in mm, 100 m in
+micrometres): one marker at 1e30 among good ones had been taken for a unit problem, and a
+take of such markers merged into one "duplicate" trajectory. Such samples are not seen."""
+
+
+def far_samples(xyz: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(T, N) samples with a coordinate past :data:`FARTHEST_FILE_UNITS` (NaN, inf aside)."""
+    with np.errstate(invalid="ignore"):
+        return np.asarray(
+            (np.abs(xyz) > FARTHEST_FILE_UNITS).any(axis=2) & ~np.isinf(xyz).any(axis=2)
+        )
+
+
+def _frame_rate(p: Path, listed: float, stated: float | None) -> tuple[float, list[str]]:
+    """The take's frame rate: ``POINT:RATE`` (``listed``, as C3D readers take it) unless it
+    is not a capture rate (0, negative, NaN, or past ``MAX_RATE_HZ``: 1e9 Hz had been
+    believed and the fit then called 720 frames too few), else the header's own word
+    (``stated``); notes when the two disagree."""
+
+    def plausible(r: float | None) -> bool:
+        return r is not None and bool(np.isfinite(r)) and 0 < r <= MAX_RATE_HZ
+
+    if plausible(listed):
+        notes = []
+        if stated is not None and plausible(stated) and abs(stated / listed - 1) > 1e-3:
+            # ezc3d reports POINT:RATE as the header's rate too; the header's own word is
+            # read here, so that a file edited in one place says so, not replay off speed
+            notes.append(
+                f"rate: the header says {stated:g} Hz but POINT:RATE {listed:g} Hz: "
+                f"{listed:g} Hz used (the parameter, as C3D readers take it); check the "
+                "take's frame rate"
+            )
+        return listed, notes
+    if plausible(stated):
+        assert stated is not None
+        return stated, [
+            f"rate: POINT:RATE {listed:g} Hz is not a capture rate; the header's {stated:g} Hz used"
+        ]
+    raise ReaderError(
+        f"{p}: no frame rate a capture could have: POINT:RATE {listed:g} Hz, the header "
+        f"{stated if stated is None else format(stated, 'g')} Hz (believed: above 0, at "
+        f"most {MAX_RATE_HZ:g} Hz)"
     )
 
 

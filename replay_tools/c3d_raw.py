@@ -438,6 +438,10 @@ def ezc3d_unsafe(header: RawHeader) -> str | None:
         rec = header.params.get((group, name))
         if rec is not None and rec.count < 1:
             return f"crashes on {group}:{name} stored with no value"
+    for group in ("POINT", "ANALOG"):
+        rec = header.params.get((group, "RATE"))
+        if rec is not None and rec.kind == 4 and not np.isfinite(np.ravel(rec.value)).all():
+            return f"fails on a {group}:RATE that is not a number"
     if not header.is_float and header.params.get(("POINT", "SCALE")) is None:
         return "reads integer data as floats when POINT:SCALE is missing"
     used = _first_number(header, "ANALOG", "USED")

@@ -105,6 +105,11 @@ def load_poses(path: str | os.PathLike[str]) -> Poses:
             axes, units = str(z["axes"]), str(z["units"])
             info = json.loads(str(z["info"]))
     except (OSError, ValueError, KeyError) as exc:
+        if "pickled" in str(exc):  # numpy's own advice (load it unsafely) is not ours
+            raise ReaderError(
+                f"{p}: not a bonestream poses file: not an .npz archive of arrays (numpy "
+                "would have to unpickle it, which a poses file never needs: not loaded)"
+            ) from exc
         raise ReaderError(f"{p}: cannot read poses: {exc}") from exc
     return Poses(**names, **arrays, axes=axes, units=units, info=info)  # type: ignore[arg-type]
 

@@ -50,10 +50,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from replay_tools.atomic import atomic_write_bytes
-from replay_tools.c3d import classify_points, listing, resolve_length_scale, unique_labels
+from replay_tools.c3d import (
+    FARTHEST_FILE_UNITS,
+    classify_points,
+    far_samples,
+    listing,
+    resolve_length_scale,
+    unique_labels,
+)
 from replay_tools.errors import ReaderError
 from replay_tools.take import Take
 from replay_tools.up_axis import infer_up
+from solver.preprocess import MAX_RATE_HZ
 
 __all__ = ["read_trc", "write_trc"]
 
@@ -384,6 +392,11 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     rate = _number(p, fields, rate_key, 3)
     if not (np.isfinite(rate) and rate > 0):
         raise ReaderError(f"{p}: line 3: {rate_key} should be positive, got {rate}")
+    if rate > MAX_RATE_HZ:
+        raise ReaderError(
+            f"{p}: line 3: {rate_key} {rate:g} Hz is not a capture rate (believed: at most "
+            f"{MAX_RATE_HZ:g} Hz)"
+        )
 
     label_cells = _cells(head[3])
     if [c.strip().lower() for c in label_cells[:2]] != ["frame#", "time"]:
@@ -477,12 +490,20 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
 
     unseen = ~np.isfinite(xyz)  # empty cells (NaN) and inf, as the C3D reader reads them
     infinite = np.isinf(xyz).any(axis=2)
+    far = far_samples(xyz)
     partial = unseen.any(axis=2) & ~unseen.all(axis=2)
     zero = (xyz == 0.0).all(axis=2)
-    missing = unseen.any(axis=2) | zero
+    missing = unseen.any(axis=2) | zero | far
     xyz[missing] = np.nan
     if infinite.any():
         notes.append(f"gaps: {int(infinite.sum())} samples stored as infinite set to NaN")
+    if far.any():
+        far_names = [labels[i] for i in np.flatnonzero(far.any(axis=0))]
+        notes.append(
+            f"positions: {int(far.sum())} samples of {listing(far_names)} lie beyond "
+            f"{FARTHEST_FILE_UNITS:g} file units from the origin, no place in a capture "
+            "volume in any unit; set to NaN"
+        )
     if partial.any():
         notes.append(f"gaps: {int(partial.sum())} samples with only some coordinates set to NaN")
     if zero.any():

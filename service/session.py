@@ -84,7 +84,7 @@ from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrat
 from solver.errors import BadInputError, SkeletonFileError, SolverError
 from solver.humanoid import HumanoidMap, NotHumanoidError, map_humanoid
 from solver.pose import PoseFrame
-from solver.preprocess import UNLABELLED
+from solver.preprocess import MAX_RATE_HZ, UNLABELLED
 from solver.rotations import matrix_from_quat
 from solver.skeleton import Skeleton
 
@@ -106,9 +106,6 @@ __all__ = [
 
 #: Name of the locked skeleton inside the state directory.
 STATE_FILE = "skeleton.json"
-MAX_RATE_HZ = 20_000.0
-"""A frame rate above this in a markers frame is not believed (the session's own rate is
-kept): optical systems reach a few kHz at reduced resolution."""
 CALIBRATION_RATE_HZ = 500.0
 """Frames arriving faster than this are decimated for the calibration (see
 ``_start_calibrator``)."""
@@ -1221,7 +1218,7 @@ class Session:
             skel.save(path)
         except OSError as exc:
             # the message, not str(exc): that names the temporary file of the atomic write
-            why = exc.strerror or type(exc).__name__
+            why = exc.strerror or str(exc) or type(exc).__name__
             raise CommandError(f"cannot save the skeleton to {path}: {why}") from exc
         return {"path": str(path), "skel": skel.id, "sver": skel.skeleton_version}
 

@@ -209,6 +209,11 @@ def fit_with_report(
     """:func:`fit_skeleton`, also returning the :class:`FitReport`."""
     settings = settings or FitSettings()
     progress = progress or _noop
+    if labels is not None and not isinstance(labels, str | bytes | Sequence):
+        try:  # a generator would be used up by the checks: a bare IndexError came out
+            labels = list(labels)
+        except TypeError:
+            pass  # not iterable: validate_markers says what labels must be
     X = validate_markers(markers, rate, labels)
     labels = list(labels) if labels is not None else [f"M{i:03d}" for i in range(X.shape[1])]
     report = FitReport(n_frames=X.shape[0], rate=float(rate))

@@ -27,14 +27,25 @@ MIN_SECONDS = 2.0
 MIN_FRAMES = 60
 
 
+MAX_RATE_HZ = 20_000.0
+"""Fastest frame rate believed: optical systems reach a few kHz at reduced resolution. A
+rate of 1e9 Hz (a header field written as nanoseconds) had been believed, and the fit
+then blamed the take: "720 frames (0.00 s) are too few", or asked for 90 TiB."""
+
+
 def check_rate(rate: object) -> float:
     """The frame rate as a float; any real number type (rates read from file headers are
-    often numpy scalars), finite and positive."""
+    often numpy scalars), finite, positive and at most :data:`MAX_RATE_HZ`."""
     if isinstance(rate, bool) or not isinstance(rate, numbers.Real):
         raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
     r = float(rate)
     if not (np.isfinite(r) and r > 0):
         raise BadInputError(f"frame rate must be a positive number of Hz, got {rate!r}")
+    if r > MAX_RATE_HZ:
+        raise BadInputError(
+            f"frame rate {r:g} Hz is not a capture rate (optical systems run at most a few "
+            f"kHz; at most {MAX_RATE_HZ:g} Hz is believed): check the take's rate"
+        )
     return r
 
 
@@ -53,6 +64,12 @@ def check_labels(labels: Sequence[object]) -> list[str]:
             f"marker labels must be unique; used for more than one column: {twice[:5]}"
         )
     return out
+
+
+FARTHEST_M = 10_000.0
+"""A sample farther than this from the origin (metres) is no position in a capture volume,
+in any unit a take could be in: one marker at 1e30 among good ones had been called
+millimetres ("divide by 1000")."""
 
 
 def validate_markers(markers: object, rate: float, labels: object = None) -> Array:
@@ -88,6 +105,16 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
     seen = np.all(np.isfinite(X), axis=2)
     if not seen.any():
         raise BadInputError("no marker is ever seen in this take (all samples missing)")
+    far = seen & (np.abs(np.where(seen[..., None], X, 0.0)).max(axis=2) > FARTHEST_M)
+    if far.any():
+        cols = np.flatnonzero(far.any(axis=0))
+        names = [str(labels[j]) if labels is not None else f"column {j}" for j in cols[:5]]
+        raise BadInputError(
+            f"{int(far.sum())} samples of {len(cols)} markers ({', '.join(names)}"
+            f"{' ...' if len(cols) > 5 else ''}) lie more than {FARTHEST_M:g} m from the "
+            f"origin (up to {float(np.abs(X[far]).max()):.3g}): no capture volume is that "
+            "large; positions must be in metres, NaN where not seen"
+        )
     X[~seen] = np.nan
     # Units: a capture volume spans metres. Per-frame extents of thousands of "metres" are
     # millimetres; extents of a few thousandths are kilometres or a broken export.
@@ -103,7 +130,7 @@ def validate_markers(markers: object, rate: float, labels: object = None) -> Arr
         )
     if np.isfinite(spread) and M >= 3 and spread < 0.01:
         raise BadInputError(
-            f"markers span only {spread * 1000:.2f} mm per frame: check the units "
+            f"markers span only {spread * 1000:.3g} mm per frame: check the units "
             "(positions must be in metres) or whether the export is broken"
         )
     return X

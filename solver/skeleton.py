@@ -38,6 +38,7 @@ from solver.rotations import matrix_from_quat
 
 FORMAT = "bonestream.skeleton"
 VERSION = 1
+NATIVE_AXES = "right-handed, z-up"  # the world frame of every skeleton file
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -232,7 +233,7 @@ class Skeleton:
             "id": self.id,
             "skeleton_version": self.skeleton_version,
             "units": "m",
-            "axes": "right-handed, z-up",
+            "axes": NATIVE_AXES,
             "quaternion_order": "xyzw",
             "rest_pose": {
                 "frame": self.rest_frame,
@@ -296,6 +297,16 @@ class Skeleton:
             )
         if doc.get("units", "m") != "m":
             raise SkeletonFileError(f"skeleton units must be 'm', got {doc.get('units')!r}")
+        # A document converted for a consumer (solver.axes.convert_skeleton_doc, what the
+        # service publishes under --axes) has other axes or quaternions: loaded as native
+        # it had solved rotations 90-160 deg off without a word.
+        for key, native in (("axes", NATIVE_AXES), ("quaternion_order", "xyzw")):
+            if key in doc and doc[key] != native:
+                raise SkeletonFileError(
+                    f"skeleton {key} {doc[key]!r} is not the native {native!r}: this "
+                    "document was converted for a consumer (an --axes preset); load the "
+                    "native skeleton (bonestream fit --out, or the service's save)"
+                )
         try:
             bodies = tuple(
                 Body(
@@ -361,7 +372,11 @@ class Skeleton:
             )
         except SkeletonFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        except KeyError as exc:
+            raise SkeletonFileError(
+                f"malformed skeleton document: the field {exc.args[0]!r} is missing"
+            ) from exc
+        except (TypeError, ValueError, AttributeError) as exc:
             raise SkeletonFileError(f"malformed skeleton document: {exc!r}") from exc
 
     def to_json(self) -> str:
@@ -410,7 +425,10 @@ class Skeleton:
             raise SkeletonFileError(f"cannot read skeleton file {path}: {exc}") from exc
         except UnicodeDecodeError as exc:
             raise SkeletonFileError(f"skeleton file {path} is not UTF-8 text") from exc
-        return cls.from_json(text)
+        try:
+            return cls.from_json(text)
+        except SkeletonFileError as exc:  # which file: a service loads on command
+            raise SkeletonFileError(f"{path}: {exc}") from exc
 
     def with_version(self, skeleton_version: int, skeleton_id: str | None = None) -> Skeleton:
         """A copy with another version/id (the service bumps it on every recalibration)."""

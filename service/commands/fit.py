@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 from service.commands.files import check_output, say_notes
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, FitSettings, fit_with_report
+from solver.errors import SolverError
 from solver.humanoid import NotHumanoidError, map_humanoid
 from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
@@ -122,14 +124,29 @@ def _grouped(why_of: dict[str, str], show: int = 6) -> str:
     return ", ".join(parts)
 
 
+def _distinct(outputs: dict[str, Path]) -> None:
+    """Refuse two outputs on one file: ``--report X --out X`` had written the report over
+    the skeleton and said "skeleton written"."""
+    from service.cli import CliError
+
+    seen: dict[Path, str] = {}
+    for flag, path in outputs.items():
+        key = path.resolve()
+        if key in seen:
+            raise CliError(f"{seen[key]} and {flag} are the same file ({path}): give each its own")
+        seen[key] = flag
+
+
 def run(args: argparse.Namespace) -> int:
     from replay_tools.take import load_take
 
     out = check_output(args.out, (".json",), "--out")
+    outputs = {"--out": out}
     if args.report:
-        check_output(args.report, (".json",), "--report")
+        outputs["--report"] = check_output(args.report, (".json",), "--report")
     if getattr(args, "solve", None):
-        check_output(args.solve, (".npz", ".csv"), "--solve")
+        outputs["--solve"] = check_output(args.solve, (".npz", ".csv"), "--solve")
+    _distinct(outputs)
     take = load_take(args.recording)
     bar = ProgressBar()
     bar.stage("reading", 0.0)
@@ -137,9 +154,17 @@ def run(args: argparse.Namespace) -> int:
         use_unlabelled=bool(getattr(args, "use_unlabelled", False)),
         keep_noisy=bool(getattr(args, "keep_noisy", False)),
     )
-    skel, report = fit_with_report(
-        take.markers, take.rate, take.labels, settings=settings, progress=bar.stage
-    )
+    try:
+        skel, report = fit_with_report(
+            take.markers, take.rate, take.labels, settings=settings, progress=bar.stage
+        )
+    except SolverError as exc:
+        # what the reader noted (units inferred, a rate the header disagrees with, gaps)
+        # is often the reason; and the message names the take it is about
+        if take.notes:
+            print(f"read {args.recording}:", file=sys.stderr)
+            say_notes(take.notes, lambda line: print(line, file=sys.stderr))
+        raise SolverError(f"{args.recording}: {exc}") from exc
     skel.save(out)
     doc: dict[str, Any] = report.to_dict()
     doc["source"] = str(args.recording)

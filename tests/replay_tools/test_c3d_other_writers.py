@@ -250,3 +250,42 @@ def test_real_files_read_without_ezc3d_give_the_same_take(
             np.testing.assert_array_equal(ours.extra_points[k], v, err_msg=k)
         assert ours.notes[0].startswith("read without ezc3d, which is told not to")
         assert ours.notes[1:] == theirs.notes, path.name
+
+
+def test_rates_no_capture_has_are_not_believed(
+    tmp_path: Path, walk: tuple[np.ndarray, list[str]]
+) -> None:
+    """POINT:RATE 1e9 Hz had been believed (and the fit then called the take too short);
+    a NaN one made ezc3d fail with "vector::_M_default_append". The header's own rate is
+    used where it is one a capture can have, with a note; else a clear error."""
+    from replay_tools.errors import ReaderError
+
+    xyz, labels = walk
+    for rate in (1e9, float("nan")):
+        path = tmp_path / "rate.c3d"
+        c3d_bytes.write(path, xyz * 1000.0, labels, rate, header_rate=120.0)
+        take = read_c3d(path)
+        assert take.rate == 120.0
+        assert any("is not a capture rate; the header's 120 Hz used" in n for n in take.notes)
+        _assert_same(take, xyz, labels, 1e-6)
+        c3d_bytes.write(path, xyz * 1000.0, labels, rate)
+        with pytest.raises(ReaderError, match="no frame rate a capture could have"):
+            read_c3d(path)
+
+
+def test_positions_no_capture_volume_holds_are_not_seen(
+    tmp_path: Path, walk: tuple[np.ndarray, list[str]]
+) -> None:
+    """One marker at 1e30 among good ones had been taken for a unit problem ("declared
+    units 'mm' give a marker spread of 1.73e+27 m"), and a take of such markers merged
+    into one "duplicate": those samples are not seen, and a note names the marker."""
+    xyz, labels = walk
+    far = xyz.copy()
+    far[:, 4] = 1e27  # metres: 1e30 in the file's mm
+    path = tmp_path / "far.c3d"
+    c3d_bytes.write(path, far * 1000.0, labels, 120.0)
+    take = read_c3d(path)
+    assert labels[4] not in take.labels  # never seen once those samples are gone
+    keep = [j for j in range(len(labels)) if j != 4]
+    _assert_same(take, xyz[:, keep], [labels[j] for j in keep], 1e-6)
+    assert any(n.startswith("positions:") and labels[4] in n for n in take.notes), take.notes

@@ -124,6 +124,21 @@ def test_coordinate_line_without_its_frame_and_time_cells(tmp_path: Path, lead: 
     np.testing.assert_allclose(read_trc(path).markers, xyz, atol=1e-6)
 
 
+def test_a_rate_or_unit_no_capture_has_is_named(tmp_path: Path) -> None:
+    """DataRate 1e9 had been believed; Units "km" was called "not a length unit"."""
+    xyz = _walk(300, 4)
+    path = tmp_path / "r.trc"
+    write_trc(path, xyz, ["A", "B", "C", "D"], 1e4)
+    text = path.read_text().replace("10000\t10000", "1000000000\t1000000000", 1)
+    path.write_text(text)
+    with pytest.raises(ReaderError, match=r"DataRate 1e\+09 Hz is not a capture rate"):
+        read_trc(path)
+    write_trc(path, xyz, ["A", "B", "C", "D"], 100.0)
+    path.write_text(path.read_text().replace("\tmm\t", "\tkm\t", 1))
+    take = read_trc(path)
+    assert any("'km' are not a unit this reader knows (cm, ft, in, m, mm)" in n for n in take.notes)
+
+
 def test_load_take_dispatches_trc(tmp_path: Path) -> None:
     path = tmp_path / "x.trc"
     write_trc(path, _walk(5, 2), ["A", "B"], 50.0)

@@ -88,6 +88,46 @@ def test_export_bvh_refuses_poses_of_another_take(chain_c3d, tmp_path, capsys) -
     assert "Frame Time: 0.01000000" in bvh.read_text()
 
 
+def test_fit_refuses_two_outputs_on_one_file(chain_c3d, tmp_path, capsys) -> None:
+    """``--report X --out X`` had written the report over the skeleton, then said
+    "skeleton written to X" (an outside audit). Refused before any work, X untouched."""
+    same = tmp_path / "same.json"
+    same.write_text("{}")
+    for flags in (["--report", str(same)], ["--report", str(tmp_path / "." / "same.json")]):
+        assert main(["fit", str(chain_c3d), "--out", str(same), *flags]) == 2
+        assert "--out and --report are the same file" in capsys.readouterr().err
+    assert same.read_text() == "{}"
+
+
+def test_a_failed_fit_names_its_file_and_what_the_reader_noted(tmp_path, capsys) -> None:
+    """The reader's notes (a unit inferred, a rate the header disagrees with) often say
+    why a fit fails, and had gone unsaid on failure; the solver's message did not name
+    the file."""
+    still = tmp_path / "still.c3d"
+    assert main(["synth", "still", "--out", str(still), "--duration", "8"]) == 0
+    capsys.readouterr()
+    assert main(["fit", str(still), "--out", str(tmp_path / "s.json")]) == 1
+    err = capsys.readouterr().err
+    assert f"read {still}:" in err and "units:" in err, err
+    assert f"bonestream fit: error: {still}: " in err
+
+
+def test_export_bvh_says_a_file_is_no_poses_file_without_numpys_advice(
+    chain_c3d, tmp_path, capsys
+) -> None:
+    """numpy's message for a file that is no .npz says to load it with pickles allowed:
+    not advice to pass on."""
+    skel = tmp_path / "s.json"
+    assert main(["fit", str(chain_c3d), "--out", str(skel)]) == 0
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not an npz at all")
+    capsys.readouterr()
+    args = ["export-bvh", str(chain_c3d), "--skeleton", str(skel), "--poses", str(junk)]
+    assert main([*args, "--out", str(tmp_path / "x.bvh")]) == 1
+    err = capsys.readouterr().err
+    assert "not a bonestream poses file" in err and "allow_pickle" not in err, err
+
+
 @pytest.mark.parametrize(
     ("content", "words"),
     [(b"", "empty"), (b"not a c3d file at all" * 10, "")],

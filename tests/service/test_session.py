@@ -596,6 +596,16 @@ def test_result_of_a_replaced_calibrator_is_ignored(take, skeleton) -> None:  # 
 # ---------------------------------------------------------------------- tracking, files
 
 
+def test_save_into_a_missing_directory_says_so(skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """The reply had said only "FileNotFoundError"."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    reply = s.receive_command(cmd("save", path=str(tmp_path / "nodir" / "s.json")))
+    assert not reply.ok and "does not exist" in (reply.error or ""), reply.error
+
+
 def test_load_tracks_save_round_trips_and_state_dir_resumes(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     src = tmp_path / "fitted.json"
     skeleton.save(src)

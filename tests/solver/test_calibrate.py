@@ -7,11 +7,13 @@ being hidden; they turn into failures of the xfail (XPASS is reported) once reac
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from replay_tools.synth import make_case
-from solver.calibrate import IncrementalCalibrator, fit_with_report
+from solver.calibrate import IncrementalCalibrator, fit_skeleton, fit_with_report
 from solver.errors import BadInputError, NotIdentifiableError, SkeletonFileError, TooFewFramesError
 from solver.skeleton import Skeleton
 from tests.solver.truth_match import fit_case, match
@@ -754,6 +756,51 @@ def test_bad_input_is_named(markers, err, words) -> None:
     with pytest.raises(err) as info:
         fit_with_report(markers, 120.0)
     assert words in str(info.value)
+
+
+def test_bad_input_found_by_an_outside_audit_is_named() -> None:
+    """A rate of 1e9 Hz had been believed (the fit then called 720 frames too few; the
+    calibrator asked for 90 TiB); one marker at 1e30 m had been called millimetres;
+    labels given as a generator were used up by the checks (a bare IndexError)."""
+    synth = make_case("chain", seed=0, duration=4.0)
+    X, rate, labels = synth.take.markers, synth.take.rate, list(synth.take.labels)
+    for call in (
+        lambda: fit_with_report(X, 1e9, labels),
+        lambda: IncrementalCalibrator(labels, 1e9),
+    ):
+        with pytest.raises(BadInputError, match="1e\\+09 Hz is not a capture rate"):
+            call()
+    far = X.copy()
+    far[:, 3] = 1e30
+    with pytest.raises(BadInputError) as info:
+        fit_with_report(far, rate, labels)
+    assert labels[3] in str(info.value) and "10000 m from the origin" in str(info.value)
+    skel, _ = fit_with_report(X, rate, (lab for lab in labels))
+    assert set(skel.marker_labels) <= set(labels) and len(skel.bodies) == 3
+
+
+def test_a_skeleton_converted_for_a_consumer_is_not_loaded_as_native(tmp_path) -> None:
+    """What the service publishes under ``--axes yup`` (or a quaternion order other than
+    x y z w) had loaded as native, and solved rotations 90-160 deg off without a word."""
+    from solver.axes import convert_skeleton_doc
+
+    synth = make_case("chain", seed=0, duration=10.0)
+    skel = fit_skeleton(synth.take.markers, synth.take.rate, synth.take.labels)
+    native = skel.to_dict()
+    assert Skeleton.from_dict(convert_skeleton_doc(native, "native")).bodies == skel.bodies
+    for doc, words in (
+        (convert_skeleton_doc(native, "yup"), "skeleton axes 'right-handed, Y up"),
+        ({**native, "quaternion_order": "wxyz"}, "quaternion_order 'wxyz'"),
+    ):
+        with pytest.raises(SkeletonFileError, match=words):
+            Skeleton.from_dict(doc)
+    path = tmp_path / "yup.json"
+    path.write_text(json.dumps(convert_skeleton_doc(native, "yup")))
+    with pytest.raises(SkeletonFileError, match=str(path)):  # which file it is about
+        Skeleton.load(path)
+    del native["bodies"]
+    with pytest.raises(SkeletonFileError, match="the field 'bodies' is missing"):
+        Skeleton.from_dict(native)
 
 
 def test_never_seen_marker_is_set_aside() -> None:
