@@ -29,7 +29,9 @@ What real files do, and what the reader does about it (each is recorded in ``Tak
   (:mod:`replay_tools.up_axis`: the floor, or the tallest axis of a static trial).
 
 ezc3d silently reads a truncated file as a shorter take and may crash on garbage, so the
-header is checked by hand before ezc3d sees the file.
+header is checked by hand before ezc3d sees the file; files ezc3d crashes on, misreads or
+refuses, and the frames of a take past its 16-bit frame counter, are read by
+:mod:`replay_tools.c3d_raw` instead (with a note).
 """
 
 from __future__ import annotations
