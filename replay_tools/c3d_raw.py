@@ -32,19 +32,14 @@ from numpy.typing import NDArray
 from replay_tools.errors import ReaderError
 
 __all__ = [
-    "BLOCK",
     "MAX_HEADER_FRAME",
-    "NUMERIC_PARAMS",
     "PADDED",
     "FrameCount",
-    "ParamRecord",
     "RawHeader",
     "check_header",
     "ezc3d_like",
     "ezc3d_unsafe",
     "frame_count",
-    "param_values",
-    "point_scale",
     "read_point_block",
 ]
 
@@ -58,7 +53,8 @@ MAX_HEADER_FRAME = 65535  # header frame numbers are uint16: longer takes satura
 
 @dataclass(frozen=True)
 class RawHeader:
-    """The few header words needed to validate a file before parsing it."""
+    """The header's words and every parameter record, decoded and checked against the
+    file before ezc3d may see it."""
 
     n_points: int
     n_analog_words: int  # analog samples per 3D frame (channels x subframes)
@@ -380,20 +376,6 @@ def _floats(raw: bytes, processor: int) -> NDArray[np.float32]:
         halves = np.frombuffer(raw, dtype="<u2").reshape(-1, 2)[:, ::-1].copy()
         return halves.view("<f4").ravel() / np.float32(4.0)
     return np.frombuffer(raw, dtype="<f4")
-
-
-def param_values(header: RawHeader, group: str, name: str) -> list[Any] | None:
-    """A parameter's values with its continuations (``LABELS2`` ...), None when absent."""
-    rec = header.params.get((group, name))
-    if rec is None:
-        return None
-    values = list(np.ravel(rec.value)) if rec.kind != -1 else list(rec.value)
-    i = 2
-    while (group, f"{name}{i}") in header.params:
-        more = header.params[(group, f"{name}{i}")]
-        values.extend(np.ravel(more.value) if more.kind != -1 else more.value)
-        i += 1
-    return values
 
 
 def ezc3d_like(header: RawHeader) -> dict[str, dict[str, dict[str, Any]]]:

@@ -66,10 +66,11 @@ def check_labels(labels: Sequence[object]) -> list[str]:
     return out
 
 
-FARTHEST_M = 10_000.0
-"""A sample farther than this from the origin (metres) is no position in a capture volume,
-in any unit a take could be in: one marker at 1e30 among good ones had been called
-millimetres ("divide by 1000")."""
+FARTHEST_M = 1e6
+"""A sample farther than this from the origin is no position in a capture volume, in any
+unit a take could be in (1000 km in metres, 1 km in millimetres, which the unit check then
+names): one marker at 1e30 among good ones had been called millimetres ("divide by
+1000")."""
 
 
 def validate_markers(markers: object, rate: float, labels: object = None) -> Array:

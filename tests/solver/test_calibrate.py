@@ -774,7 +774,7 @@ def test_bad_input_found_by_an_outside_audit_is_named() -> None:
     far[:, 3] = 1e30
     with pytest.raises(BadInputError) as info:
         fit_with_report(far, rate, labels)
-    assert labels[3] in str(info.value) and "10000 m from the origin" in str(info.value)
+    assert labels[3] in str(info.value) and "1e+06 m from the origin" in str(info.value)
     skel, _ = fit_with_report(X, rate, (lab for lab in labels))
     assert set(skel.marker_labels) <= set(labels) and len(skel.bodies) == 3
 
