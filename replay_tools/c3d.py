@@ -645,12 +645,8 @@ def read_c3d(path: str | os.PathLike[str]) -> Take:
         "non-finite": int(inf[:, is_marker].sum()),
         f"beyond {FARTHEST_FILE_UNITS:g} file units": int(far[:, is_marker].sum()),
     }
-    if far[:, ~kinetic].any():  # every such point, also those it leaves never seen
-        names = [labels[i] for i in np.flatnonzero(~kinetic & far.any(axis=0))]
-        notes.append(
-            f"positions: samples of {listing(names)} lie beyond {FARTHEST_FILE_UNITS:g} file "
-            "units from the origin, no place in a capture volume in any unit; not seen"
-        )
+    positional = np.flatnonzero(~kinetic)  # every such point, also those left never seen
+    notes += far_note(far[:, positional], [labels[i] for i in positional])
     if m_missing.any():
         how = ", ".join(f"{n} {k}" for k, n in counts.items() if n)
         notes.append(
@@ -703,6 +699,18 @@ FARTHEST_FILE_UNITS = 1e8
 """A coordinate past this, in the file's units, is no position (100 km in mm, 100 m in
 micrometres): one marker at 1e30 among good ones had been taken for a unit problem, and a
 take of such markers merged into one "duplicate" trajectory. Such samples are not seen."""
+
+
+def far_note(far: NDArray[np.bool_], labels: Sequence[str]) -> list[str]:
+    """The note naming the points of ``far`` (:func:`far_samples`), if any."""
+    if not far.any():
+        return []
+    names = [labels[int(i)] for i in np.flatnonzero(far.any(axis=0))]
+    return [
+        f"positions: {int(far.sum())} samples of {listing(names)} lie beyond "
+        f"{FARTHEST_FILE_UNITS:g} file units from the origin, no place in a capture volume "
+        "in any unit; not seen"
+    ]
 
 
 def far_samples(xyz: NDArray[np.float64]) -> NDArray[np.bool_]:

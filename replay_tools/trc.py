@@ -51,8 +51,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from replay_tools.atomic import atomic_write_bytes
 from replay_tools.c3d import (
-    FARTHEST_FILE_UNITS,
     classify_points,
+    far_note,
     far_samples,
     listing,
     resolve_length_scale,
@@ -497,13 +497,7 @@ def read_trc(path: str | os.PathLike[str]) -> Take:
     xyz[missing] = np.nan
     if infinite.any():
         notes.append(f"gaps: {int(infinite.sum())} samples stored as infinite set to NaN")
-    if far.any():
-        far_names = [labels[i] for i in np.flatnonzero(far.any(axis=0))]
-        notes.append(
-            f"positions: {int(far.sum())} samples of {listing(far_names)} lie beyond "
-            f"{FARTHEST_FILE_UNITS:g} file units from the origin, no place in a capture "
-            "volume in any unit; set to NaN"
-        )
+    notes += far_note(far, labels)
     if partial.any():
         notes.append(f"gaps: {int(partial.sum())} samples with only some coordinates set to NaN")
     if zero.any():

@@ -378,10 +378,9 @@ class Session:
         self._cal_rows = 0  # rows this calibration's timeline got, and how many were gaps
         self._cal_gaps = 0
         self._label_maps: dict[tuple[str, ...], _LabelMap] = {}
-        self._pending: collections.deque[NDArray[np.float64]] = collections.deque()
-        # rows of motion (MOTION_MIN_SEEN): pending, in the calibrator, since the last refit
-        self._pending_motion = 0
-        self._motion_rows = 0
+        # rows held back for the calibrator, each with whether it is motion (MOTION_MIN_SEEN)
+        self._pending: collections.deque[tuple[NDArray[np.float64], bool]] = collections.deque()
+        self._motion_rows = 0  # rows of motion in the calibrator
         self._flushed_since_refit = 0
         self._token = 0
         self._running: RefitRequest | None = None
@@ -715,7 +714,7 @@ class Session:
         )
         self._label_maps.clear()
         self._pending.clear()
-        self._pending_motion = self._motion_rows = 0
+        self._motion_rows = 0
         self._flushed_since_refit = 0
         self._fit = None
         self._cal_status = None
@@ -762,17 +761,16 @@ class Session:
             return  # decimated out (a source faster than CALIBRATION_RATE_HZ)
         row = self._to_cal_order(msg)
         if missing:  # numbered but never received: not seen (module docstring)
-            self._pending.extend(itertools.repeat(np.full(row.shape, np.nan), missing))
+            self._pending.extend(itertools.repeat((np.full(row.shape, np.nan), False), missing))
             self.counters["missing_frames"] += missing
             self._cal_gaps += missing
         self._cal_rows += missing + 1
-        self._pending.append(row)
-        self._pending_motion += int(np.count_nonzero(~np.isnan(row[:, 0])) >= MOTION_MIN_SEEN)
+        moving = int(np.count_nonzero(~np.isnan(row[:, 0]))) >= MOTION_MIN_SEEN
+        self._pending.append((row, moving))
         cap = max(1, int(self.settings.window_s * self._cal.rate))
         while len(self._pending) > cap:  # only while a very long refit runs
             self._pending.popleft()
             self.counters["pending_dropped"] += 1
-        self._pending_motion = min(self._pending_motion, len(self._pending))
         if self._running is None and len(self._pending) >= self.settings.chunk_frames:
             self._flush()
             self._maybe_request_refit()
@@ -834,18 +832,18 @@ class Session:
             order = sorted(self._cal_labels, key=self._cal_labels.__getitem__)
             self._cal.add_labels(order[known:])
         n = min(len(self._pending), max(1, FLUSH_PAIR_ROWS // max(width * width, 1)))
-        rows = [self._pending.popleft() for _ in range(n)]
+        taken = [self._pending.popleft() for _ in range(n)]
+        rows = [row for row, _ in taken]
         if all(len(row) == width for row in rows):
             chunk = np.stack(rows)
         else:  # rows from before a new label are narrower: pad them (rare, not per frame)
             chunk = np.full((n, width, 3), np.nan)
             for k, row in enumerate(rows):
                 chunk[k, : len(row)] = row
-        moving = int(np.count_nonzero((~np.isnan(chunk[:, :, 0])).sum(axis=1) >= MOTION_MIN_SEEN))
+        moving = sum(flag for _, flag in taken)
         self._cal.partial_fit(chunk)
         self._flushed_since_refit += moving
         self._motion_rows += moving
-        self._pending_motion = max(0, self._pending_motion - moving)
 
     def _maybe_request_refit(self) -> None:
         cal = self._cal
@@ -1181,7 +1179,7 @@ class Session:
         cal = self._cal
         if cal is None:
             return 0.0
-        return (self._motion_rows + self._pending_motion) / cal.rate
+        return (self._motion_rows + sum(flag for _, flag in self._pending)) / cal.rate
 
     def _no_fit_yet(self) -> str:
         """Why there is no fit to lock, and what to do: the first refit still running
