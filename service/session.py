@@ -77,7 +77,7 @@ from numpy.typing import NDArray
 
 from replay_tools.up_axis import judge_up, to_z_up
 from service import protocol as P
-from service.fit_watch import FitWatch
+from service.fit_watch import FitWatch, MarkerWatch
 from service.states import IllegalCommandError, State, allowed, next_state
 from solver.axes import convert_positions, convert_quaternions, convert_skeleton_doc, get_preset
 from solver.calibrate import CalibrationStatus, FitSettings, IncrementalCalibrator
@@ -358,6 +358,7 @@ class Session:
         self._last_error_ns = 0
         self.last_error = ""
         self._fit_watch = FitWatch(self.settings.rate)
+        self._marker_watch = MarkerWatch(self.settings.rate)
         # set by the shell (it owns the event loop); reported in ``status``
         self.loop_lag_ms: dict[str, float] | None = None
         self._outbox: list[Outgoing] = []
@@ -499,6 +500,9 @@ class Session:
                 extra["tracking_err_m"] = residual
             if self._fit_watch.warning:
                 extra["fit_warning"] = self._fit_watch.warning
+            if self._marker_watch.warning:
+                extra["rejected_markers"] = dict(self._marker_watch.named)
+                extra["marker_warning"] = self._marker_watch.warning
         elif self.state is State.CALIBRATING and st is not None:
             progress = float(min(max(st.progress, 0.0), 1.0))
             missing = {
@@ -923,6 +927,7 @@ class Session:
         self._rest = rest_pose(skel)
         self._reorder.clear()
         self._fit_watch.reset(self._rate)
+        self._marker_watch.reset(skel.marker_labels, self._rate)
 
     def _lock(self, fit: Skeleton, trigger: str, *, keep_version: bool = False) -> None:
         """Start tracking with ``fit``; the caller has checked ``trigger`` is legal."""
@@ -1002,11 +1007,14 @@ class Session:
     def _track(self, msg: P.Markers, now_ns: int) -> None:
         assert self._solver is not None and self.skeleton is not None
         try:
-            pf = self._solver.solve_frame(self._reorder_for(msg.ids)(self._seen(msg)))
+            x = self._reorder_for(msg.ids)(self._seen(msg))
+            pf = self._solver.solve_frame(x)
         except SolverError as exc:
             self.counters["solve_errors"] += 1
             self.last_error = f"frame {msg.frame}: {exc}"
             return
+        seen: NDArray[np.bool_] = np.asarray(np.isfinite(x).all(axis=1), bool)
+        self._marker_watch.add(seen, np.asarray(pf.rejected, bool))
         self._emit_pose(
             msg,
             now_ns,
@@ -1031,7 +1039,10 @@ class Session:
             for m, now in batch:  # isolate the bad frame: one at a time
                 self._track(m, now)
             return
+        seen: NDArray[np.bool_] = np.asarray(np.isfinite(X).all(axis=2), bool)
+        rejected = np.asarray(poses.rejected, bool)
         for k, (m, now) in enumerate(batch):
+            self._marker_watch.add(seen[k], rejected[k])
             self._emit_pose(
                 m,
                 now,

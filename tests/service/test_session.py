@@ -908,6 +908,36 @@ def test_a_performer_who_no_longer_fits_the_skeleton_is_said_to(
     assert "fit_warning" not in extra and extra["tracking_err_m"] < 0.006
 
 
+def test_labels_swapped_for_good_are_named(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Two knee labels swapped for good while tracking: the pose solver rejects both
+    markers and fits the rest, so the median residual barely moves (1.93 -> 1.90 mm
+    measured) and ``fit_warning`` stays silent. Status now names the markers rejected in
+    most of the last 2 s, and stops naming them once the labels are right again; the
+    clean stream names none."""
+    src = tmp_path / "fitted.json"
+    skeleton.save(src)
+    s = Session()
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    for m in frames(take, start=0, n=480, first_number=0):
+        s.receive_frame(m, NOW)
+    extra = s.status_message().extra
+    assert "marker_warning" not in extra and "rejected_markers" not in extra, extra
+    labels = list(take.labels)
+    a, b = labels.index("LKNE"), labels.index("RKNE")
+    labels[a], labels[b] = labels[b], labels[a]
+    swapped = tuple(labels)
+    for m in frames(take, start=480, n=480, first_number=480):
+        s.receive_frame(dataclasses.replace(m, ids=swapped), NOW)
+    extra = s.status_message().extra
+    assert {"LKNE", "RKNE"} <= set(extra["rejected_markers"]), extra
+    assert "LKNE" in extra["marker_warning"] and "swapped" in extra["marker_warning"]
+    assert "fit_warning" not in extra  # the median residual did not tell
+    for m in frames(take, start=960, n=480, first_number=960):
+        s.receive_frame(m, NOW)
+    extra = s.status_message().extra
+    assert "marker_warning" not in extra and "rejected_markers" not in extra, extra
+
+
 def test_bodies_no_pose_has_reached_go_out_at_rest_not_nan(take, skeleton, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """PROTOCOL.md allows NaN only in ``err``: right after a ``load``, a frame that shows
     no marker has every body at the skeleton's rest pose (finite, unit quaternions,
