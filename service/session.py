@@ -346,6 +346,7 @@ class Session:
                 "poses",
                 "solve_errors",
                 "unknown_markers_only",
+                "t_src_backwards",
                 "refits",
                 "refit_failures",
                 "pending_dropped",
@@ -357,6 +358,7 @@ class Session:
         )
         self._last_error_ns = 0
         self.last_error = ""
+        self._last_t_src: int | None = None
         self._fit_watch = FitWatch(self.settings.rate)
         self._marker_watch = MarkerWatch(self.settings.rate)
         # set by the shell (it owns the event loop); reported in ``status``
@@ -658,9 +660,28 @@ class Session:
             c["dropped"] += 1
             return None
         c["accepted"] += 1
+        self._check_clock(msg)
         if msg.rate is not None and self._cal is None and msg.rate <= MAX_RATE_HZ:
             self._rate = msg.rate
         return msg
+
+    def _check_clock(self, msg: P.Markers) -> None:
+        """Count and say when ``t_src`` runs backwards while the frame numbers rise.
+
+        Why: PROTOCOL.md orders frames by number, and ``t_src`` is copied into each pose
+        unchanged, so a source clock that jumped back (a capture PC's clock resynced, two
+        sources on one stage) reaches every consumer that syncs by it without a word from
+        here. The frames are kept: the numbering is the order.
+        """
+        last, self._last_t_src = self._last_t_src, msg.t_src
+        if last is None or msg.t_src >= last:
+            return
+        self.counters["t_src_backwards"] += 1
+        self.last_error = (
+            f"frame {msg.frame}: t_src went back {(last - msg.t_src) / 1e6:.1f} ms while "
+            "frame numbers rose: the source clock jumped? (frames kept, in number order; "
+            "poses carry t_src as sent)"
+        )
 
     def _accept_number(self, frame: int, rate: float | None, now_ns: int) -> bool:
         if self._newest is None or frame > self._newest:
@@ -695,6 +716,7 @@ class Session:
             self._newest = frame
             self._stale_run = 0
             self._reset_numbering()  # no gap to fill across a restart
+            self._last_t_src = None  # a restarted source restarts its clock too
             return True
         return False
 

@@ -148,6 +148,27 @@ def test_restarted_source_numbering_is_accepted_after_a_while(take) -> None:  # 
     assert s.counters["accepted"] >= 101
 
 
+def test_a_source_clock_running_backwards_is_counted_and_said(take) -> None:  # type: ignore[no-untyped-def]
+    """Frame numbers rising while ``t_src`` goes back 50 ms (a capture PC's clock
+    resynced): the frames are kept in number order, as PROTOCOL.md orders them, and
+    poses carry ``t_src`` as sent, so a consumer syncing by it meets the jump; status now
+    counts it and says so in ``last_error``. A steady stream and a restarted source
+    (numbers and clock from zero again) count nothing."""
+    s = Session()
+    for m in frames(take, n=100, first_number=1000):
+        s.receive_frame(m, NOW)
+    assert s.counters["t_src_backwards"] == 0
+    for m in frames(take, n=30, first_number=0):  # a take replayed from its start
+        s.receive_frame(m, NOW)
+    assert s.counters["t_src_backwards"] == 0
+    back = next(frames(take, start=30, n=1, first_number=30))
+    jumped = dataclasses.replace(back, t_src=round(29 / take.rate * 1e9) - 50_000_000)
+    s.receive_frame(jumped, NOW)
+    assert s.counters["accepted"] == 131 and s.counters["dropped"] == 0
+    assert s.status_message().counters["t_src_backwards"] == 1
+    assert "t_src went back" in s.status_message().extra["last_error"]
+
+
 def test_numbering_restarted_far_back_is_accepted_at_once(take) -> None:  # type: ignore[no-untyped-def]
     """A take replayed from its start: its first frame is seconds older than the newest,
     which no late frame is. The session takes it at once, so no pose is lost."""
