@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from service.commands.files import check_output, say_notes
 from service.commands.progress import ProgressBar
 from solver.calibrate import FitReport, FitSettings, fit_with_report
@@ -17,6 +19,30 @@ from solver.rigid_skeleton import joint_too_few_markers
 from solver.skeleton import Skeleton
 
 SHORT_TAKE_S = 10.0  # the human range of motion agreed from 12 s prefixes on
+LARGEST_PERSON_M = 3.2
+"""A tree whose markers span more than this at rest is no person: 2.1 m with the arms
+up is 2.8 m. The input check refuses only spans of 50 "metres" and more, so a take in
+feet stored as metres (a 1.75 m performer spans 5.7) fits, bigger than life, and this
+is the place to say so. A crane or a vehicle is as big: a warning, not a refusal."""
+
+
+def size_warnings(skel: Skeleton) -> list[str]:
+    """A warning per tree (performer) whose markers span more than
+    :data:`LARGEST_PERSON_M` at rest: the file's unit is the likelier cause."""
+    P = skel.rest_marker_positions
+    tree = skel.tree_index[skel.marker_body_index]
+    out = []
+    for k in np.unique(tree):  # a loop over trees (performers)
+        pts = P[tree == k]
+        span = float(np.linalg.norm(pts[:, None] - pts[None], axis=2).max())
+        if span > LARGEST_PERSON_M:
+            root = skel.roots[int(k)]
+            out.append(
+                f"warning: the tree of {root} spans {span:.1f} m at rest, taller than any "
+                "person: if it is one, the file's unit is wrong (feet stored as metres "
+                "span 3.3 times a person)"
+            )
+    return out
 
 
 def summary(skel: Skeleton, report: FitReport) -> str:
@@ -33,6 +59,7 @@ def summary(skel: Skeleton, report: FitReport) -> str:
             "moving every joint through its range (bodies and tree from a short take may be "
             "wrong)"
         )
+    lines += size_warnings(skel)
     role = humanoid_roles(skel)
     for b in skel.bodies:
         parent = b.parent or "(root)"

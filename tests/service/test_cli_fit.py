@@ -27,6 +27,7 @@ def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> 
     out = capsys.readouterr()
     assert "3 bodies, 2 joints" in out.out
     assert "warning: only" not in out.out  # 20 s of motion
+    assert "taller than any person" not in out.out  # 1.2 m of rods
     assert "%" in out.err  # the progress bar went to stderr
     skel = Skeleton.load(skel_path)
     doc = json.loads(skel_path.read_text())
@@ -42,6 +43,22 @@ def test_fit_writes_skeleton_report_and_summary(chain_c3d, tmp_path, capsys) -> 
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(skel_path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_a_take_bigger_than_any_person_is_warned_about(tmp_path, capsys) -> None:
+    """A take in feet stored as metres passes the input check (it refuses spans of 50
+    "metres" and more) and fitted 3.28 times too big without a word: a 1.75 m performer
+    became 5.7 m. The summary now says the tree is taller than any person and names the
+    unit as the likely cause."""
+    from replay_tools.c3d import write_c3d
+    from replay_tools.synth import make_case
+
+    take = make_case("human", seed=0, duration=6).take
+    feet = tmp_path / "feet_as_metres.c3d"
+    write_c3d(feet, take.markers * 3.2808, take.labels, take.rate)
+    assert main(["fit", str(feet), "--out", str(tmp_path / "s.json")]) == 0
+    out = capsys.readouterr().out
+    assert "taller than any person" in out and "feet stored as metres" in out, out
 
 
 def test_fit_refuses_an_output_it_cannot_write_before_fitting(chain_c3d, tmp_path, capsys) -> None:
