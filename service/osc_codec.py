@@ -24,8 +24,12 @@ of the project. Messages with addresses other than ``/bonestream/markers`` are s
 :func:`decode_markers_packet` (a capture tool may multiplex other messages on the port);
 :func:`parse_packet` returns them all.
 
-OSC carries ``frame`` as int32 and positions as float32; the OSC encoders refuse a frame
-outside int32 rather than wrap it. ``t_src`` travels as float64 seconds: exact to the
+OSC carries ``frame`` as int32 and positions as float32. A markers frame outside int32 is
+refused by its encoder (the service would take a wrapped number for a restarted source);
+a pose's ``/bonestream/frame`` carries the number's low 32 bits as int32
+(:func:`wrap_int32`), so poses keep going out once a source's numbering passes 2**31-1
+(a counter of milliseconds does within 25 days): refusing them had stopped every body
+message with it. ``t_src`` travels as float64 seconds: exact to the
 nanosecond for source clocks below about 100 days; above that (epoch nanoseconds) it is
 rounded to a few hundred nanoseconds.
 """
@@ -203,6 +207,11 @@ def _int32(x: int, what: str) -> int:
     return x
 
 
+def wrap_int32(x: int) -> int:
+    """``x``'s low 32 bits as a signed int32 (two's complement): 2**31 -> -2**31."""
+    return (x + 2**31) % 2**32 - 2**31
+
+
 def encode_markers_message(m: Markers) -> bytes:
     """One ``/bonestream/markers`` datagram for a markers frame (float32 positions).
 
@@ -291,7 +300,7 @@ def encode_pose_packets(
         raise ValueError(f"{len(body_names)} body names for a pose of {pose.n} bodies")
     vals = np.concatenate([pose.pos, pose.wrot], axis=1).astype(">f4")
     msgs = [_body_prefix(name) + row.tobytes() for name, row in zip(body_names, vals, strict=True)]
-    msgs.append(_FRAME_PREFIX + struct.pack(">i", _int32(pose.frame, "frame")))
+    msgs.append(_FRAME_PREFIX + struct.pack(">i", wrap_int32(pose.frame)))
     return _bundles_fast(msgs, max_bytes)
 
 
@@ -309,7 +318,7 @@ def encode_pose_packets_reference(
             b.add_arg(v, f)
         msgs.append(b.build())
     fb = OscMessageBuilder(address=FRAME_ADDRESS)
-    fb.add_arg(_int32(pose.frame, "frame"), OscMessageBuilder.ARG_TYPE_INT)
+    fb.add_arg(wrap_int32(pose.frame), OscMessageBuilder.ARG_TYPE_INT)
     msgs.append(fb.build())
     return _bundles(msgs, max_bytes)
 

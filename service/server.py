@@ -69,6 +69,13 @@ __all__ = ["Server", "run_server"]
 
 log = logging.getLogger("bonestream.serve")
 
+WILL_SEQ = 2**53 - 1
+"""The MQTT last will's ``seq``. The broker sends the will when the service is gone, with
+the payload it was given at connect time, so no count of the messages sent before it can
+be in it. With 0 (until 2026-12-25) it repeated the first status's ``seq``, and a consumer
+that drops a ``seq`` it has already seen dropped the news that the service went away.
+This is above any ``seq`` a run reaches, and an exact integer in JavaScript too."""
+
 _MQTT_BACKOFF_START_S = 0.5
 _MQTT_BACKOFF_CAP_S = 10.0
 _TICK_S = 0.2
@@ -608,11 +615,12 @@ class Server:
             self.dispatch(self.session.take_outgoing())
 
     # ------------------------------------------------------------------ MQTT
-    def _offline_payload(self, why: str, seq: int = 0) -> bytes:
+    def _offline_payload(self, why: str, seq: int = WILL_SEQ) -> bytes:
         """The ``offline`` status: every field a status carries (rates zero, the counters
         as they stand), so a reader of ``counters``/``rates`` need not special-case it.
-        The last will is registered at connect time, so its counters, ``seq`` (0) and
-        ``t_pub`` are those of the connection, not of the moment it fires."""
+        The last will is registered at connect time, so its counters and ``t_pub`` are
+        those of the connection, not of the moment it fires, and its ``seq`` is
+        :data:`WILL_SEQ`."""
         now = self.session.status_message()
         st = P.Status(
             stage=self.config.stage,

@@ -398,6 +398,13 @@ class Session:
         self._solver: PoseSolverLike | None = None
         self._reorder: dict[tuple[str, ...], Callable[[Any], NDArray[np.float64]]] = {}
         self._sver = 0
+        # The first version this run publishes for a fit of its own: the wall clock's
+        # seconds at start, so that a restarted service (no state dir) never publishes a
+        # different skeleton under a (skel, sver) an earlier run used. Counting from 1
+        # each run, an outside audit saw two runs publish 18 and 3 bodies both as
+        # "default" v1, the second replacing the first as the retained MQTT skeleton: a
+        # consumer that takes a pair it holds for a repeat keeps the wrong document.
+        self._first_sver = int(time.time())
         self._latency = _Latency()
         self._rates = _Rates()
         self._last_status_ns: int | None = None
@@ -955,10 +962,10 @@ class Session:
         """Start tracking with ``fit``; the caller has checked ``trigger`` is legal."""
         new_state = next_state(self.state, trigger)
         if keep_version:
-            self._sver = max(self._sver + 1, fit.skeleton_version)
+            self._sver = max(self._sver + 1, fit.skeleton_version, self._first_sver)
             skel = fit.with_version(self._sver)
         else:
-            self._sver += 1
+            self._sver = max(self._sver + 1, self._first_sver)
             skel = fit.with_version(self._sver, self.settings.skeleton_id or self.settings.stage)
         self._install(skel)  # may raise (solver refuses the skeleton): state unchanged
         self.last_error = ""  # it was about the skeleton or calibration this one replaces

@@ -159,6 +159,9 @@ def test_retained_status_commands_and_last_will(broker: int) -> None:
             proc.wait(10)
             gone = await _next(c, st_topic, lambda s, m: s.state == "offline", timeout=30)
             assert "went away" in gone.get("message")
+            # its seq is no repeat of an earlier status's (it was 0, the first status's):
+            # a consumer that drops seqs it has seen would have dropped the news
+            assert gone.seq > max(seqs), (gone.seq, seqs)
             # a full status: a reader of counters/rates need not special-case it
             assert {"received", "dropped", "malformed"} <= set(gone.counters)
             assert set(gone.rates) >= {"in", "out"} and gone.rates["in"] == 0.0

@@ -205,6 +205,20 @@ def test_pose_bundles_are_split_under_1400_bytes_and_read_back(n: int) -> None:
         assert len(packets) > 1
 
 
+def test_pose_past_int32_frames_still_goes_out_with_the_frame_wrapped() -> None:
+    """A source numbering past 2**31-1 (a millisecond counter does within 25 days): the
+    encoder had refused the whole pose, and the service sent no body message at all once
+    the frame passed int32 (an outside audit: 60 of 120 poses over OSC). The bodies go
+    out as before and ``/bonestream/frame`` carries the number's low 32 bits."""
+    names = ["a", "b"]
+    for frame, sent in ((2**31 - 1, 2**31 - 1), (2**31, -(2**31)), (2**32 + 5, 5), (-1, -1)):
+        pose = _pose(2, frame=frame)
+        packets = O.encode_pose_packets(pose, names)
+        assert packets == O.encode_pose_packets_reference(pose, names)
+        got, bodies = O.decode_pose_packets(packets)
+        assert got == sent and list(bodies) == names
+
+
 def test_body_address_sanitises_reserved_characters() -> None:
     assert O.body_address("thigh_l") == "/bonestream/body/thigh_l"
     assert O.body_address("left arm/upper*") == "/bonestream/body/left_arm_upper_"

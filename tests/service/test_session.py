@@ -593,16 +593,43 @@ def test_lock_takes_the_latest_fit(take, skeleton, tmp_path: Path) -> None:  # t
     assert s.state is State.TRACKING
     out = s.take_outgoing()
     sk = of(P.SkeletonMessage, out)
-    assert sk and sk[0].sver == 1 and sk[0].skel == "default"
+    assert sk and sk[0].skel == "default"
+    first = sk[0].sver  # unique across runs: see test_versions_are_unique_across_runs
+    assert first >= 1
     assert (tmp_path / "skeleton.json").exists()
     assert r.result["already_tracking"] is False
     # Locking again (a client racing the service's own lock on convergence) is answered
     # with the locked skeleton and changes nothing: no new version, no new document.
     again = s.receive_command(cmd("lock"))
     assert again.ok, again.error
-    assert again.result == {"skel": "default", "sver": 1, "already_tracking": True}
+    assert again.result == {"skel": "default", "sver": first, "already_tracking": True}
     assert s.state is State.TRACKING
     assert not of(P.SkeletonMessage, s.take_outgoing())
+
+
+def test_versions_are_unique_across_runs(take, skeleton, tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Two runs of the service without a state dir, one after the other, each lock a fit
+    (here of different performers): counting from 1 each run, an outside audit saw both
+    published as "default" v1, the second replacing the first as the retained MQTT
+    skeleton, and a consumer that takes a (skel, sver) it holds for a repeat keeps the
+    wrong one. A run's first version is now the wall clock's seconds at its start, and
+    within a run versions still go up by one; a loaded file gets a version of this run
+    too."""
+    import service.session as session_module
+
+    versions = []
+    for started in (1_800_000_000.0, 1_800_000_030.0):  # 30 s apart
+        monkeypatch.setattr(session_module.time, "time", lambda t=started: t)
+        s = Session(SessionSettings(min_seconds=1.0))
+        req = feed_until_refit(s, take, 200)
+        s.refit_done(skeleton, req)
+        assert s.receive_command(cmd("lock")).ok
+        versions.append(s.skeleton.skeleton_version)  # type: ignore[union-attr]
+    assert versions == [1_800_000_000, 1_800_000_030], versions
+    src = tmp_path / "v3.json"
+    skeleton.with_version(3).save(src)
+    assert s.receive_command(cmd("load", path=str(src))).ok
+    assert s.skeleton.skeleton_version == 1_800_000_031  # type: ignore[union-attr]
 
 
 def test_result_of_a_replaced_calibrator_is_ignored(take, skeleton) -> None:  # type: ignore[no-untyped-def]
