@@ -1,7 +1,9 @@
 """``bonestream serve`` configuration: a TOML file, then command-line flags over it.
 
-Every flag has a TOML twin with the same name (dashes become underscores), at the top
-level of the file or in a ``[serve]`` table::
+Every flag but ``--config`` and ``-v`` has a TOML twin with the same name (dashes become
+underscores), at the top level of the file or in a ``[serve]`` table (and a few keys,
+``osc_in_host``, ``max_backlog_ms``, ``status_interval``, ``ingest_queue``, ``sndhwm``, have
+no flag)::
 
     stage = "studio-a"
     state_dir = "/var/lib/bonestream"

@@ -60,6 +60,7 @@ import zmq.asyncio
 from service import osc_codec
 from service import protocol as P
 from service.config import ServeConfig
+from service.rate_gate import RateGate
 from service.session import Outgoing, RefitRequest, Session, readable_id, refit_job
 from service.states import State
 from service.vmc import VmcEncoder
@@ -186,10 +187,10 @@ class Server:
         self._osc_out: asyncio.DatagramTransport | None = None
         self._vmc: VmcEncoder | None = None
         self._vmc_for: tuple[str, int] | None = None  # (skeleton id, version) it was built for
-        self._last_vmc = 0.0
+        self._vmc_gate = RateGate(config.vmc_hz)
         self._mqtt_q: asyncio.Queue[tuple[str, bytes, int, bool]] = asyncio.Queue(256)
         self._mqtt_connected = False
-        self._last_mqtt_pose = 0.0
+        self._mqtt_pose_gate = RateGate(config.mqtt_pose_hz)
         self._tasks: list[asyncio.Task[Any]] = []
         self._refits: set[asyncio.Future[Any]] = set()
         # Refits run in one worker *process*, never on the event loop: a refit takes
@@ -466,9 +467,7 @@ class Server:
                     self._osc_out.sendto(pkt, (host, port))
         hz = self.config.mqtt_pose_hz
         if self.config.mqtt and hz > 0:
-            now = time.monotonic()
-            if now - self._last_mqtt_pose >= 1.0 / hz:
-                self._last_mqtt_pose = now
+            if self._mqtt_pose_gate.due(time.monotonic()):
                 self._mqtt_put(
                     P.topic(self.config.stage, "pose"), self._mqtt_encode(pose), 0, False
                 )
@@ -477,10 +476,8 @@ class Server:
         """The pose as VMC bundles (service.vmc), at ``vmc_hz``. The humanoid mapping is
         made once per skeleton; a skeleton that is not a humanoid's is said once, as a
         warning event, and sends nothing."""
-        now = time.monotonic()
-        if now - self._last_vmc < 1.0 / self.config.vmc_hz:
+        if not self._vmc_gate.due(time.monotonic()):
             return
-        self._last_vmc = now
         key = (skel.id, skel.skeleton_version)
         if self._vmc_for != key:
             self._vmc_for = key

@@ -574,6 +574,14 @@ class Session:
                 self.counters["accepted"],
                 self.counters["poses"],
             )
+        if self.state is State.CALIBRATING and self._running is None and self._pending:
+            # A backlog held back during a refit drains here too, not only as new frames
+            # come: a take pushed flat out is all in before the first refit is back, and
+            # its rest had sat in the backlog for good, the calibration waiting at its
+            # first refit's progress (an outside audit: 1 refit, 3000 frames pending, for
+            # a minute). One bounded flush a tick (FLUSH_PAIR_ROWS), then the refit.
+            self._flush()
+            self._maybe_request_refit()
         if self._last_status_ns is None or now_ns - self._last_status_ns >= interval:
             # Never IncrementalCalibrator.status() here: it is seconds of work (see
             # RefitRequest.run); the figures of the last refit are shown instead.

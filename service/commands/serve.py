@@ -44,8 +44,9 @@ def register(subparsers: Any) -> None:
         help="run the live service: ingest markers, self-calibrate, stream poses",
         description=(
             "Ingest live marker frames (ZeroMQ SUB/PULL, OSC), calibrate a skeleton from the "
-            "motion, then publish a pose per frame (ZeroMQ XPUB, OSC, MQTT). Every flag has a "
-            "TOML twin of the same name with underscores; flags override the file. All "
+            "motion, then publish a pose per frame (ZeroMQ XPUB, OSC, MQTT). Every flag but "
+            "--config and -v has a TOML twin of the same name with underscores; flags "
+            "override the file. All "
             "defaults bind 127.0.0.1 only. Use port '*' (ZeroMQ) or 0 (OSC) for a free port; "
             "the bound addresses are printed as a JSON 'ready' line."
         ),

@@ -458,6 +458,28 @@ def test_refit_is_requested_once_and_failure_keeps_calibrating(take) -> None:  #
     assert s.status_message().extra["refit_running"] is True
 
 
+def test_a_backlog_drains_on_ticks_when_the_stream_has_stopped(take) -> None:  # type: ignore[no-untyped-def]
+    """A take pushed flat out is all in before the first refit is back. The backlog held
+    back meanwhile drained only as new frames came, so once the stream had ended it sat
+    there for good: an outside audit saw 1 refit and the calibration waiting for a
+    minute. The periodic tick now drains it, one bounded flush at a time, and then asks
+    for the next refit."""
+    s = Session(SessionSettings(min_seconds=1.0, refit_every_s=0.5))
+    req = feed_until_refit(s, take, 240)
+    for m in frames(take, start=240, n=2160, first_number=240):  # the rest, flat out
+        assert not of(RefitRequest, s.receive_frame(m, NOW))
+    out = s.refit_done(TooFewFramesError("need more"), req)
+    assert not of(RefitRequest, out), "a 53-marker backlog of 2160 rows takes 4 flushes"
+    asked = []
+    for k in range(1, 20):  # no frame comes any more: only the shell's ticks
+        asked += of(RefitRequest, s.tick(NOW + k * 200_000_000))
+        if asked:
+            break
+    assert len(asked) == 1 and k <= 6, k
+    assert not s._pending  # every frame reached the calibrator
+    assert s.counters["pending_dropped"] == 0
+
+
 def test_frames_that_show_nothing_are_not_motion_and_ask_for_no_refit(take) -> None:  # type: ignore[no-untyped-def]
     """Frames with no marker seen (``n`` 0, or every marker NaN) in the middle of a
     calibration: not seconds of motion, no refit. An outside audit sent them after 15 s of
