@@ -77,6 +77,7 @@ from solver.rotations import (
     EYE,
     SKEW9,
     cayley,
+    continue_signs,
     kabsch,
     matrix_from_quat,
     quat_from_matrix,
@@ -1217,6 +1218,15 @@ class PoseSolver:
         """Forget the past: the next frame's prior targets are the rest pose, and a tree
         without markers has no pose to repeat (NaN)."""
         self._state = _State.initial(self._md)
+        self._last_q: dict[str, F64] = {}  # the quaternions last returned (continue_signs)
+
+    def _signed(self, out: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
+        """``out``'s quaternions with signs that do not flip from the frames returned
+        before (:func:`solver.rotations.continue_signs`): a stream and a take both read as
+        one continuous curve per body, which a consumer interpolating them needs."""
+        for key in ("body_rotations", "local_rotations"):
+            out[key], self._last_q[key] = continue_signs(out[key], self._last_q.get(key))
+        return out
 
     @property
     def n_markers(self) -> int:
@@ -1270,6 +1280,7 @@ class PoseSolver:
         """
         x = self._check(_as_float(xyz, "marker positions"), 0)
         o, self._state = _solve_block(self._md, self.settings, x[None], self._state)
+        o = self._signed(o)
         return PoseFrame(
             body_positions=o["body_positions"][0],
             body_rotations=o["body_rotations"][0],
@@ -1315,6 +1326,7 @@ class PoseSolver:
         ch = self.settings.chunk
         for s0 in range(0, T, ch):
             blk, self._state = _solve_block(md, self.settings, x[s0 : s0 + ch], self._state)
+            blk = self._signed(blk)
             for k in _OUT_KEYS:
                 outs[k].append(blk[k])
             if progress is not None:

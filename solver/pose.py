@@ -2,7 +2,9 @@
 
 Both hold plain arrays in the skeleton's order (bodies, joints, markers as listed in the
 :class:`~solver.skeleton.Skeleton`), in the native frame (right-handed, Z up, metres) unless
-``axes`` says otherwise (see :mod:`solver.axes`). Quaternions are ``x y z w`` with ``w >= 0``.
+``axes`` says otherwise (see :mod:`solver.axes`). Quaternions are unit ``x y z w``, each
+body's sign kept from frame to frame (:func:`solver.rotations.continue_signs`; the first
+frame a solver returns has ``w >= 0``).
 
 Rotations, with ``R_b`` the world rotation of body ``b`` (``world_from_body``) and ``R0_b``
 its rest rotation (the skeleton's ``rest_rotation``; the identity for fitted skeletons):

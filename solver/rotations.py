@@ -393,6 +393,43 @@ def quat_from_matrix(r: ArrayLike) -> F64:
     return q.reshape(*lead, 4)
 
 
+def continue_signs(q: ArrayLike, last: ArrayLike | None = None) -> tuple[F64, F64]:
+    """``q`` (T, B, 4) with each body's sign chosen so that it does not flip from one frame
+    to the next (nor from ``last``, (B, 4), the quaternions sent before): (q, each body's
+    last quaternion). The same rotations, as a consumer interpolating them needs.
+
+    Why: a quaternion and its negative are one rotation, and :func:`quat_from_matrix` fixes
+    ``w >= 0`` frame by frame, so a body turned near 180 degrees from its rest alternated
+    between ``q`` and ``-q`` from frame to frame (an outside audit: 145 such pairs on the
+    synthetic human, a 1.3 degree turn where a linear blend of the two had norm 0.01).
+    NaN quaternions (a tree not seen yet) stay NaN; the next finite one follows the last
+    finite one before them.
+    """
+    qa = np.array(q, np.float64)
+    T, B = qa.shape[:2]
+    prev = np.full((B, 4), np.nan) if last is None else np.array(last, np.float64)
+    if T == 0:
+        return qa, prev
+    if T == 1:  # the live path, a frame at a time: 17 us against 37 for the general one
+        q0 = qa[0]
+        with np.errstate(invalid="ignore"):
+            q0[(q0 * prev).sum(axis=1) < 0] *= -1.0
+        return qa, np.where(np.isnan(q0).any(axis=1)[:, None], prev, q0)
+    ok = np.isfinite(qa).all(axis=2)  # (T, B)
+    # each frame's reference: the last finite quaternion before it (``prev`` before any)
+    at = np.where(ok, np.arange(T)[:, None], -1)
+    before = np.concatenate([np.full((1, B), -1), np.maximum.accumulate(at, axis=0)[:-1]])
+    ref = np.where((before >= 0)[..., None], qa[np.maximum(before, 0), np.arange(B)], prev)
+    with np.errstate(invalid="ignore"):
+        neg = ok & (np.einsum("tbi,tbi->tb", qa, ref) < 0)  # NaN compares False
+    # the sign of each frame relative to its reference's: a running product
+    qa *= np.cumprod(np.where(neg, -1.0, 1.0), axis=0)[..., None]
+    seen: NDArray[np.bool_] = np.asarray(ok.any(axis=0), bool)
+    last_at = np.maximum.accumulate(at, axis=0)[-1]
+    out_last = np.where(seen[:, None], qa[np.maximum(last_at, 0), np.arange(B)], prev)
+    return qa, out_last
+
+
 def matrix_from_quat(q: ArrayLike) -> F64:
     """Rotation matrices (..., 3, 3) from quaternions ``x y z w`` (..., 4), normalised first."""
     qa = np.asarray(q, np.float64)

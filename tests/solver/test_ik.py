@@ -57,7 +57,10 @@ def test_noise_free_markers_give_back_the_pose(seed, n_roots, general):
     assert np.nanmax(P.err) < 1e-6
     assert np.all(P.flags == SOLVED_FROM_MARKERS)
     assert not P.rejected.any()
-    assert np.all(P.body_rotations[..., 3] >= 0)
+    # signs kept from frame to frame (a consumer blends them), the first frame w >= 0
+    for q in (P.body_rotations, P.local_rotations):
+        assert np.all(np.einsum("tbi,tbi->tb", q[1:], q[:-1]) >= 0)
+        assert np.all(q[0, :, 3] >= 0)
 
 
 def test_sparse_random_tree_fits_markers_and_flags_single_marker_bodies():

@@ -157,3 +157,37 @@ def test_quaternion_algebra():
     )
     ident = quat_multiply(a.as_quat(), quat_conjugate(a.as_quat()))
     np.testing.assert_allclose(np.abs(ident[:, 3]), 1.0, atol=1e-12)
+
+
+def test_continue_signs_keeps_each_body_on_one_side_through_a_half_turn() -> None:
+    """A body turning through 180 degrees about z: with ``w >= 0`` per frame its
+    quaternion flips sign at the half turn (an outside audit counted 145 such pairs on the
+    synthetic human). ``continue_signs`` keeps the rotations and drops the flips, across a
+    gap of NaN frames and across chunks (a stream solved frame by frame or in blocks)."""
+    from solver.rotations import continue_signs
+
+    ang = np.radians(np.linspace(150, 210, 61))
+    q = np.stack([0 * ang, 0 * ang, np.sin(ang / 2), np.cos(ang / 2)], -1)
+    q = np.where(q[:, 3:4] < 0, -q, q)  # the per-frame convention
+    both = np.stack([q, q], axis=1)
+    both[20:30, 1] = np.nan  # the second body unseen for a while
+    assert (np.einsum("ti,ti->t", q[1:], q[:-1]) < 0).any()  # the flip is there
+    out, last = continue_signs(both)
+    for b in (0, 1):
+        d = np.einsum("ti,ti->t", out[1:, b], out[:-1, b])
+        assert np.nanmin(d) > 0.99
+    assert out[30, 1] @ out[19, 1] > 0.9  # across the gap
+    np.testing.assert_allclose(np.abs(np.einsum("ti,ti->t", out[:, 0], q)), 1.0)
+    assert np.isnan(out[20:30, 1]).all()
+    a, la = continue_signs(both[:33])
+    b, lb = continue_signs(both[33:], la)
+    np.testing.assert_array_equal(np.concatenate([a, b]), out)
+    np.testing.assert_array_equal(lb, last)
+    one, prev = [], None  # frame by frame, as the live service solves
+    for t in range(len(both)):
+        o, prev = continue_signs(both[t : t + 1], prev)
+        one.append(o)
+    np.testing.assert_array_equal(np.concatenate(one), out)
+    np.testing.assert_array_equal(prev, last)
+    empty, kept = continue_signs(both[:0], last)
+    assert empty.shape == (0, 2, 4) and np.array_equal(kept, last)
