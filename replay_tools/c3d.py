@@ -908,10 +908,13 @@ def write_c3d(
         with residual -1, the C3D way every reader understands.
     labels : M unique marker labels.
     rate : frame rate, Hz.
-    first_frame : first frame number as ezc3d and :func:`read_c3d` number it (0-65534; the
-        header stores it as a 16-bit word, plus one). A take of more than 65535 frames also
-        gets ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD``, the 32-bit frame range
-        Vicon writes, as the header and ezc3d's ``POINT:FRAMES`` stop at 65535.
+    first_frame : first frame number as ezc3d and :func:`read_c3d` number it (from 0; the
+        header stores it as a 16-bit word, plus one). A take of more than 65535 frames, or
+        one starting past the header's reach (a live recording numbered on for hours: at
+        120 Hz frame 65535 comes after 9 minutes), also gets
+        ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD``, the 32-bit frame range Vicon
+        writes; the header then starts at frame 1 (``first_frame`` 0), so a reader that
+        knows no TRIAL range still reads every frame.
     extra_points : label -> (T, 3) metres, positional model outputs. They are written after
         the markers and listed in ``POINT:MODELED`` so that :func:`read_c3d` returns them in
         ``extra_points`` again.
@@ -953,8 +956,11 @@ def write_c3d(
         raise ValueError("positions must be finite or NaN (missing); got infinities")
     if not (np.isfinite(rate) and rate > 0):
         raise ValueError(f"rate must be positive, got {rate}")
-    if int(first_frame) != first_frame or not 0 <= first_frame < MAX_HEADER_FRAME:
-        raise ValueError(f"first_frame must be an integer in 0..65534, got {first_frame}")
+    if int(first_frame) != first_frame or not 0 <= first_frame < 2**32 - n_frames:
+        raise ValueError(
+            f"first_frame must be an integer from 0, the take ending before frame 2**32 "
+            f"(C3D's 32-bit TRIAL range), got {first_frame}"
+        )
 
     missing: NDArray[np.bool_] = np.asarray(np.isnan(allxyz).any(axis=2))
     mm = np.where(missing[..., None], 0.0, allxyz * 1000.0)
@@ -976,8 +982,9 @@ def write_c3d(
     c["data"]["points"] = pts
     c["data"]["meta_points"]["residuals"] = np.where(missing, -1.0, 0.0).T[None]
     c["data"]["meta_points"]["camera_masks"] = np.zeros((7, n_all, n_frames), dtype=bool)
-    c["header"]["points"]["first_frame"] = int(first_frame)
-    if n_frames > MAX_HEADER_FRAME:
+    past_header = first_frame >= MAX_HEADER_FRAME
+    c["header"]["points"]["first_frame"] = 0 if past_header else int(first_frame)
+    if n_frames > MAX_HEADER_FRAME or past_header:
         # The header and ezc3d's POINT:FRAMES are 16-bit and stop at 65535: Vicon's TRIAL
         # words (1-based, two unsigned 16-bit words, low first) carry the whole take.
         for name, frame in (

@@ -288,11 +288,14 @@ class RecordingInfo:
     ``complete`` is True when the footer was reached (the writer finished the file);
     ``stopped_at`` is the byte offset of the first incomplete record otherwise.
     ``skipped`` lists complete-looking records that could not be read (bad CRC, garbage).
+    ``damaged`` is True when the scan stopped early in a file that ends with MCAP's closing
+    magic: a finished file damaged at ``stopped_at``, not one whose recorder was killed.
     """
 
     path: str
     complete: bool = False
     stopped_at: int | None = None
+    damaged: bool = False
     topics: dict[str, int] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
@@ -301,6 +304,10 @@ class RecordingInfo:
 def _stream(body: bytes) -> ReadDataStream:
     """mcap's record parsers read from a ReadDataStream; a complete record is in memory."""
     return ReadDataStream(io.BytesIO(body))
+
+
+_KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+_PRIVATE_OPCODES = 0x80  # MCAP leaves 0x80-0xFF to private records
 
 
 def _scan(path: Path, info: RecordingInfo) -> Iterator[tuple[str, int, bytes]]:
@@ -316,20 +323,29 @@ def _scan(path: Path, info: RecordingInfo) -> Iterator[tuple[str, int, bytes]]:
             if len(magic) < len(_MAGIC) and _MAGIC.startswith(magic):
                 raise RecordingError(f"{path}: recording is empty (the recorder wrote nothing)")
             raise RecordingError(f"{path}: not an MCAP file (bad magic bytes)")
+        size = os.fstat(f.fileno()).st_size
+        f.seek(max(size - len(_MAGIC), 0))
+        closed = size >= 2 * len(_MAGIC) and f.read(len(_MAGIC)) == _MAGIC
+        f.seek(len(_MAGIC))
+
+        def stop(offset: int) -> None:
+            info.stopped_at = offset
+            info.damaged = closed  # it has its end: finished, then damaged here
+
         while True:
             offset = f.tell()
             head = f.read(9)
             if len(head) < 9:
-                info.stopped_at = offset
+                stop(offset)
                 return
             opcode, length = struct.unpack("<BQ", head)
             if length > _RECORD_LIMIT:
-                info.stopped_at = offset
+                stop(offset)
                 info.skipped.append(f"record at byte {offset} claims {length} bytes: stopped")
                 return
             body = f.read(length)
             if len(body) < length:
-                info.stopped_at = offset
+                stop(offset)
                 return
             if opcode == Opcode.FOOTER:
                 info.complete = True
@@ -345,6 +361,12 @@ def _scan(path: Path, info: RecordingInfo) -> Iterator[tuple[str, int, bytes]]:
                 elif opcode == Opcode.METADATA:
                     records = [Metadata.read(_stream(body))]
                 else:
+                    if opcode < _PRIVATE_OPCODES and opcode not in _KNOWN_OPCODES:
+                        # no writer makes these: a damaged byte (a chunk had vanished so)
+                        info.skipped.append(
+                            f"record at byte {offset} has opcode 0x{opcode:02x}, which MCAP "
+                            f"does not define: {length} bytes skipped (a damaged file?)"
+                        )
                     continue
             except (McapError, ValueError, struct.error, zlib.error, UnicodeDecodeError) as exc:
                 # zstandard raises its own ZstdError (a subclass of Exception only).
@@ -465,7 +487,7 @@ def read_take(path: str | os.PathLike[str], stage: str | None = None) -> Take:
         rows_of.setdefault(m.ids, []).append(i)
     for ids, rows in rows_of.items():  # one fancy-indexed copy per distinct id list
         markers[np.ix_(np.asarray(rows, np.intp), cols_of[ids])] = np.stack(
-            [msgs[i].xyz for i in rows]
+            [_seen_xyz(msgs[i]) for i in rows]
         )
     # A marker with any NaN coordinate was not seen: the take convention is all-NaN.
     markers[np.isnan(markers).any(axis=2)] = np.nan
@@ -481,7 +503,12 @@ def read_take(path: str | os.PathLike[str], stage: str | None = None) -> Take:
     if rate is None:
         rate = _estimate_rate(frames, t_src)
         notes.append(f"frame rate not recorded; estimated {rate:g} Hz from the frame times")
-    if not info.complete:
+    if info.damaged:
+        notes.append(
+            f"recording is damaged at byte {info.stopped_at}: it was finished (it ends as "
+            "a finished recording does) but cannot be read past there; read up to it"
+        )
+    elif not info.complete:
         notes.append(
             "recording was not finished (no footer, e.g. the recorder was killed); "
             f"read up to the last complete chunk (byte {info.stopped_at})"
@@ -490,16 +517,32 @@ def read_take(path: str | os.PathLike[str], stage: str | None = None) -> Take:
         notes.append(f"{bad} malformed markers messages skipped")
     notes.extend(info.skipped)
     if any(m.res is not None for m in msgs):
-        notes.append("marker residuals (res) are not part of a take and were dropped")
+        notes.append(
+            "marker residuals (res) are not part of a take and were dropped (markers sent "
+            "with a negative residual read as not seen)"
+        )
     return Take(
         markers=markers,
         labels=tuple(col),
         rate=float(rate),
         frames=frames,
         times=times,
+        t_src_ns=t_src,
         notes=tuple(notes),
         source=str(p),
     )
+
+
+def _seen_xyz(m: P.Markers) -> np.ndarray:
+    """A frame's positions with the markers its source flagged as not seen (a negative
+    ``res``, PROTOCOL.md) NaN: as the service reads them. Kept as sent, a marker frozen
+    at its last position under ``res = -1`` had come back seen from ``convert`` and
+    ``replay`` (an outside audit)."""
+    if m.res is None or not (m.res < 0).any():
+        return m.xyz
+    out = np.array(m.xyz, np.float64)
+    out[m.res < 0] = np.nan
+    return out
 
 
 def _estimate_rate(frames: np.ndarray, t_src: np.ndarray) -> float:
@@ -531,7 +574,8 @@ def write_take(
     """Write a take as a recording of ``markers`` messages, one per frame.
 
     Every frame carries all labels (NaN where not seen), the original frame numbers, and
-    ``t_src = round(times * 1e9)``. Positions become float32, as on the wire (about 0.1 um
+    ``t_src`` (:meth:`Take.source_ns`: the recorded nanoseconds, exact, or ``round(times *
+    1e9)``). Positions become float32, as on the wire (about 0.1 um
     resolution at 1 m). Nothing was sent or received, so ``t_pub``, ``log_time`` and
     ``publish_time`` are the wall clock at writing plus each frame's time after the
     earliest: PROTOCOL.md's ``t_pub`` is a wall-clock time, and MCAP viewers show the date
@@ -539,7 +583,7 @@ def write_take(
     """
     xyz = np.ascontiguousarray(take.markers, dtype=np.float32)
     xyz.flags.writeable = False
-    t_src = np.round(take.times * 1e9).astype(np.int64)
+    t_src = take.source_ns()
     rel = t_src - (int(t_src.min()) if len(t_src) else 0) + time.time_ns()
     labels = tuple(take.labels)
     topic = P.topic(stage, "markers")

@@ -227,9 +227,17 @@ class OscSender:
             why = exc.strerror or str(exc)
             raise OSError(f"cannot send OSC to {host}:{port}: {why}") from exc
         self.endpoint = f"udp://{host}:{port}"
+        self.refused = 0  # datagrams the host said no one was listening for
 
     def send(self, m: P.Markers, t_pub: int) -> None:
-        self.socket.send(osc_codec.encode_markers_message(m))
+        """Send one frame. A datagram refused (ICMP port unreachable: no receiver is
+        listening yet, or it restarted) is counted and the replay goes on, as UDP does: it
+        had ended the replay with a bare "Connection refused" when the receiver was closed
+        for a second (an outside audit), and the receiver back got nothing."""
+        try:
+            self.socket.send(osc_codec.encode_markers_message(m))
+        except ConnectionRefusedError:
+            self.refused += 1
 
     def close(self) -> None:
         self.socket.close()
@@ -336,7 +344,7 @@ class Replayer:
         xyz.flags.writeable = False
         self._xyz = xyz
         self._frames = take.frames[idx].astype(np.int64)
-        self._t_src = np.round(take.times[idx] * 1e9).astype(np.int64)
+        self._t_src = take.source_ns()[idx]
         rel = (self._t_src - self._t_src[0]) / 1e9
         self._rel_s = rel
         period_ns = round(1e9 / take.rate)

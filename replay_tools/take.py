@@ -38,6 +38,11 @@ class Take:
         label -> (T, 3) metres, NaN where absent. Never mixed into ``markers``.
     notes : what the reader changed or set aside, one line each.
     source : where the take came from (a path or a description).
+    t_src_ns : (T,) int64 source times in nanoseconds where the source gave them so (a
+        recording's ``t_src``), else None. ``times`` holds them as float64 seconds, which
+        round a clock of epoch nanoseconds to a few hundred nanoseconds: replay and
+        ``convert`` send these instead, exact (an outside audit saw every recorded
+        ``t_src`` come back changed by up to 123 ns).
     """
 
     markers: NDArray[np.float64]
@@ -48,6 +53,7 @@ class Take:
     extra_points: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
     source: str = ""
+    t_src_ns: NDArray[np.int64] | None = None
 
     def __post_init__(self) -> None:
         m = self.markers
@@ -59,6 +65,8 @@ class Take:
             )
         if self.frames.shape != (m.shape[0],) or self.times.shape != (m.shape[0],):
             raise ReaderError(f"{self.source}: frames/times must have one entry per frame")
+        if self.t_src_ns is not None and self.t_src_ns.shape != (m.shape[0],):
+            raise ReaderError(f"{self.source}: t_src_ns must have one entry per frame")
         if not (np.isfinite(self.rate) and self.rate > 0):
             raise ReaderError(f"{self.source}: frame rate must be positive, got {self.rate}")
 
@@ -82,7 +90,15 @@ class Take:
             extra_points={k: v[sl] for k, v in self.extra_points.items()},
             notes=self.notes,
             source=self.source,
+            t_src_ns=None if self.t_src_ns is None else self.t_src_ns[sl],
         )
+
+    def source_ns(self) -> NDArray[np.int64]:
+        """(T,) source times in integer nanoseconds: ``t_src_ns`` where the take has them,
+        else ``times`` rounded."""
+        if self.t_src_ns is not None:
+            return self.t_src_ns
+        return np.round(self.times * 1e9).astype(np.int64)
 
 
 def load_take(path: str | os.PathLike[str]) -> Take:

@@ -916,6 +916,10 @@ def _dec_skeleton(d: dict[str, Any]) -> SkeletonMessage:
 
 
 def _dec_status(d: dict[str, Any]) -> Status:
+    """PROTOCOL.md names ``state`` and ``progress``; what is still missing, the rates and
+    the counters it describes without naming keys, so another service's status without
+    our ``missing``/``rates``/``counters`` is read with them empty (the recorder had
+    dropped such statuses as malformed: an outside audit)."""
     extra = {k: v for k, v in d.items() if k not in _STATUS_KEYS}
     return Status(
         stage=d["stage"],
@@ -923,9 +927,9 @@ def _dec_status(d: dict[str, Any]) -> Status:
         t_pub=d["t_pub"],
         state=d["state"],
         progress=d["progress"],
-        missing=d["missing"],
-        rates=d["rates"],
-        counters=d["counters"],
+        missing=d.get("missing", {}),
+        rates=d.get("rates", {}),
+        counters=d.get("counters", {}),
         extra=extra,
     )
 

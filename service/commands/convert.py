@@ -110,6 +110,12 @@ def contiguous(take: Any) -> tuple[Any, int]:
     # Times of filled frames follow the frame numbers, anchored at the first frame.
     times = take.times[0] + (all_frames - frames[0]) / take.rate
     times[rows] = take.times
+    ns = None
+    if take.t_src_ns is not None:  # the recorded nanoseconds, exact where they exist
+        ns = take.t_src_ns[0] + np.round((all_frames - frames[0]) * 1e9 / take.rate).astype(
+            np.int64
+        )
+        ns[rows] = take.t_src_ns
     extra = {}
     for k, v in take.extra_points.items():
         e = np.full((n, 3), np.nan)
@@ -119,7 +125,7 @@ def contiguous(take: Any) -> tuple[Any, int]:
     filled = Take(
         markers=markers, labels=take.labels, rate=take.rate, frames=all_frames, times=times,
         extra_points=extra, notes=(*take.notes, f"{added} missing frames filled with NaN"),
-        source=take.source,
+        source=take.source, t_src_ns=ns,
     )  # fmt: skip
     return filled, added
 

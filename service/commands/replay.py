@@ -46,9 +46,10 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--stage",
-        default=P.DEFAULT_STAGE,
+        default=None,
         metavar="NAME",
-        help="stage of the messages (default 'default')",
+        help="stage of the messages sent (default 'default'); for a recording of several "
+        "stages also the one replayed",
     )
     p.add_argument(
         "--wait-subscribers",
@@ -81,21 +82,40 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _load(path: str, stage: str | None) -> Any:
+    """The take to replay. A recording of several stages is replayed one stage at a time:
+    ``--stage`` names it (and is the stage sent as); it had been refused with "choose one"
+    and no way to (an outside audit)."""
+    from replay_tools.errors import RecordingError
+    from replay_tools.recording import read_take
+    from replay_tools.take import load_take
+    from service.cli import CliError
+
+    try:
+        return load_take(path)
+    except RecordingError as exc:
+        if "choose one" not in str(exc):
+            raise
+        if stage is None:
+            raise CliError(f"{exc} with --stage NAME (also the stage sent as)") from None
+        return read_take(path, stage=stage)
+
+
 def run(args: argparse.Namespace) -> int:
     from replay_tools.replayer import OscSender, Replayer, ZmqPubSender, ZmqPushSender
-    from replay_tools.take import load_take
     from service.cli import CliError
     from service.commands.files import say_notes
 
     if not args.fast and not args.speed > 0:
         raise CliError("--speed must be positive")
+    stage = args.stage or P.DEFAULT_STAGE
     try:
-        P.topic(args.stage, "markers")
+        P.topic(stage, "markers")
     except ValueError as exc:
         raise CliError(f"--stage: {exc}") from None
     if not args.wait_receiver > 0:
         raise CliError("--wait-receiver must be positive")
-    take = load_take(args.file)
+    take = _load(args.file, args.stage)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     stop = threading.Event()
     if args.zmq_pub:
@@ -118,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             replayer = Replayer(
                 take, sender, speed=args.speed, fast=args.fast, loop=args.loop,
-                start_frame=args.start, end_frame=args.end, stage=args.stage,
+                start_frame=args.start, end_frame=args.end, stage=stage,
             )  # fmt: skip
         except ValueError as exc:
             raise CliError(str(exc)) from None
@@ -140,4 +160,10 @@ def run(args: argparse.Namespace) -> int:
         f"replay: sent {stats.frames_sent} frames in {stats.wall_s:.2f} s; "
         f"lateness p50 {p50 * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms"
     )
+    refused = getattr(sender, "refused", 0)
+    if refused:
+        say(
+            f"replay: {refused} of them refused by {sender.endpoint}: nothing was listening "
+            "there at the time (UDP: they are lost)"
+        )
     return 0

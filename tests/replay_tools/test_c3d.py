@@ -422,7 +422,8 @@ def test_write_replaces_an_existing_file(tmp_path: Path) -> None:
         ({"labels": ["A", " "]}, "empty"),
         ({"rate": 0.0}, "rate"),
         ({"first_frame": -1}, "first_frame"),
-        ({"first_frame": 70000}, "first_frame"),
+        ({"first_frame": 2**32}, "first_frame"),
+        ({"first_frame": 1.5}, "first_frame"),
         ({"extra_points": {"A": np.zeros((10, 3))}}, "also used by markers"),
         ({"extra_points": {"X": np.zeros((9, 3))}}, r"\(10, 3\)"),
     ],
@@ -432,6 +433,25 @@ def test_write_refuses_bad_arguments(tmp_path: Path, kwargs: dict, match: str) -
     with pytest.raises(ValueError, match=match):
         write_c3d(tmp_path / "bad.c3d", **args)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("first", [65535, 200_000])
+def test_a_take_numbered_past_the_header_is_written_with_its_trial_range(
+    tmp_path: Path, first: int
+) -> None:
+    """A live recording numbered on past frame 65534 (9 minutes at 120 Hz) could not be
+    converted to C3D: the header's first-frame word is 16 bits and the writer refused
+    (an outside audit). It now writes the TRIAL range, and the header from frame 1 so a
+    reader without it still reads every frame; ours and ezc3d read the frames back."""
+    path = tmp_path / "late.c3d"
+    xyz = _walk(40, 3)
+    write_c3d(path, xyz, ["A", "B", "C"], 120.0, first_frame=first)
+    assert _header_first_frame(path) == 1
+    take = read_c3d(path)
+    np.testing.assert_array_equal(take.frames, first + np.arange(40))
+    np.testing.assert_allclose(take.markers, xyz, atol=1e-6, rtol=0)
+    assert any("TRIAL:ACTUAL_START_FIELD" in n for n in take.notes), take.notes
+    assert ezc3d.c3d(str(path))["data"]["points"].shape == (4, 3, 40)
 
 
 def test_write_into_missing_directory(tmp_path: Path) -> None:

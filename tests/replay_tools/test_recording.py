@@ -157,6 +157,39 @@ def test_union_of_ids_in_first_seen_order_nan_where_absent(tmp_path) -> None:
     assert take.rate == 100.0 and "estimated 100 Hz" in take.notes[0]
 
 
+def test_a_negative_res_reads_as_not_seen_and_epoch_nanoseconds_stay_exact(tmp_path) -> None:
+    """Two things an outside audit saw ``convert`` and ``replay`` change. A marker sent
+    with ``res = -1`` (PROTOCOL.md: not seen), its last position repeated, came back seen:
+    it is NaN now, as the service reads it. And a source stamping epoch nanoseconds got
+    every ``t_src`` back changed by up to 123 ns (through float64 seconds): a recording's
+    nanoseconds now travel as integers, through ``write_take`` and the replayer too."""
+    from replay_tools.replayer import CallbackSender, Replayer
+
+    path = tmp_path / "res.mcap"
+    t0 = 1_798_168_868_474_177_946
+    with R.RecordingWriter(path, rate=120.0) as w:
+        for i in range(6):
+            res = np.array([0.001, -1.0 if i >= 3 else 0.001], np.float32)
+            xyz = np.array([[0.1 * i, 0, 1], [0.5, 0.5, 1]], np.float32)
+            m = P.Markers(frame=i, t_src=t0 + i * 8_333_333, ids=("a", "b"), xyz=xyz, res=res)
+            w.write_message(m, i)
+    take = R.read_take(path)
+    assert np.isnan(take.markers[3:, 1]).all() and np.isfinite(take.markers[:3, 1]).all()
+    assert np.isfinite(take.markers[:, 0]).all()
+    assert any("negative residual read as not seen" in n for n in take.notes), take.notes
+    want = t0 + np.arange(6, dtype=np.int64) * 8_333_333
+    np.testing.assert_array_equal(take.source_ns(), want)
+    assert (np.round(take.times * 1e9).astype(np.int64) != want).any()  # float64 rounds them
+    again = tmp_path / "again.mcap"
+    R.write_take(again, take)
+    np.testing.assert_array_equal(R.read_take(again).source_ns(), want)
+    np.testing.assert_array_equal(take.slice(2, 5).source_ns(), want[2:5])
+
+    sent: list[P.Markers] = []
+    Replayer(take, CallbackSender(sent.append), fast=True).run()
+    assert [m.t_src for m in sent] == want.tolist()
+
+
 def _chunk_ends(path) -> list[int]:
     """Byte offsets just past each top-level chunk record."""
     data = path.read_bytes()
@@ -169,6 +202,44 @@ def _chunk_ends(path) -> list[int]:
         if op == 0x02:
             break
     return ends
+
+
+def test_a_finished_recording_damaged_in_a_chunk_is_called_damaged(tmp_path) -> None:
+    """One bad byte in a finished recording: in a chunk's length the read stopped there and
+    the note called the file unfinished (the recorder killed), in its opcode the chunk
+    vanished with no note at all (an outside audit). Both now say what happened."""
+    take = random_walk_take(4.0)
+    full = tmp_path / "full.mcap"
+    with R.RecordingWriter(full, rate=take.rate, chunk_bytes=16 * 1024) as w:
+        for i in range(take.n_frames):
+            m = P.Markers(
+                frame=int(take.frames[i]),
+                t_src=round(take.times[i] * 1e9),
+                ids=take.labels,
+                xyz=take.markers[i],
+                rate=take.rate,
+            )
+            w.write_message(m, i)
+    data = bytearray(full.read_bytes())
+    pos, starts = 8, []
+    while pos + 9 <= len(data) and data[pos] != 0x02:  # top-level records up to the footer
+        if data[pos] == 0x06:
+            starts.append(pos)
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    start = starts[len(starts) // 2]  # a chunk record in the middle of the file
+    bad_len = bytearray(data)
+    bad_len[start + 8] ^= 0x40  # the length's high byte: far past the file's end
+    (tmp_path / "len.mcap").write_bytes(bad_len)
+    got = R.read_take(tmp_path / "len.mcap")
+    assert 0 < got.n_frames < take.n_frames
+    assert any("damaged at byte" in n for n in got.notes), got.notes
+    assert not any("not finished" in n for n in got.notes)
+    bad_op = bytearray(data)
+    bad_op[start] = 0x55
+    (tmp_path / "op.mcap").write_bytes(bad_op)
+    got = R.read_take(tmp_path / "op.mcap")
+    assert got.n_frames < take.n_frames
+    assert any("opcode 0x55, which MCAP does not define" in n for n in got.notes), got.notes
 
 
 def test_truncated_file_reads_up_to_its_last_complete_chunk(tmp_path) -> None:

@@ -317,6 +317,29 @@ def _collect(take: Take, **kw) -> tuple[Replayer, list[P.Markers]]:
 
 
 @pytest.mark.timeout(30)
+def test_osc_replay_goes_on_while_no_receiver_listens() -> None:
+    """UDP to a port nothing listens on: the host answers ICMP port unreachable, and the
+    replay had ended on the next datagram with a bare "Connection refused", so a receiver
+    restarted a second later got nothing (an outside audit). Refused datagrams are now
+    counted and the replay goes on; a receiver that opens meanwhile gets the rest."""
+    take = random_walk_take(1.0, 120.0, seed=2)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    sender = OscSender("127.0.0.1", port)  # nothing listens on ``port`` now
+    try:
+        Replayer(take.slice(0, 60), sender, fast=True).run()
+        assert sender.refused > 0
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+            rx.bind(("127.0.0.1", port))
+            rx.settimeout(2.0)
+            Replayer(take.slice(60, 120), sender, fast=True).run()
+            got = [rx.recv(65536) for _ in range(60)]
+        assert len(got) == 60
+    finally:
+        sender.close()
+
+
 def test_schedule_is_absolute_and_frames_keep_their_numbers_and_times() -> None:
     take = random_walk_take(1.0, 120.0)
     rep, got = _collect(take, speed=4.0, start_frame=1010, end_frame=1100)
@@ -487,6 +510,36 @@ def test_replay_push_to_nobody_gives_up_and_a_signal_stops_it_while_it_waits(
         late.stop()
         pull.close(0)
         ctx.term()
+
+
+def test_a_recording_of_two_stages_is_replayed_one_stage_at_a_time(tmp_path, capsys) -> None:
+    """A recording of two stages could not be replayed at all: "choose one", and replay
+    had no way to (an outside audit). ``--stage`` names the stage replayed (and sent as);
+    without it the error says so."""
+    src = tmp_path / "two.mcap"
+    with R.RecordingWriter(src, rate=120.0) as w:
+        for i in range(40):
+            for stage, x in (("a", 0.0), ("b", 5.0)):
+                xyz = np.array([[x, 0.0, 1.0], [x, 0.1 * i, 1.0]], np.float32)
+                m = P.Markers(stage=stage, frame=i, t_src=i * 8_333_333, ids=("p", "q"), xyz=xyz)
+                w.write_message(m, i)
+    assert cli.main(["replay", str(src), "--osc", "127.0.0.1:9", "--fast"]) == 2
+    assert "with --stage NAME" in capsys.readouterr().err
+    port = free_port()
+    ctx = zmq.Context()
+    pull = ctx.socket(zmq.PULL)
+    pull.bind(f"tcp://127.0.0.1:{port}")
+    try:
+        args = ["replay", str(src), "--zmq-push", f"tcp://127.0.0.1:{port}", "--fast"]
+        assert cli.main([*args, "--stage", "b"]) == 0
+        got = []
+        while len(got) < 40 and pull.poll(5_000):
+            got.append(P.decode_markers(pull.recv_multipart()[-1]))
+    finally:
+        pull.close(0)
+        ctx.term()
+    assert [m.frame for m in got] == list(range(40))
+    assert {m.stage for m in got} == {"b"} and all(m.xyz[0, 0] == 5.0 for m in got)
 
 
 def test_replay_and_convert_say_what_the_reader_noted(tmp_path, capsys) -> None:

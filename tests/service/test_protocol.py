@@ -246,6 +246,21 @@ def test_status_is_dict_like_with_extras() -> None:
         Status(state="x", extra={"state": "y"})
 
 
+def test_a_status_with_only_the_keys_protocol_md_names_is_read() -> None:
+    """PROTOCOL.md names ``state`` and ``progress`` and describes the rest (what is
+    missing, rates, counters) without keys: another service's status carrying only those
+    two had been refused as malformed, and ``record`` dropped it (an outside audit)."""
+    import msgpack
+
+    raw = msgpack.packb(
+        {"v": 1, "k": "status", "stage": "default", "seq": 3, "t_pub": 5,
+         "state": "tracking", "progress": 1.0, "fps": 120.0}
+    )  # fmt: skip
+    st = P.decode_status(raw)
+    assert (st.state, st.progress, st.seq) == ("tracking", 1.0, 3)
+    assert st.missing == {} and st.rates == {} and st.counters == {} and st["fps"] == 120.0
+
+
 def test_encode_overrides_seq_and_t_pub_without_a_new_object() -> None:
     m = _markers50()
     d = P.decode_markers(encode(m, seq=9, t_pub=123))
