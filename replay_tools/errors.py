@@ -12,3 +12,8 @@ class ReaderError(ValueError):
 
 class RecordingError(ReaderError):
     """A recording file is malformed or not a bonestream recording."""
+
+
+class SeveralStagesError(RecordingError):
+    """A recording holds markers of more than one stage and no stage was named: the caller
+    names one (``replay --stage``, ``convert --stage``)."""

@@ -46,7 +46,7 @@ from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from replay_tools.errors import RecordingError
+from replay_tools.errors import RecordingError, SeveralStagesError
 from replay_tools.take import Take
 from service import protocol as P
 
@@ -463,7 +463,7 @@ def read_take(path: str | os.PathLike[str], stage: str | None = None) -> Take:
         if stage is None or m.stage == stage:
             msgs.append(m)
     if stage is None and len(stages) > 1:
-        raise RecordingError(
+        raise SeveralStagesError(
             f"{p}: recording holds markers of stages {', '.join(stages)}; choose one"
         )
     if not msgs:

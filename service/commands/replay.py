@@ -86,16 +86,14 @@ def _load(path: str, stage: str | None) -> Any:
     """The take to replay. A recording of several stages is replayed one stage at a time:
     ``--stage`` names it (and is the stage sent as); it had been refused with "choose one"
     and no way to (an outside audit)."""
-    from replay_tools.errors import RecordingError
+    from replay_tools.errors import SeveralStagesError
     from replay_tools.recording import read_take
     from replay_tools.take import load_take
     from service.cli import CliError
 
     try:
         return load_take(path)
-    except RecordingError as exc:
-        if "choose one" not in str(exc):
-            raise
+    except SeveralStagesError as exc:
         if stage is None:
             raise CliError(f"{exc} with --stage NAME (also the stage sent as)") from None
         return read_take(path, stage=stage)

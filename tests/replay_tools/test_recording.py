@@ -190,27 +190,9 @@ def test_a_negative_res_reads_as_not_seen_and_epoch_nanoseconds_stay_exact(tmp_p
     assert [m.t_src for m in sent] == want.tolist()
 
 
-def _chunk_ends(path) -> list[int]:
-    """Byte offsets just past each top-level chunk record."""
-    data = path.read_bytes()
-    pos, ends = 8, []
-    while pos + 9 <= len(data):
-        op, length = struct.unpack_from("<BQ", data, pos)
-        pos += 9 + length
-        if op == 0x06:
-            ends.append(pos)
-        if op == 0x02:
-            break
-    return ends
-
-
-def test_a_finished_recording_damaged_in_a_chunk_is_called_damaged(tmp_path) -> None:
-    """One bad byte in a finished recording: in a chunk's length the read stopped there and
-    the note called the file unfinished (the recorder killed), in its opcode the chunk
-    vanished with no note at all (an outside audit). Both now say what happened."""
-    take = random_walk_take(4.0)
-    full = tmp_path / "full.mcap"
-    with R.RecordingWriter(full, rate=take.rate, chunk_bytes=16 * 1024) as w:
+def _small_chunk_recording(path, take: Take) -> None:
+    """``take`` as a recording of small chunks (16 KiB), so a 4 s take makes many."""
+    with R.RecordingWriter(path, rate=take.rate, chunk_bytes=16 * 1024) as w:
         for i in range(take.n_frames):
             m = P.Markers(
                 frame=int(take.frames[i]),
@@ -220,13 +202,37 @@ def test_a_finished_recording_damaged_in_a_chunk_is_called_damaged(tmp_path) -> 
                 rate=take.rate,
             )
             w.write_message(m, i)
+
+
+def _chunks(path) -> list[tuple[int, int]]:
+    """(start, end) byte offsets of each top-level chunk record, up to the footer."""
+    data = path.read_bytes()
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            out.append((pos, pos + 9 + length))
+        pos += 9 + length
+        if op == 0x02:
+            break
+    return out
+
+
+def _chunk_ends(path) -> list[int]:
+    """Byte offsets just past each top-level chunk record."""
+    return [end for _, end in _chunks(path)]
+
+
+def test_a_finished_recording_damaged_in_a_chunk_is_called_damaged(tmp_path) -> None:
+    """One bad byte in a finished recording: in a chunk's length the read stopped there and
+    the note called the file unfinished (the recorder killed), in its opcode the chunk
+    vanished with no note at all (an outside audit). Both now say what happened."""
+    take = random_walk_take(4.0)
+    full = tmp_path / "full.mcap"
+    _small_chunk_recording(full, take)
     data = bytearray(full.read_bytes())
-    pos, starts = 8, []
-    while pos + 9 <= len(data) and data[pos] != 0x02:  # top-level records up to the footer
-        if data[pos] == 0x06:
-            starts.append(pos)
-        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
-    start = starts[len(starts) // 2]  # a chunk record in the middle of the file
+    chunks = _chunks(full)
+    start = chunks[len(chunks) // 2][0]  # a chunk record in the middle of the file
     bad_len = bytearray(data)
     bad_len[start + 8] ^= 0x40  # the length's high byte: far past the file's end
     (tmp_path / "len.mcap").write_bytes(bad_len)
@@ -247,17 +253,7 @@ def test_truncated_file_reads_up_to_its_last_complete_chunk(tmp_path) -> None:
     reader returns exactly the frames of the complete chunks, as a prefix, never raises."""
     take = random_walk_take(4.0)
     full = tmp_path / "full.mcap"
-    # Small chunks so a 4 s take makes many of them.
-    with R.RecordingWriter(full, rate=take.rate, chunk_bytes=16 * 1024) as w:
-        for i in range(take.n_frames):
-            m = P.Markers(
-                frame=int(take.frames[i]),
-                t_src=round(take.times[i] * 1e9),
-                ids=take.labels,
-                xyz=take.markers[i],
-                rate=take.rate,
-            )
-            w.write_message(m, i)
+    _small_chunk_recording(full, take)
     ends = _chunk_ends(full)
     assert len(ends) > 10
     data = full.read_bytes()
